@@ -1,0 +1,93 @@
+"""Data subcommands: collect, snapshot, import-hdf5, export-hdf5, episode-info."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _collect(args) -> int:
+    from ..cli import print_json
+    from .collect import CollectConfig, collect
+
+    cfg = CollectConfig(out=args.out, episodes=args.episodes, seed=args.seed, workers=args.workers,
+                        steps=args.steps, image_size=args.image_size, cameras=tuple(args.cameras))
+    summary = collect(cfg)
+    print_json(summary)
+    return 0
+
+
+def _snapshot(args) -> int:
+    from ..cli import CLIError, print_json
+    from .snapshot import Snapshot, SnapshotError, snapshot_from_folder
+
+    try:
+        path, problems = snapshot_from_folder(args.episodes, args.out, drop_do_nothing=args.drop_do_nothing)
+    except SnapshotError as exc:
+        raise CLIError(str(exc)) from exc
+    for p in problems:
+        print(f"skipped: {p}")
+    print_json(Snapshot(path).manifest)
+    return 0
+
+
+def _import(args) -> int:
+    from ..cli import print_json
+    from .hdf5io import import_hdf5
+
+    print_json(import_hdf5(args.hdf5, args.labels, args.out, group=args.group))
+    return 0
+
+
+def _export(args) -> int:
+    from ..cli import print_json
+    from .hdf5io import export_hdf5
+
+    print_json(export_hdf5(args.snapshot, args.out, group=args.group, robot_labels=args.robot_labels))
+    return 0
+
+
+def _info(args) -> int:
+    from ..cli import print_json
+    from .episode import EpisodeReader
+
+    with EpisodeReader(args.file) as r:
+        print_json({"file": str(Path(args.file)), "cameras": r.cameras, "frames": r.num_frames,
+                    "steps": r.num_steps, "fps": r.fps, "metadata": r.metadata})
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("collect", help="random-policy episodes to MCAP files (resumable, shardable by seed)")
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", default="data/episodes")
+    p.add_argument("--seed", type=int, default=0, help="first seed; episode i uses seed+i")
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--cameras", nargs="+", default=["lorel_front"])
+    p.set_defaults(func=_collect)
+
+    p = sub.add_parser("snapshot", help="an immutable dataset snapshot from a folder of episodes")
+    p.add_argument("--episodes", required=True, help="folder of .mcap episodes")
+    p.add_argument("--out", required=True)
+    p.add_argument("--drop-do-nothing", action="store_true")
+    p.set_defaults(func=_snapshot)
+
+    p = sub.add_parser("import-hdf5", help="original LOReL data.hdf5 + labels.csv -> MCAP episodes")
+    p.add_argument("hdf5")
+    p.add_argument("--labels", help="labels.csv (Episode Number, Text Description[ 1/2])")
+    p.add_argument("--out", required=True)
+    p.add_argument("--group", default="sim")
+    p.set_defaults(func=_import)
+
+    p = sub.add_parser("export-hdf5", help="snapshot -> original LOReL data.hdf5 + labels.csv")
+    p.add_argument("snapshot")
+    p.add_argument("--out", required=True)
+    p.add_argument("--group", default="sim")
+    p.add_argument("--robot-labels", action="store_true", help="write 'Text Description 1/2' columns")
+    p.set_defaults(func=_export)
+
+    p = sub.add_parser("episode-info", help="print an episode file's cameras, length and metadata")
+    p.add_argument("file")
+    p.set_defaults(func=_info)

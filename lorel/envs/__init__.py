@@ -1,0 +1,14 @@
+"""Simulated tabletop: `LorelTabletop-v0` plus the six evaluation tasks."""
+
+import gymnasium as gym
+
+from .tabletop import HORIZON, STATE_DIM, STATE_NAMES, LorelTabletopEnv, SceneLayout, random_layout
+from .tasks import TASKS, Task
+
+ENV_ID = "LorelTabletop-v0"
+
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point="lorel.envs.tabletop:LorelTabletopEnv", max_episode_steps=HORIZON)
+
+__all__ = ["ENV_ID", "HORIZON", "STATE_DIM", "STATE_NAMES", "LorelTabletopEnv", "SceneLayout", "TASKS", "Task",
+           "random_layout"]
