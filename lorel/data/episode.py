@@ -217,7 +217,7 @@ class EpisodeReader:
 
     def _messages(self, topics, start=None, end=None):
         try:
-            for _, channel, msg in self._reader.iter_messages(topics=topics, start_time=start, end_time=end):
+            for _, channel, msg in self._reader.iter_messages(topics=topics, starting_at=start, ending_before=end):
                 yield channel.topic, json.loads(msg.data)
         except EpisodeFileError:
             raise

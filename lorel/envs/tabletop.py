@@ -174,6 +174,7 @@ class LorelTabletopEnv(gym.Env):
         for _ in range(10):  # free settle
             mujoco.mj_step(self.model, self.data, nstep=FRAME_SKIP)
         self.data.mocap_pos[0] = layout.hand
+        mujoco.mj_forward(self.model, self.data)
         self._steps = 0
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -192,6 +193,9 @@ class LorelTabletopEnv(gym.Env):
         self.data.mocap_quat[0] = HAND_QUAT
         self.data.ctrl[:] = [a[4], -a[4]]
         mujoco.mj_step(self.model, self.data, nstep=FRAME_SKIP)
+        # mj_step leaves positions of the last substep's start in xpos; bring
+        # them up to date so the image and the state describe the same instant.
+        mujoco.mj_forward(self.model, self.data)
         self._steps += 1
         truncated = self._steps >= self.max_episode_steps
         return self._obs(), 0.0, False, truncated, self._info()

@@ -1,0 +1,5 @@
+import sys
+
+from lorel.cli import main
+
+sys.exit(main())

@@ -1,0 +1,160 @@
+"""Deterministic latent recurrent video predictor.
+
+Why this shape: the simulator is deterministic given the start state and the
+actions, and every episode starts at rest, so one context frame pins the future
+down; a stochastic model (SV2P, RSSM) would make the planner score several
+samples per candidate for the same signal. The recurrent state is a vector, so
+rolling 200 candidates x 20 steps costs almost nothing; images are decoded only
+for the steps asked for (the planner asks for the last one). The context frame
+is encoded once and its feature maps are added into the decoder (U-Net style
+skips), and the output is a learnt mask blend of a generated image with the
+context frame, so static scenery is copied exactly and the model spends its
+capacity on what moved.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+@dataclass
+class DynamicsConfig:
+    views: int = 1
+    image_size: int = 64
+    action_dim: int = 5
+    enc_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
+    dec_channels: list[int] = field(default_factory=lambda: [128, 64, 32, 16])
+    hidden: int = 256
+    action_embed: int = 64
+    mask_bias: float = -2.0  # start close to "copy the context frame"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DynamicsConfig":
+        names = set(cls.__dataclass_fields__)
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown dynamics model settings: {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclass
+class Context:
+    """What a rollout needs from the context frame, computed once and shared by all candidates."""
+
+    frame: Tensor  # (B or 1, V*3, H, W) in [0, 1]
+    h0: Tensor  # (B or 1, hidden)
+    skips: list[Tensor]  # projected feature maps, coarse to fine
+
+    def expand(self, n: int) -> "Context":
+        if self.h0.shape[0] == n:
+            return self
+        if self.h0.shape[0] != 1:
+            raise ValueError(f"context of batch {self.h0.shape[0]} cannot serve {n} candidates")
+        return Context(self.frame.expand(n, -1, -1, -1), self.h0.expand(n, -1),
+                       [s.expand(n, -1, -1, -1) for s in self.skips])
+
+
+class LatentRecurrentPredictor(nn.Module):
+    """frames: (B, V, 3, H, W) float in [0, 1]; actions: (B, T, A) in [-1, 1]."""
+
+    def __init__(self, cfg: DynamicsConfig):
+        super().__init__()
+        self.cfg = cfg
+        ec, dc = cfg.enc_channels, cfg.dec_channels
+        if len(ec) != 4 or len(dc) != 4:
+            raise ValueError("enc_channels and dec_channels need 4 entries each")
+        if cfg.image_size % 16:
+            raise ValueError(f"image_size must be a multiple of 16, got {cfg.image_size}")
+        cin = 3 * cfg.views
+        self.enc = nn.ModuleList()
+        for c in ec:
+            self.enc.append(nn.Conv2d(cin, c, 4, 2, 1))
+            cin = c
+        self.base = cfg.image_size // 16
+        self.enc_fc = nn.Linear(ec[3] * self.base * self.base, cfg.hidden)
+        # encoder maps at 1/8, 1/4, 1/2 resolution feed decoder stages at the same size
+        self.skip = nn.ModuleList([nn.Conv2d(ec[2 - i], dc[i + 1], 1) for i in range(3)])
+        self.act = nn.Sequential(nn.Linear(cfg.action_dim, cfg.action_embed), nn.ELU(),
+                                 nn.Linear(cfg.action_embed, cfg.action_embed), nn.ELU())
+        self.cell = nn.GRUCell(cfg.action_embed, cfg.hidden)
+        self.post = nn.Sequential(nn.Linear(cfg.hidden, cfg.hidden), nn.ELU())
+        self.dec_fc = nn.Linear(cfg.hidden, dc[0] * self.base * self.base)
+        self.dec = nn.ModuleList([nn.Conv2d(dc[i], dc[i + 1], 3, 1, 1) for i in range(3)])
+        self.out = nn.Conv2d(dc[3], 4 * cfg.views, 3, 1, 1)
+        with torch.no_grad():
+            self.out.bias[3 * cfg.views:] = cfg.mask_bias
+
+    # -- pieces --------------------------------------------------------------
+    def encode(self, frame: Tensor) -> Context:
+        """frame: (B, V, 3, H, W) in [0, 1]."""
+        b, v, c, h, w = frame.shape
+        if v != self.cfg.views or c != 3 or h != self.cfg.image_size or w != self.cfg.image_size:
+            raise ValueError(f"dynamics model expects frames (B, {self.cfg.views}, 3, {self.cfg.image_size}, "
+                             f"{self.cfg.image_size}), got {tuple(frame.shape)}")
+        x = frame.reshape(b, v * 3, h, w)
+        feats = []
+        y = x * 2 - 1
+        for conv in self.enc:
+            y = F.relu(conv(y))
+            feats.append(y)
+        h0 = torch.tanh(self.enc_fc(y.flatten(1)))
+        skips = [proj(feats[2 - i]) for i, proj in enumerate(self.skip)]
+        return Context(x, h0, skips)
+
+    def transition(self, h0: Tensor, actions: Tensor) -> Tensor:
+        """Recurrent states after each action: (B, T, hidden)."""
+        if actions.dim() != 3 or actions.shape[-1] != self.cfg.action_dim:
+            raise ValueError(f"actions must be (B, T, {self.cfg.action_dim}), got {tuple(actions.shape)}")
+        emb = self.act(actions)
+        h, out = h0, []
+        for t in range(actions.shape[1]):
+            h = self.cell(emb[:, t], h)
+            out.append(h)
+        return torch.stack(out, 1)
+
+    def decode(self, ctx: Context, hs: Tensor) -> Tensor:
+        """hs: (B, K, hidden) -> frames (B, K, V, 3, H, W); context shared across the K steps."""
+        b, k, _ = hs.shape
+        v, s = self.cfg.views, self.cfg.image_size
+        dc = self.cfg.dec_channels
+        y = self.dec_fc(self.post(hs.reshape(b * k, -1))).view(b * k, dc[0], self.base, self.base)
+        y = F.relu(y)
+
+        def rep(t: Tensor) -> Tensor:  # (b, ...) -> (b*k, ...)
+            return t.unsqueeze(1).expand(b, k, *t.shape[1:]).reshape(b * k, *t.shape[1:])
+
+        for conv, sk in zip(self.dec, ctx.skips):
+            y = F.interpolate(y, scale_factor=2, mode="nearest")
+            y = F.relu(conv(y) + rep(sk))
+        y = self.out(F.interpolate(y, scale_factor=2, mode="nearest"))
+        rgb = torch.sigmoid(y[:, :3 * v])
+        mask = torch.sigmoid(y[:, 3 * v:]).repeat_interleave(3, dim=1)
+        img = mask * rgb + (1 - mask) * rep(ctx.frame)
+        return img.view(b, k, v, 3, s, s)
+
+    # -- use -----------------------------------------------------------------
+    def forward(self, frame: Tensor, actions: Tensor, steps: Tensor | list[int] | None = None) -> Tensor:
+        """Predicted frames after the given steps (1-based; default all): (B, K, V, 3, H, W)."""
+        ctx = self.encode(frame)
+        hs = self.transition(ctx.h0, actions)
+        if steps is not None:
+            idx = torch.as_tensor(steps, dtype=torch.long, device=hs.device) - 1
+            hs = hs.index_select(1, idx)
+        return self.decode(ctx, hs)
+
+    @torch.no_grad()
+    def predict_final(self, ctx: Context, actions: Tensor) -> Tensor:
+        """Only the last frame of each candidate: (B, V, 3, H, W); ctx may have batch 1."""
+        ctx = ctx.expand(actions.shape[0])
+        hs = self.transition(ctx.h0, actions)
+        return self.decode(ctx, hs[:, -1:])[:, 0]
+
+
+MODEL_CLASSES = {"LatentRecurrentPredictor": LatentRecurrentPredictor}
