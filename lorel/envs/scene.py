@@ -17,8 +17,8 @@ import numpy as np
 # Where the objects stand on the table (world frame, metres). The mugs' start
 # region comes from FACTS.md; the drawer and faucet sit behind it, within the
 # hand's reach (hand target y <= 0.8, z <= 0.15).
-DRAWER_POS = (0.14, 0.8, 0.0)
-FAUCET_POS = (0.0, 0.66, 0.0)
+DRAWER_POS = (0.18, 0.8, 0.0)
+FAUCET_POS = (0.0, 0.64, 0.0)
 
 # The paper's camera: front-left, above, aimed near the mugs, fovy 45.
 CAMERA_POS = np.array([-0.45, 0.95, 0.45])
@@ -53,8 +53,8 @@ def _mug_body(name: str) -> str:
     # (x, y) pairs, and mugs on a table never need to tip over.
     return f"""
         <body name="{name}_mug" pos="0 0 0" childclass="cm_base">
-            <joint name="{name}_mug_x" type="slide" axis="1 0 0" range="-0.5 0.5" damping="15" limited="false"/>
-            <joint name="{name}_mug_y" type="slide" axis="0 1 0" range="0 1.2" damping="15" limited="false"/>
+            <joint name="{name}_mug_x" type="slide" axis="1 0 0" range="-0.5 0.5" damping="4" limited="false"/>
+            <joint name="{name}_mug_y" type="slide" axis="0 1 0" range="0 1.2" damping="4" limited="false"/>
             <geom mesh="mug" pos="0 0 0.034" rgba="{MUG_COLORS[name]}" class="cm_viz"
                   contype="0" conaffinity="0" group="1"/>
             <geom mesh="handle" euler="1.571 0 0" pos="0.039 0 0.047" rgba="{MUG_COLORS[name]}"
