@@ -15,6 +15,7 @@ COMMAND_MODULES = [
     "lorel.reward.cli",
     "lorel.dynamics.cli",
     "lorel.plan.cli",
+    "lorel.baselines.cli",
     "lorel.eval.cli",
     "app.cli",
 ]
