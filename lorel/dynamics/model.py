@@ -27,7 +27,7 @@ class DynamicsConfig:
     image_size: int = 64
     action_dim: int = 5
     enc_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
-    dec_channels: list[int] = field(default_factory=lambda: [128, 64, 32, 16])
+    dec_channels: list[int] = field(default_factory=lambda: [128, 64, 32, 32])
     hidden: int = 256
     action_embed: int = 64
     mask_bias: float = -2.0  # start close to "copy the context frame"
@@ -86,8 +86,9 @@ class LatentRecurrentPredictor(nn.Module):
         self.cell = nn.GRUCell(cfg.action_embed, cfg.hidden)
         self.post = nn.Sequential(nn.Linear(cfg.hidden, cfg.hidden), nn.ELU())
         self.dec_fc = nn.Linear(cfg.hidden, dc[0] * self.base * self.base)
-        self.dec = nn.ModuleList([nn.Conv2d(dc[i], dc[i + 1], 3, 1, 1) for i in range(3)])
-        self.out = nn.Conv2d(dc[3], 4 * cfg.views, 3, 1, 1)
+        # stride-2 transposed convs: 4 taps per output pixel, cheaper than upsample + 3x3 conv
+        self.dec = nn.ModuleList([nn.ConvTranspose2d(dc[i], dc[i + 1], 4, 2, 1) for i in range(3)])
+        self.out = nn.ConvTranspose2d(dc[3], 4 * cfg.views, 4, 2, 1)
         with torch.no_grad():
             self.out.bias[3 * cfg.views:] = cfg.mask_bias
 
@@ -131,9 +132,8 @@ class LatentRecurrentPredictor(nn.Module):
             return t.unsqueeze(1).expand(b, k, *t.shape[1:]).reshape(b * k, *t.shape[1:])
 
         for conv, sk in zip(self.dec, ctx.skips):
-            y = F.interpolate(y, scale_factor=2, mode="nearest")
             y = F.relu(conv(y) + rep(sk))
-        y = self.out(F.interpolate(y, scale_factor=2, mode="nearest"))
+        y = self.out(y)
         rgb = torch.sigmoid(y[:, :3 * v])
         mask = torch.sigmoid(y[:, 3 * v:]).repeat_interleave(3, dim=1)
         img = mask * rgb + (1 - mask) * rep(ctx.frame)

@@ -1,0 +1,102 @@
+"""`lorel dynamics report`: held-out PSNR/SSIM per horizon vs copy-the-first-frame, and a frame strip."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..data.snapshot import Snapshot
+from .checkpoint import load_dynamics
+from .data import EpisodeTensors, split_indices, to_float_frames
+from .metrics import evaluate_horizons, summary_line
+
+
+def held_out_indices(ckpt_cfg: dict, snap: Snapshot) -> tuple[np.ndarray, str]:
+    """The checkpoint's own validation episodes if it was trained on this snapshot, else all of them."""
+    if ckpt_cfg.get("snapshot_hash") == snap.content_hash:
+        sp = ckpt_cfg["split"]
+        _, val = split_indices(len(snap), sp["val_fraction"], sp["split_seed"])
+        if len(val) == 0:
+            raise ValueError(f"{snap.path}: the checkpoint was trained on every episode of this snapshot; "
+                             "give another snapshot for a held-out report")
+        return val, "validation split of the training snapshot"
+    return np.arange(len(snap)), "every episode of a snapshot the model was not trained on"
+
+
+def save_strip(model, data: EpisodeTensors, out_png: Path, episodes: int = 4, steps=(1, 5, 10, 15, 20),
+               device="cpu") -> None:
+    """Rows per episode: true frames over predicted frames at the given steps (first view)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = min(episodes, len(data))
+    steps = [s for s in steps if s <= data.steps]
+    ctx, actions, targets = data.batch(torch.arange(k), device)
+    with torch.no_grad():
+        pred = model(ctx, actions, steps).cpu()
+    tgt = to_float_frames(targets[:, [s - 1 for s in steps]]).cpu()
+    ncol = len(steps) + 1
+    fig, axes = plt.subplots(2 * k, ncol, figsize=(1.3 * ncol, 1.35 * 2 * k))
+    axes = np.atleast_2d(axes)
+
+    def show(ax, img, title=None):
+        ax.imshow(img.permute(1, 2, 0).clamp(0, 1).numpy())
+        ax.set_xticks([]), ax.set_yticks([])
+        if title:
+            ax.set_title(title, fontsize=7)
+
+    for e in range(k):
+        show(axes[2 * e, 0], ctx[e, 0].cpu(), "context" if e == 0 else None)
+        axes[2 * e, 0].set_ylabel(f"ep {int(data.indices[e])}\ntrue", fontsize=7)
+        axes[2 * e + 1, 0].axis("off")
+        axes[2 * e + 1, 0].text(0.5, 0.5, "predicted", ha="center", va="center", fontsize=7)
+        for j, s in enumerate(steps):
+            show(axes[2 * e, j + 1], tgt[e, j, 0], f"t={s}" if e == 0 else None)
+            show(axes[2 * e + 1, j + 1], pred[e, j, 0])
+    fig.tight_layout(pad=0.2)
+    tmp = out_png.with_name(f".{out_png.name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, out_png)
+
+
+def run_report(checkpoint: str, out: str, snapshot: str | None = None, max_episodes: int = 200,
+               strip_episodes: int = 4, device: str = "cpu") -> dict:
+    loaded = load_dynamics(checkpoint, device)
+    cfg = loaded.config
+    snap = Snapshot(snapshot or cfg["snapshot"])
+    idx, which = held_out_indices(cfg, snap)
+    idx = idx[:max_episodes]
+    data = EpisodeTensors(snap, idx)
+    m = evaluate_horizons(loaded.model, data, batch_size=32, device=device)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [{"horizon": h, "psnr": m["psnr"][i], "copy_psnr": m["copy_psnr"][i], "ssim": m["ssim"][i],
+             "copy_ssim": m["copy_ssim"][i]} for i, h in enumerate(m["horizon"])]
+    report = {
+        "checkpoint": str(loaded.path), "model_version": loaded.version, "snapshot": str(snap.path),
+        "snapshot_hash": snap.content_hash, "held_out": which, "episodes": m["episodes"],
+        "psnr_mean": float(np.mean(m["psnr"])), "copy_psnr_mean": float(np.mean(m["copy_psnr"])),
+        "ssim_mean": float(np.mean(m["ssim"])), "copy_ssim_mean": float(np.mean(m["copy_ssim"])),
+        "beats_copy_psnr_at_every_horizon": bool(all(r["psnr"] > r["copy_psnr"] for r in rows)),
+        "per_horizon": rows, "summary": summary_line(m),
+    }
+    lines = ["| horizon | PSNR model | PSNR copy | SSIM model | SSIM copy |", "|---|---|---|---|---|"]
+    lines += [f"| {r['horizon']} | {r['psnr']:.2f} | {r['copy_psnr']:.2f} | {r['ssim']:.4f} | {r['copy_ssim']:.4f} |"
+              for r in rows]
+    lines.append(f"| mean | {report['psnr_mean']:.2f} | {report['copy_psnr_mean']:.2f} | "
+                 f"{report['ssim_mean']:.4f} | {report['copy_ssim_mean']:.4f} |")
+    table = "\n".join(lines) + "\n"
+    for name, text in (("report.json", json.dumps(report, indent=2)), ("table.md", table)):
+        tmp = out / f".{name}.tmp"
+        tmp.write_text(text)
+        os.replace(tmp, out / name)
+    save_strip(loaded.model, data, out / "strip.png", episodes=strip_episodes, device=device)
+    report["table"] = table
+    return report
