@@ -1,0 +1,1 @@
+"""The LOReL annotation service: episode catalogue, assignment queue, annotator/admin pages, export."""

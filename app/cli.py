@@ -1,0 +1,297 @@
+"""Service subcommands: serve, db, ingest, export, users, studies (registered into the `lorel` command)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+
+def _settings(args=None, **overrides):
+    from .settings import Settings
+
+    if args is not None and getattr(args, "data_dir", None):
+        overrides["data_dir"] = Path(args.data_dir)
+    if args is not None and getattr(args, "database_url", None):
+        overrides["database_url"] = args.database_url
+    return Settings(**overrides)
+
+
+def _store(settings, check: bool = True):
+    from lorel.cli import CLIError
+
+    from .db import SchemaError, Store, check_schema
+
+    store = Store(settings)
+    if check:
+        try:
+            check_schema(store.engine)
+        except SchemaError as exc:
+            raise CLIError(str(exc)) from exc
+    return store
+
+
+def _upgrade(settings) -> str:
+    from lorel.cli import CLIError
+    from sqlalchemy.exc import OperationalError
+
+    from .db import redacted, upgrade
+
+    try:
+        return upgrade(settings.database_url)
+    except OperationalError as exc:
+        raise CLIError(f"cannot reach database {redacted(settings.database_url)}: {exc.orig}") from exc
+
+
+# --- serve ---------------------------------------------------------------------------------------------------
+
+def _serve(args) -> int:
+    import uvicorn
+
+    overrides = {}
+    if args.host:
+        overrides["host"] = args.host
+    if args.port is not None:
+        overrides["port"] = args.port
+    settings = _settings(args, **overrides)
+    if not args.no_upgrade:
+        rev = _upgrade(settings)
+        print(f"database {settings.database_url.split('@')[-1]} at schema revision {rev}", flush=True)
+    store = _store(settings)
+    from .demo import ensure_demo, sign_in_links
+
+    if args.demo:
+        ensure_demo(store, episodes=args.demo_episodes, procedural_labels=args.procedural_labels,
+                    workers=args.collect_workers)
+    links = sign_in_links(store, demo=args.demo)
+    store.dispose()
+    print("", flush=True)
+    for title, url in links:
+        print(f"  {title:<22} {url}", flush=True)
+    print(f"  {'API docs':<22} {settings.base_url()}/docs\n", flush=True)
+    # The worker processes build the app from LOREL_* variables, so pass on what the command line chose.
+    os.environ["LOREL_DATABASE_URL"] = settings.database_url
+    os.environ["LOREL_DATA_DIR"] = str(settings.data_dir)
+    os.environ["LOREL_HOST"], os.environ["LOREL_PORT"] = settings.host, str(settings.port)
+    uvicorn.run("app.main:create_app", factory=True, host=settings.host, port=settings.port,
+                workers=args.workers, log_level=args.log_level, timeout_graceful_shutdown=5)
+    return 0
+
+
+# --- db ------------------------------------------------------------------------------------------------------
+
+def _db(args) -> int:
+    from lorel.cli import CLIError
+
+    from .db import current_revision, downgrade, head_revision, make_engine, redacted
+
+    settings = _settings(args)
+    if args.db_command == "upgrade":
+        rev = _upgrade(settings)
+        print(f"{redacted(settings.database_url)}: schema at revision {rev} (head {head_revision()})")
+    elif args.db_command == "current":
+        engine = make_engine(settings.database_url)
+        try:
+            cur = current_revision(engine)
+        finally:
+            engine.dispose()
+        print(f"{redacted(settings.database_url)}: revision {cur or 'none (empty database)'}, code head "
+              f"{head_revision()}")
+    elif args.db_command == "downgrade":
+        if not args.yes:
+            raise CLIError("downgrade drops tables and their data; add --yes if you mean it")
+        downgrade(settings.database_url, args.revision)
+        print(f"{redacted(settings.database_url)}: downgraded to {args.revision}")
+    return 0
+
+
+# --- ingest / export -----------------------------------------------------------------------------------------
+
+def _ingest(args) -> int:
+    from lorel.cli import CLIError, print_json
+
+    from .ingest import IngestError, ingest_folder
+
+    settings = _settings(args)
+    store = _store(settings)
+    try:
+        rep = ingest_folder(store, args.dir, dataset=args.dataset, procedural_labels=args.procedural_labels,
+                            open_for_labelling=not args.closed, description=args.description)
+    except IngestError as exc:
+        raise CLIError(str(exc)) from exc
+    finally:
+        store.dispose()
+    for p in rep.problems:
+        print(f"skipped: {p}", file=sys.stderr)
+    print_json(rep.as_dict())
+    return 1 if rep.problems and not rep.added and not rep.already_present else 0
+
+
+def _export(args) -> int:
+    from lorel.cli import CLIError, print_json
+
+    from .db import os_user
+    from .export import ExportError, ExportFilters, export_dataset
+
+    settings = _settings(args)
+    store = _store(settings)
+    f = ExportFilters(sources=args.source, drop_did_nothing=args.drop_did_nothing, drop_cant_tell=args.drop_cant_tell,
+                      drop_nothing_phrases=args.drop_nothing_phrases, episodes=args.episodes)
+    try:
+        rec = export_dataset(store, args.dataset, args.out, f, created_by=f"cli:{os_user()}", progress=True)
+    except ExportError as exc:
+        raise CLIError(str(exc)) from exc
+    finally:
+        store.dispose()
+    print_json({"export_id": rec.id, "path": rec.path, "counts": rec.counts, "content_hash": rec.content_hash,
+                "filters": rec.filters})
+    return 0
+
+
+# --- users / studies -----------------------------------------------------------------------------------------
+
+def _users(args) -> int:
+    from lorel.cli import CLIError, print_json
+    from sqlalchemy import func, select
+
+    from .models import Annotation, Annotator
+    from .routes.admin import sign_in_url
+    from .users import UserError, add_user, get_user, issue_token, revoke_tokens
+
+    settings = _settings(args)
+    store = _store(settings)
+    try:
+        if args.users_command == "add":
+            try:
+                with store.writing() as s:
+                    a, token = add_user(s, args.name, "admin" if args.admin else "annotator")
+                    role = a.role
+            except UserError as exc:
+                raise CLIError(str(exc)) from exc
+            print(f"{role} {args.name!r} created. Sign-in link (shown once; only a hash is stored):")
+            print(sign_in_url(settings, role, token))
+            print(f"token: {token}")
+        elif args.users_command == "link":
+            with store.writing() as s:
+                a = get_user(s, args.name)
+                if a is None or a.name == "procedural":
+                    raise CLIError(f"no user {args.name!r} (see `lorel users list`)")
+                if args.revoke_old:
+                    print(f"revoked {revoke_tokens(s, a)} earlier token(s)")
+                token, role = issue_token(s, a, note="cli link"), a.role
+            print(sign_in_url(settings, role, token))
+        elif args.users_command == "list":
+            with store.reading() as s:
+                counts = dict(s.execute(select(Annotation.annotator_id, func.count(Annotation.id))
+                                        .group_by(Annotation.annotator_id)).all())
+                rows = [{"id": a.id, "name": a.name, "role": a.role, "platform": a.platform,
+                         "labels": counts.get(a.id, 0), "active": a.active}
+                        for a in s.scalars(select(Annotator).order_by(Annotator.id))]
+            print_json(rows)
+    finally:
+        store.dispose()
+    return 0
+
+
+def _studies(args) -> int:
+    from lorel.cli import CLIError, print_json
+    from sqlalchemy import select
+
+    from .models import Dataset
+    from .routes.admin import study_link
+    from .users import UserError, add_study
+
+    settings = _settings(args)
+    store = _store(settings)
+    try:
+        with store.writing() as s:
+            ds_id = None
+            if args.dataset:
+                ds_id = s.scalar(select(Dataset.id).where(Dataset.name == args.dataset))
+                if ds_id is None:
+                    raise CLIError(f"no dataset {args.dataset!r}")
+            try:
+                st, key = add_study(s, args.name, args.platform, dataset_id=ds_id,
+                                    episodes_per_worker=args.episodes, completion_code=args.code)
+            except UserError as exc:
+                raise CLIError(str(exc)) from exc
+            out = {"study": st.name, "platform": st.platform, "episodes_per_worker": st.episodes_per_worker,
+                   "completion_code": st.completion_code, "key": key, "link": study_link(settings, st.platform, key)}
+    finally:
+        store.dispose()
+    print_json(out)
+    return 0
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-dir", help="default: LOREL_DATA_DIR or ./data")
+    p.add_argument("--database-url", help="default: LOREL_DATABASE_URL or a SQLite file in the data dir")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="run the annotation service (upgrades the database first)")
+    _common(p)
+    p.add_argument("--demo", action="store_true",
+                   help="if the store has no dataset, simulate a small one and ingest it; print demo sign-in links")
+    p.add_argument("--demo-episodes", type=int, default=24)
+    p.add_argument("--procedural-labels", action="store_true", help="with --demo: also load the simulator's labels")
+    p.add_argument("--collect-workers", type=int, default=2)
+    p.add_argument("--host", help="default: LOREL_HOST or 127.0.0.1")
+    p.add_argument("--port", type=int, help="default: LOREL_PORT or 8000")
+    p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes")
+    p.add_argument("--no-upgrade", action="store_true", help="refuse to start on an old schema instead of upgrading")
+    p.add_argument("--log-level", default="info")
+    p.set_defaults(func=_serve)
+
+    p = sub.add_parser("db", help="database schema: upgrade, current, downgrade")
+    _common(p)
+    dsub = p.add_subparsers(dest="db_command", required=True)
+    dsub.add_parser("upgrade", help="apply all migrations (creates the SQLite file if needed)")
+    dsub.add_parser("current", help="print the schema revision")
+    d = dsub.add_parser("downgrade", help="revert to a revision (base = empty)")
+    d.add_argument("revision")
+    d.add_argument("--yes", action="store_true")
+    p.set_defaults(func=_db)
+
+    p = sub.add_parser("ingest", help="register a folder of MCAP episodes as a dataset (idempotent)")
+    _common(p)
+    p.add_argument("dir")
+    p.add_argument("--dataset", help="dataset name (default: the folder's name)")
+    p.add_argument("--procedural-labels", action="store_true",
+                   help="store each episode's simulator label as an annotation by the 'procedural' annotator")
+    p.add_argument("--closed", action="store_true", help="do not offer these episodes to annotators")
+    p.add_argument("--description", default="")
+    p.set_defaults(func=_ingest)
+
+    p = sub.add_parser("export", help="write a dataset snapshot from the store, with filters (recorded)")
+    _common(p)
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--out", required=True, help="new snapshot folder")
+    p.add_argument("--source", nargs="+", choices=["human", "procedural"], default=["human", "procedural"])
+    p.add_argument("--drop-did-nothing", action="store_true")
+    p.add_argument("--drop-cant-tell", action="store_true")
+    p.add_argument("--drop-nothing-phrases", action="store_true", help="drop labels containing a 'nothing' phrase")
+    p.add_argument("--episodes", choices=["all", "labelled", "complete"], default="all")
+    p.set_defaults(func=_export)
+
+    p = sub.add_parser("users", help="annotators and admins: add, link (new sign-in link), list")
+    _common(p)
+    usub = p.add_subparsers(dest="users_command", required=True)
+    u = usub.add_parser("add")
+    u.add_argument("name")
+    u.add_argument("--admin", action="store_true")
+    u = usub.add_parser("link", help="a new sign-in link (tokens are stored hashed, old ones cannot be shown)")
+    u.add_argument("name")
+    u.add_argument("--revoke-old", action="store_true")
+    usub.add_parser("list")
+    p.set_defaults(func=_users)
+
+    p = sub.add_parser("studies", help="create a crowd study link (MTurk / Prolific)")
+    _common(p)
+    p.add_argument("name")
+    p.add_argument("--platform", choices=["mturk", "prolific", "other"], default="prolific")
+    p.add_argument("--dataset")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per worker before the completion code")
+    p.add_argument("--code", help="completion code (default: random)")
+    p.set_defaults(func=_studies)

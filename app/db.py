@@ -1,0 +1,148 @@
+"""Engine, sessions and schema version: one place that knows how SQLite and PostgreSQL differ.
+
+SQLite serialises writers: write transactions start with ``BEGIN IMMEDIATE`` (the database's write
+lock is taken up front, so two queue operations can never interleave), reads stay ``DEFERRED`` and,
+in WAL mode, run beside a writer. PostgreSQL uses row locks in app.queue instead.
+"""
+
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+from pathlib import Path
+
+from sqlalchemy import create_engine, event, inspect
+from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+from .settings import REPO_ROOT, Settings
+
+MIGRATIONS_DIR = REPO_ROOT / "migrations"
+
+
+class SchemaError(RuntimeError):
+    """The database schema is not the one this code needs."""
+
+
+def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20) -> Engine:
+    u = make_url(url)
+    if u.get_backend_name() == "sqlite":
+        if u.database and u.database != ":memory:":
+            Path(u.database).parent.mkdir(parents=True, exist_ok=True)
+        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 60},
+                               pool_size=pool_size, max_overflow=max_overflow)
+
+        @event.listens_for(engine, "connect")
+        def _on_connect(dbapi_conn, _record):
+            dbapi_conn.isolation_level = None  # we issue BEGIN ourselves (below)
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.execute("PRAGMA busy_timeout=60000")
+            cur.execute("PRAGMA synchronous=NORMAL")
+            cur.close()
+
+        @event.listens_for(engine, "begin")
+        def _on_begin(conn):
+            conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get("lorel_write")
+                                 else "BEGIN")
+
+        return engine
+    return create_engine(url, pool_pre_ping=True, pool_size=pool_size, max_overflow=max_overflow)
+
+
+class Store:
+    """The database of one service: engine plus a read and a write session factory."""
+
+    def __init__(self, settings: Settings, *, pool_size: int = 10, max_overflow: int = 20):
+        self.settings = settings
+        self.engine = make_engine(settings.database_url, pool_size=pool_size, max_overflow=max_overflow)
+        self.is_sqlite = self.engine.dialect.name == "sqlite"
+        self.read = sessionmaker(self.engine, expire_on_commit=False)
+        self.write = sessionmaker(self.engine.execution_options(lorel_write=True), expire_on_commit=False)
+
+    @contextmanager
+    def writing(self):
+        """A write transaction: committed on success, rolled back on any error."""
+        with self.write() as s, s.begin():
+            yield s
+
+    @contextmanager
+    def reading(self):
+        with self.read() as s:
+            yield s
+
+    def dispose(self):
+        self.engine.dispose()
+
+
+# --- schema version (Alembic) -------------------------------------------------------------------------------
+
+def alembic_config(url: str):
+    from alembic.config import Config
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    cfg.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
+    cfg.attributes["lorel_url"] = url
+    return cfg
+
+
+def head_revision() -> str:
+    from alembic.script import ScriptDirectory
+
+    return ScriptDirectory.from_config(alembic_config("sqlite://")).get_current_head()
+
+
+def current_revision(engine: Engine) -> str | None:
+    from alembic.runtime.migration import MigrationContext
+
+    with engine.connect() as conn:
+        return MigrationContext.configure(conn).get_current_revision()
+
+
+def upgrade(url: str, revision: str = "head") -> str:
+    from alembic import command
+
+    u = make_url(url)
+    if u.get_backend_name() == "sqlite" and u.database and u.database != ":memory:":
+        Path(u.database).parent.mkdir(parents=True, exist_ok=True)
+    command.upgrade(alembic_config(url), revision)
+    engine = make_engine(url)
+    try:
+        return current_revision(engine)
+    finally:
+        engine.dispose()
+
+
+def downgrade(url: str, revision: str) -> None:
+    from alembic import command
+
+    command.downgrade(alembic_config(url), revision)
+
+
+def check_schema(engine: Engine) -> None:
+    """Refuse to serve a database whose schema is older (or newer) than this code."""
+    cur, head = current_revision(engine), head_revision()
+    if cur == head:
+        return
+    where = engine.url.render_as_string(hide_password=True)
+    if cur is None:
+        tables = inspect(engine).get_table_names()
+        state = "has no lorel schema" if not tables else f"has tables {tables[:4]} but no schema version"
+        raise SchemaError(f"database {where} {state}: run `lorel db upgrade` (or `lorel serve`, which upgrades)")
+    raise SchemaError(f"database {where} is at schema revision {cur}, this code needs {head}: "
+                      f"run `lorel db upgrade`")
+
+
+def redacted(url: str) -> str:
+    return make_url(url).render_as_string(hide_password=True)
+
+
+def os_user() -> str:
+    try:
+        return os.getlogin()
+    except OSError:
+        import getpass
+
+        return getpass.getuser()

@@ -1,0 +1,60 @@
+"""Typed dependencies shared by the routes: the store, the settings, and who is calling."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from .db import Store
+from .models import Annotator, Study
+from .settings import Settings
+from .users import user_for_token
+
+bearer = HTTPBearer(auto_error=False, description="a per-annotator token (from a sign-in link or a crowd session)")
+
+
+def get_store(request: Request) -> Store:
+    return request.app.state.store
+
+
+def get_settings_dep(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+StoreDep = Annotated[Store, Depends(get_store)]
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+
+
+@dataclass
+class Caller:
+    user: Annotator
+    study: Study | None
+
+    @property
+    def is_admin(self) -> bool:
+        return self.user.role == "admin"
+
+
+def get_caller(store: StoreDep, cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Caller:
+    if cred is None or not cred.credentials:
+        raise HTTPException(401, "sign in first: send 'Authorization: Bearer <token>' (open your sign-in link)",
+                            headers={"WWW-Authenticate": "Bearer"})
+    with store.reading() as s:
+        found = user_for_token(s, cred.credentials)
+    if found is None:
+        raise HTTPException(401, "unknown or revoked token; ask for a new sign-in link",
+                            headers={"WWW-Authenticate": "Bearer"})
+    return Caller(*found)
+
+
+def get_admin(caller: Annotated[Caller, Depends(get_caller)]) -> Caller:
+    if not caller.is_admin:
+        raise HTTPException(403, "this needs an admin; annotators cannot use admin routes")
+    return caller
+
+
+CallerDep = Annotated[Caller, Depends(get_caller)]
+AdminDep = Annotated[Caller, Depends(get_admin)]

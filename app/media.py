@@ -1,0 +1,64 @@
+"""Episode video for the browser: one lossless PNG frame sheet per episode, read from its MCAP file.
+
+Layout: one row per camera (in the episode's camera order), one column per frame, each tile
+frame_width x frame_height. The page draws tiles on a canvas with smoothing off, so 64x64 frames
+upscale crisply and stepping is frame-exact; PNG needs no video codec in the browser (Chromium's
+H.264 support varies by build, and pip OpenCV cannot encode it). Sheets are cached on disk by the
+episode file's content hash, so a sheet is made once and then served as a static file.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from lorel.data.episode import Episode as EpisodeData
+from lorel.data.episode import EpisodeReader
+
+
+def sheet_array(ep: EpisodeData) -> np.ndarray:
+    """(V*H, T*W, 3) uint8: camera rows, frame columns."""
+    stacked = ep.stacked_frames()  # (V, T, H, W, 3)
+    v, t, h, w, _ = stacked.shape
+    return stacked.transpose(0, 2, 1, 3, 4).reshape(v * h, t * w, 3)
+
+
+def sheet_png_bytes(ep: EpisodeData) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(sheet_array(ep)).save(buf, format="PNG", compress_level=6)
+    return buf.getvalue()
+
+
+def cache_path(cache_dir: Path, content_hash: str) -> Path:
+    if len(content_hash) != 64 or any(c not in "0123456789abcdef" for c in content_hash):
+        raise ValueError(f"not a sha256 content hash: {content_hash!r}")
+    return Path(cache_dir) / "sheets" / content_hash[:2] / f"{content_hash}.png"
+
+
+def write_sheet(cache_dir: Path, content_hash: str, ep: EpisodeData) -> Path:
+    out = cache_path(cache_dir, content_hash)
+    if out.is_file():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.{id(ep)}.tmp")
+    try:
+        tmp.write_bytes(sheet_png_bytes(ep))
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return out
+
+
+def ensure_sheet(cache_dir: Path, content_hash: str, mcap_path: str) -> Path:
+    """The cached sheet, made from the MCAP file on first use (raises EpisodeFileError if the file is bad)."""
+    out = cache_path(cache_dir, content_hash)
+    if out.is_file():
+        return out
+    with EpisodeReader(mcap_path) as r:
+        ep = r.read()
+    return write_sheet(cache_dir, content_hash, ep)

@@ -1,0 +1,200 @@
+"""SQLAlchemy models of the store. Alembic revisions in migrations/ must match these (a test checks)."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+from sqlalchemy import (JSON, Boolean, CheckConstraint, DateTime, Float, ForeignKey, Index, Integer, MetaData,
+                        String, Text, TypeDecorator, UniqueConstraint)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+ROLES = ("annotator", "admin")
+SOURCES = ("human", "procedural")
+ASSIGNMENT_STATES = ("leased", "submitted", "released")
+REVIEW_ACTIONS = ("exclude", "restore")
+PLATFORMS = ("mturk", "prolific", "other")
+PROCEDURAL_ANNOTATOR = "procedural"
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.timezone.utc)
+
+
+class UTCDateTime(TypeDecorator):
+    """Aware UTC datetimes on every backend (SQLite keeps no zone, so it is stored naive UTC and re-attached)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value, dialect):
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError("naive datetime given to a UTC column")
+        value = value.astimezone(dt.timezone.utc)
+        return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
+
+    def process_result_value(self, value, dialect):
+        if value is None:
+            return None
+        return value.replace(tzinfo=dt.timezone.utc) if value.tzinfo is None else value.astimezone(dt.timezone.utc)
+
+
+def _one_of(column: str, values) -> str:
+    return f"{column} IN ({', '.join(repr(v) for v in values)})"
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention={
+        "ix": "ix_%(table_name)s_%(column_0_N_name)s",
+        "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+        "ck": "ck_%(table_name)s_%(constraint_name)s",
+        "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+        "pk": "pk_%(table_name)s",
+    })
+
+
+class Dataset(Base):
+    __tablename__ = "datasets"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    description: Mapped[str] = mapped_column(Text, default="")
+    source_dir: Mapped[str | None] = mapped_column(Text)
+    open_for_labelling: Mapped[bool] = mapped_column(Boolean, default=True)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Episode(Base):
+    __tablename__ = "episodes"
+    __table_args__ = (UniqueConstraint("dataset_id", "key"), Index(None, "dataset_id", "human_labels"))
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"))
+    key: Mapped[str] = mapped_column(String(200))  # file stem, e.g. ep_00001000
+    path: Mapped[str] = mapped_column(Text)  # absolute path of the MCAP file
+    cameras: Mapped[list] = mapped_column(JSON)
+    num_frames: Mapped[int] = mapped_column(Integer)
+    num_steps: Mapped[int] = mapped_column(Integer)
+    fps: Mapped[float] = mapped_column(Float)
+    frame_height: Mapped[int] = mapped_column(Integer)
+    frame_width: Mapped[int] = mapped_column(Integer)
+    source: Mapped[str] = mapped_column(String(50), default="")
+    content_hash: Mapped[str] = mapped_column(String(64), index=True)
+    meta: Mapped[dict] = mapped_column(JSON, default=dict)
+    # Submitted human annotations; only changed while the episode row is locked (see app.queue).
+    human_labels: Mapped[int] = mapped_column(Integer, default=0)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    dataset: Mapped[Dataset] = relationship()
+
+
+class Study(Base):
+    """A crowd campaign: its key lets platform workers sign in with their external worker id."""
+
+    __tablename__ = "studies"
+    __table_args__ = (CheckConstraint(_one_of("platform", PLATFORMS), name="platform"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    platform: Mapped[str] = mapped_column(String(20))
+    key_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    dataset_id: Mapped[int | None] = mapped_column(ForeignKey("datasets.id", ondelete="SET NULL"))
+    episodes_per_worker: Mapped[int] = mapped_column(Integer, default=10)
+    completion_code: Mapped[str] = mapped_column(String(100))
+    active: Mapped[bool] = mapped_column(Boolean, default=True)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Annotator(Base):
+    __tablename__ = "annotators"
+    __table_args__ = (CheckConstraint(_one_of("role", ROLES), name="role"),
+                      UniqueConstraint("platform", "external_worker_id"))
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    role: Mapped[str] = mapped_column(String(20), default="annotator")
+    external_worker_id: Mapped[str | None] = mapped_column(String(200))
+    platform: Mapped[str | None] = mapped_column(String(20))
+    study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="SET NULL"))
+    active: Mapped[bool] = mapped_column(Boolean, default=True)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Token(Base):
+    """Sign-in tokens, stored as SHA-256 hashes; an annotator may hold several (link, crowd session)."""
+
+    __tablename__ = "tokens"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    annotator_id: Mapped[int] = mapped_column(ForeignKey("annotators.id", ondelete="CASCADE"), index=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"))  # crowd session
+    note: Mapped[str] = mapped_column(String(200), default="")
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    revoked_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+
+    annotator: Mapped[Annotator] = relationship()
+
+
+class Assignment(Base):
+    """One (episode, annotator) pair ever: an expired lease is re-used if the same pair comes round again."""
+
+    __tablename__ = "assignments"
+    __table_args__ = (CheckConstraint(_one_of("state", ASSIGNMENT_STATES), name="state"),
+                      UniqueConstraint("episode_id", "annotator_id"),
+                      Index(None, "annotator_id", "state"),
+                      Index(None, "episode_id", "state"))
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"))
+    annotator_id: Mapped[int] = mapped_column(ForeignKey("annotators.id", ondelete="CASCADE"))
+    state: Mapped[str] = mapped_column(String(20), default="leased")
+    leased_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
+    lease_expires_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
+    submitted_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+    study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="SET NULL"))
+    external_assignment_id: Mapped[str | None] = mapped_column(String(200))
+
+    episode: Mapped[Episode] = relationship()
+
+
+class Annotation(Base):
+    __tablename__ = "annotations"
+    __table_args__ = (CheckConstraint(_one_of("source", SOURCES), name="source"),
+                      UniqueConstraint("episode_id", "annotator_id"))
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"), index=True)
+    annotator_id: Mapped[int] = mapped_column(ForeignKey("annotators.id", ondelete="CASCADE"), index=True)
+    assignment_id: Mapped[int | None] = mapped_column(ForeignKey("assignments.id", ondelete="SET NULL"),
+                                                      unique=True)
+    text: Mapped[str] = mapped_column(Text)  # exactly as typed
+    did_nothing: Mapped[bool] = mapped_column(Boolean, default=False)
+    cant_tell: Mapped[bool] = mapped_column(Boolean, default=False)
+    source: Mapped[str] = mapped_column(String(20), default="human")
+    time_spent_ms: Mapped[int | None] = mapped_column(Integer)
+    excluded: Mapped[bool] = mapped_column(Boolean, default=False, index=True)  # current state; history in reviews
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    episode: Mapped[Episode] = relationship()
+    annotator: Mapped[Annotator] = relationship()
+
+
+class Review(Base):
+    """Who excluded or restored an annotation, when and why; the latest row decides annotations.excluded."""
+
+    __tablename__ = "reviews"
+    __table_args__ = (CheckConstraint(_one_of("action", REVIEW_ACTIONS), name="action"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    annotation_id: Mapped[int] = mapped_column(ForeignKey("annotations.id", ondelete="CASCADE"), index=True)
+    admin_id: Mapped[int | None] = mapped_column(ForeignKey("annotators.id", ondelete="SET NULL"))
+    action: Mapped[str] = mapped_column(String(20))
+    reason: Mapped[str] = mapped_column(Text)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Export(Base):
+    __tablename__ = "exports"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"), index=True)
+    created_by_id: Mapped[int | None] = mapped_column(ForeignKey("annotators.id", ondelete="SET NULL"))
+    created_by: Mapped[str] = mapped_column(String(200))  # admin name, or "cli:<os user>"
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    path: Mapped[str] = mapped_column(Text)
+    filters: Mapped[dict] = mapped_column(JSON)
+    counts: Mapped[dict] = mapped_column(JSON)
+    content_hash: Mapped[str] = mapped_column(String(64))

@@ -1,0 +1,232 @@
+"""The assignment queue: who labels which episode next, under a lease, safely under concurrency.
+
+Invariant: an episode never gets more than ``target`` human annotations, never two from one annotator,
+and every annotation the API acknowledged is stored. It holds because every change to an episode's
+leases or annotations happens while that episode's row is locked (PostgreSQL ``FOR UPDATE``; the
+candidate search uses ``SKIP LOCKED`` so annotators never queue behind each other), and because each
+annotator's own operations are serialised on their annotator row. Lock order is always annotator, then
+episode, so two transactions cannot deadlock. On SQLite the write transaction is ``BEGIN IMMEDIATE``
+(app.db), which serialises all of this; the same code runs on both. Unique constraints on
+(episode, annotator) in assignments and annotations back the invariant up.
+
+Slots: an episode's taken slots are its submitted human labels plus live (unexpired) leases of other
+annotators. Expired leases simply stop counting, so their episodes go back to the pool without a
+sweeper; a late submit on an expired lease is still accepted if the episode has room.
+Procedural labels (simulation) do not take slots: they are not the crowd's work.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import unicodedata
+from dataclasses import dataclass
+
+from sqlalchemy import and_, exists, func, select
+from sqlalchemy.orm import Session
+
+from .models import Annotation, Annotator, Assignment, Dataset, Episode, Study, utcnow
+
+
+class QueueError(Exception):
+    status_code = 400
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.message = message
+
+
+class NotFound(QueueError):
+    status_code = 404
+
+
+class Forbidden(QueueError):
+    status_code = 403
+
+
+class Conflict(QueueError):
+    status_code = 409
+
+
+class Invalid(QueueError):
+    status_code = 422
+
+
+@dataclass
+class Task:
+    assignment: Assignment
+    episode: Episode
+    resumed: bool  # an unexpired lease the annotator already held (page reload, second tab)
+
+
+def _lock_annotator(s: Session, annotator_id: int) -> None:
+    s.execute(select(Annotator.id).where(Annotator.id == annotator_id).with_for_update())
+
+
+def _lock_episode(s: Session, episode_id: int) -> Episode | None:
+    return s.scalar(select(Episode).where(Episode.id == episode_id).with_for_update()
+                    .execution_options(populate_existing=True))
+
+
+def _live_leases_of_others(episode_id, annotator_id: int, now: dt.datetime):
+    return (select(func.count(Assignment.id))
+            .where(Assignment.episode_id == episode_id, Assignment.annotator_id != annotator_id,
+                   Assignment.state == "leased", Assignment.lease_expires_at > now)
+            .scalar_subquery())
+
+
+def _labelled_by(annotator_id: int):
+    return exists().where(Annotation.episode_id == Episode.id, Annotation.annotator_id == annotator_id)
+
+
+def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: float,
+              dataset_id: int | None = None, study: Study | None = None,
+              external_assignment_id: str | None = None, now: dt.datetime | None = None) -> Task | None:
+    """The annotator's live lease if any, else a new lease on an episode that still needs labels; None if none."""
+    now = now or utcnow()
+    me = annotator.id
+    _lock_annotator(s, me)
+    live = (select(Assignment).join(Episode, Episode.id == Assignment.episode_id)
+            .where(Assignment.annotator_id == me, Assignment.state == "leased", Assignment.lease_expires_at > now))
+    if dataset_id is not None:
+        live = live.where(Episode.dataset_id == dataset_id)
+    a = s.scalar(live.order_by(Assignment.id).limit(1))
+    if a is not None:
+        return Task(a, s.get(Episode, a.episode_id), resumed=True)
+
+    tried: list[int] = []
+    while True:
+        q = (select(Episode).join(Dataset, Dataset.id == Episode.dataset_id)
+             .where(Dataset.open_for_labelling.is_(True), Episode.human_labels < target, ~_labelled_by(me),
+                    Episode.human_labels + _live_leases_of_others(Episode.id, me, now) < target))
+        if dataset_id is not None:
+            q = q.where(Episode.dataset_id == dataset_id)
+        if tried:
+            q = q.where(Episode.id.not_in(tried))
+        # Finish episodes that already have labels first, so complete pairs appear early.
+        q = (q.order_by(Episode.human_labels.desc(), Episode.id).limit(1)
+             .with_for_update(of=Episode, skip_locked=True).execution_options(populate_existing=True))
+        ep = s.scalar(q)
+        if ep is None:
+            return None
+        # The search ran on the statement's snapshot; recount now that the row is ours.
+        taken = ep.human_labels + s.scalar(select(_live_leases_of_others(ep.id, me, now)))
+        if taken >= target:
+            tried.append(ep.id)
+            continue
+        a = s.scalar(select(Assignment).where(Assignment.episode_id == ep.id, Assignment.annotator_id == me))
+        expires = now + dt.timedelta(seconds=lease_seconds)
+        if a is None:
+            a = Assignment(episode_id=ep.id, annotator_id=me, state="leased", leased_at=now, lease_expires_at=expires)
+            s.add(a)
+        elif a.state == "submitted":  # its annotation was deleted by hand; do not hand it out again
+            tried.append(ep.id)
+            continue
+        else:
+            a.state, a.leased_at, a.lease_expires_at, a.submitted_at = "leased", now, expires, None
+        a.study_id = study.id if study is not None else None
+        a.external_assignment_id = external_assignment_id
+        s.flush()
+        return Task(a, ep, resumed=False)
+
+
+def validate_label(text: str, did_nothing: bool, cant_tell: bool, max_chars: int) -> str:
+    """The text as typed, if acceptable; raises Invalid with a message for the annotator otherwise."""
+    if did_nothing and cant_tell:
+        raise Invalid("choose either 'the robot did nothing' or 'I can't tell', not both")
+    if len(text) > max_chars:
+        raise Invalid(f"the instruction has {len(text)} characters; at most {max_chars} are allowed")
+    if not text.strip() and not (did_nothing or cant_tell):
+        raise Invalid("write what the robot did as a command, or choose 'the robot did nothing' / 'I can't tell'")
+    bad = [c for c in text if unicodedata.category(c) in ("Cc", "Cs", "Cn") and c not in "\t\n\r"]
+    if bad:
+        raise Invalid(f"the instruction contains control or invalid characters ({ascii(bad[0])})")
+    return text
+
+
+def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, did_nothing: bool = False,
+           cant_tell: bool = False, target: int, max_chars: int,
+           now: dt.datetime | None = None) -> tuple[Annotation, bool]:
+    """Store the label of an assignment. Returns (annotation, created); a repeated identical submit is a no-op."""
+    now = now or utcnow()
+    text = validate_label(text, did_nothing, cant_tell, max_chars)
+    me = annotator.id
+    _lock_annotator(s, me)
+    a = s.get(Assignment, assignment_id, populate_existing=True)
+    if a is None:
+        raise NotFound(f"no assignment {assignment_id}")
+    if a.annotator_id != me:
+        raise Forbidden(f"assignment {assignment_id} belongs to another annotator")
+    ep = _lock_episode(s, a.episode_id)
+    existing = s.scalar(select(Annotation).where(Annotation.episode_id == ep.id, Annotation.annotator_id == me))
+    if existing is not None:
+        if (existing.text, existing.did_nothing, existing.cant_tell) == (text, did_nothing, cant_tell):
+            return existing, False
+        raise Conflict(f"episode {ep.id} was already labelled by you; a label cannot be changed")
+    if a.state != "leased":
+        raise Conflict(f"assignment {assignment_id} is {a.state}; take the next episode")
+    if a.lease_expires_at <= now:
+        others = s.scalar(select(_live_leases_of_others(ep.id, me, now)))
+        if ep.human_labels + others >= target:
+            raise Conflict(f"your lease on episode {ep.id} expired and others took its place; "
+                           f"please take the next episode")
+    if ep.human_labels >= target:
+        raise Conflict(f"episode {ep.id} already has its {target} labels")
+    ann = Annotation(episode_id=ep.id, annotator_id=me, assignment_id=a.id, text=text, did_nothing=did_nothing,
+                     cant_tell=cant_tell, source="human",
+                     time_spent_ms=max(0, int((now - a.leased_at).total_seconds() * 1000)), created_at=now)
+    s.add(ann)
+    a.state, a.submitted_at = "submitted", now
+    ep.human_labels += 1
+    s.flush()
+    return ann, True
+
+
+@dataclass
+class Progress:
+    done: int  # this annotator's human labels (in the study, if one)
+    goal: int | None  # the study's episodes per worker
+    available: int  # episodes this annotator could still be given
+    completion_code: str | None  # shown once done >= goal
+
+
+def progress(s: Session, annotator: Annotator, *, target: int, dataset_id: int | None = None,
+             study: Study | None = None, now: dt.datetime | None = None) -> Progress:
+    now = now or utcnow()
+    me = annotator.id
+    done_q = select(func.count(Annotation.id)).where(Annotation.annotator_id == me, Annotation.source == "human")
+    if study is not None:
+        done_q = done_q.join(Assignment, Assignment.id == Annotation.assignment_id).where(
+            Assignment.study_id == study.id)
+    done = s.scalar(done_q)
+    avail_q = (select(func.count(Episode.id)).join(Dataset, Dataset.id == Episode.dataset_id)
+               .where(Dataset.open_for_labelling.is_(True), Episode.human_labels < target, ~_labelled_by(me),
+                      Episode.human_labels + _live_leases_of_others(Episode.id, me, now) < target))
+    if dataset_id is not None:
+        avail_q = avail_q.where(Episode.dataset_id == dataset_id)
+    goal = study.episodes_per_worker if study is not None else None
+    code = study.completion_code if study is not None and done >= goal else None
+    return Progress(done=done, goal=goal, available=s.scalar(avail_q), completion_code=code)
+
+
+def episode_counts(s: Session, dataset_id: int, target: int) -> dict:
+    """Episodes by number of human labels (0, 1, ..., target) and procedural labels, for the admin page."""
+    rows = s.execute(select(Episode.human_labels, func.count(Episode.id)).where(Episode.dataset_id == dataset_id)
+                     .group_by(Episode.human_labels)).all()
+    by = {str(i): 0 for i in range(target + 1)}
+    for n, c in rows:
+        by[str(min(n, target))] += c
+    procedural = s.scalar(select(func.count(Annotation.id)).join(Episode, Episode.id == Annotation.episode_id)
+                          .where(Episode.dataset_id == dataset_id, Annotation.source == "procedural"))
+    leased = s.scalar(select(func.count(Assignment.id)).join(Episode, Episode.id == Assignment.episode_id)
+                      .where(Episode.dataset_id == dataset_id, Assignment.state == "leased",
+                             Assignment.lease_expires_at > utcnow()))
+    return {"by_human_labels": by, "procedural_labels": procedural, "live_leases": leased,
+            "episodes": sum(by.values()), "complete": by[str(target)]}
+
+
+def user_can_view_episode(s: Session, annotator: Annotator, episode_id: int) -> bool:
+    """Annotators see only episodes they were assigned; admins see all."""
+    if annotator.role == "admin":
+        return True
+    return s.scalar(select(exists().where(and_(Assignment.episode_id == episode_id,
+                                               Assignment.annotator_id == annotator.id)))) or False

@@ -1,0 +1,61 @@
+"""The annotator's loop: take the next episode under a lease, submit its label."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Body, Path, Response
+
+from .. import queue
+from ..deps import CallerDep, SettingsDep, StoreDep
+from ..schemas import Message, NextTaskIn, NextTaskOut, SubmitIn, SubmitOut, TaskOut
+from .common import annotation_out, episode_out, progress_out
+
+router = APIRouter(prefix="/api", tags=["annotate"])
+ERRORS = {401: {"model": Message}, 403: {"model": Message}, 404: {"model": Message}, 409: {"model": Message},
+          422: {"description": "invalid input"}}
+
+
+@router.post("/tasks/next", response_model=NextTaskOut, responses=ERRORS)
+def next_task(caller: CallerDep, store: StoreDep, settings: SettingsDep,
+              body: Annotated[NextTaskIn | None, Body()] = None) -> NextTaskOut:
+    """Lease the next episode that still needs labels (or return the live lease this annotator holds)."""
+    body = body or NextTaskIn()
+    study = caller.study
+    dataset_id = study.dataset_id if study is not None and study.dataset_id else body.dataset_id
+    target = settings.annotations_per_episode
+    with store.writing() as s:
+        prog = queue.progress(s, caller.user, target=target, dataset_id=dataset_id, study=study)
+        if prog.goal is not None and prog.done >= prog.goal:
+            return NextTaskOut(task=None, progress=progress_out(prog),
+                               message="You have labelled all episodes of this study. Thank you!")
+        task = queue.next_task(s, caller.user, target=target, lease_seconds=settings.lease_seconds,
+                               dataset_id=dataset_id, study=study,
+                               external_assignment_id=body.external_assignment_id)
+        if task is None:
+            return NextTaskOut(task=None, progress=progress_out(prog),
+                               message="No episodes need labels right now. Thank you!")
+        out = TaskOut(assignment_id=task.assignment.id, lease_expires_at=task.assignment.lease_expires_at,
+                      resumed=task.resumed, episode=episode_out(task.episode, settings))
+        if not task.resumed:
+            prog.available = max(0, prog.available - 1)
+        return NextTaskOut(task=out, progress=progress_out(prog))
+
+
+@router.post("/assignments/{assignment_id}/submit", response_model=SubmitOut, status_code=201,
+             responses={200: {"model": SubmitOut, "description": "an identical earlier submit (nothing stored)"},
+                        **ERRORS})
+def submit(assignment_id: Annotated[int, Path(ge=1, le=2**31 - 1)], body: SubmitIn, caller: CallerDep,
+           store: StoreDep, settings: SettingsDep, response: Response) -> SubmitOut:
+    """Store the label of a leased episode. Repeating the same submit (retry, double click) stores nothing new."""
+    target = settings.annotations_per_episode
+    with store.writing() as s:
+        ann, created = queue.submit(s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing,
+                                    cant_tell=body.cant_tell, target=target,
+                                    max_chars=settings.max_instruction_chars)
+        study = caller.study
+        prog = queue.progress(s, caller.user, target=target,
+                              dataset_id=study.dataset_id if study is not None else None, study=study)
+        if not created:
+            response.status_code = 200
+        return SubmitOut(annotation=annotation_out(ann, duplicate=not created), progress=progress_out(prog))

@@ -1,0 +1,72 @@
+"""One settings object for the service; every field can be set with a LOREL_* environment variable."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+# Phrases an annotator types when the robot did nothing; the admin filter flags labels containing them.
+DEFAULT_NOTHING_PHRASES = [
+    "nothing", "do nothing", "did nothing", "no movement", "didn't move", "did not move", "doesn't move",
+    "does not move", "no change", "stayed still", "stays still", "not moving", "idle", "no action",
+    "can't tell", "cannot tell", "unclear",
+]
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="LOREL_", extra="ignore")
+
+    data_dir: Path = Path("data")
+    database_url: str = Field("", description="SQLAlchemy URL; empty means a SQLite file data_dir/lorel.db")
+    annotations_per_episode: int = Field(2, ge=1, le=100)
+    lease_seconds: float = Field(300.0, gt=0)
+    nothing_phrases: list[str] = Field(default_factory=lambda: list(DEFAULT_NOTHING_PHRASES))
+    max_body_bytes: int = Field(64 * 1024, ge=1024)
+    max_instruction_chars: int = Field(1000, ge=10, le=100_000)
+    playback_fps: float = Field(8.0, gt=0, description="frames per second at 1x in the annotator player")
+    reward_checkpoint: Path | None = None
+    dynamics_checkpoint: Path | None = None
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    public_url: str = Field("", description="base URL printed in sign-in links; default http://host:port")
+    web_dir: Path = REPO_ROOT / "web"
+    migrate_on_start: bool = Field(False, description="upgrade the schema when the app starts (serve does it anyway)")
+
+    @field_validator("nothing_phrases")
+    @classmethod
+    def _phrases(cls, v: list[str]) -> list[str]:
+        return [p.strip().lower() for p in v if p.strip()]
+
+    @model_validator(mode="after")
+    def _default_url(self):
+        if not self.database_url:
+            self.database_url = f"sqlite:///{(self.data_dir / 'lorel.db').resolve()}"
+        return self
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.database_url.startswith("sqlite")
+
+    @property
+    def exports_dir(self) -> Path:
+        return self.data_dir / "exports"
+
+    @property
+    def cache_dir(self) -> Path:
+        return self.data_dir / "cache"
+
+    def base_url(self) -> str:
+        if self.public_url:
+            return self.public_url.rstrip("/")
+        host = "127.0.0.1" if self.host in ("0.0.0.0", "::", "") else self.host
+        return f"http://{host}:{self.port}"
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()
