@@ -1,0 +1,205 @@
+"""The paper's simulated experiments: which methods, instructions and trials each one runs."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..envs import TASKS
+from . import report
+from .runner import MethodSpec, TrialSpec, run_trials
+
+REPHRASINGS_FILE = Path(__file__).with_name("rephrasings.json")
+CATEGORIES = ["original", "unseen_verb", "unseen_noun", "unseen_verb_noun", "human"]
+MAIN_ORDER = ["lorel", "lorel_sim", "oracle", "lcbc", "lcrl", "pixel", "lpips", "random"]
+
+
+def rephrasings() -> dict[str, dict[str, list[str]]]:
+    data = json.loads(REPHRASINGS_FILE.read_text())
+    return {k: v for k, v in data.items() if not k.startswith("_")}
+
+
+@dataclass
+class Checkpoints:
+    reward: str | None = None
+    reward_pm: str | None = None
+    reward_no_flipped: str | None = None
+    reward_no_diff: str | None = None
+    dynamics: str | None = None
+    lcbc: str | None = None
+    lcrl: str | None = None
+    lpips_weights: str | None = None
+
+
+@dataclass
+class EvalConfig:
+    out: str
+    checkpoints: Checkpoints
+    trials: int = 10  # per task per seed
+    seeds: int = 2
+    workers: int = 2
+    experiments: tuple[str, ...] = ("main", "generalisation", "ablations")
+    methods: tuple[str, ...] | None = None  # restrict the main experiment
+    cem: dict = field(default_factory=dict)
+    replan_every: int | None = None
+    sim_trials_factor: float = 1.0  # fewer trials for the slow true-simulator methods if < 1
+
+
+def _exists(p) -> bool:
+    return bool(p) and Path(p).exists()
+
+
+def main_methods(ck: Checkpoints, cfg: EvalConfig) -> tuple[dict[str, MethodSpec], dict[str, str]]:
+    """Method specs for the main table, and the methods that cannot run here with the reason."""
+    plan = lambda model, cost, **kw: dict(model=model, cost=cost, cem=cfg.cem, replan_every=cfg.replan_every, **kw)  # noqa: E731
+    specs, skipped = {}, {}
+    specs["random"] = MethodSpec("random", "random")
+    specs["oracle"] = MethodSpec("oracle", "planner", plan("simulator", "oracle"))
+    if _exists(ck.reward):
+        specs["lorel_sim"] = MethodSpec("lorel_sim", "planner", plan("simulator", "lorel", reward=ck.reward))
+    else:
+        skipped["lorel_sim"] = "no reward checkpoint"
+    if _exists(ck.reward) and _exists(ck.dynamics):
+        specs["lorel"] = MethodSpec("lorel", "planner", plan("learned", "lorel", reward=ck.reward,
+                                                             dynamics=ck.dynamics))
+    else:
+        skipped["lorel"] = "needs reward and dynamics checkpoints"
+    if _exists(ck.dynamics):
+        specs["pixel"] = MethodSpec("pixel", "planner", plan("learned", "pixel", dynamics=ck.dynamics))
+        try:
+            from .goal_image import load_lpips
+
+            load_lpips(ck.lpips_weights)
+            specs["lpips"] = MethodSpec("lpips", "planner", plan("learned", "lpips", dynamics=ck.dynamics,
+                                                                 lpips_weights=ck.lpips_weights))
+        except FileNotFoundError as exc:
+            skipped["lpips"] = str(exc)
+    else:
+        skipped["pixel"] = skipped["lpips"] = "no dynamics checkpoint"
+    for name in ("lcbc", "lcrl"):
+        p = getattr(ck, name)
+        if _exists(p):
+            specs[name] = MethodSpec(name, "policy", {"checkpoint": p})
+        else:
+            skipped[name] = f"no {name} checkpoint"
+    if cfg.methods:
+        specs = {k: v for k, v in specs.items() if k in cfg.methods}
+    return specs, skipped
+
+
+def _trials(experiment, method, cfg, instructions_by_task, categories=("original",), factor=1.0):
+    n = max(1, round(cfg.trials * factor))
+    out = []
+    for task in TASKS:
+        for cat in categories:
+            phrases = instructions_by_task[task][cat]
+            for seed in range(cfg.seeds):
+                for trial in range(n):
+                    # Several rephrasings per category: trials cycle through them.
+                    out.append(TrialSpec(experiment, method, task, seed, trial, phrases[trial % len(phrases)], cat))
+    return out
+
+
+def plan_experiments(cfg: EvalConfig) -> tuple[dict[str, list[TrialSpec]], dict[str, str]]:
+    ck = cfg.checkpoints
+    reph = rephrasings()
+    original = {t: {"original": [TASKS[t].instruction]} for t in TASKS}
+    experiments, skipped = {}, {}
+    if "main" in cfg.experiments:
+        specs, skipped = main_methods(ck, cfg)
+        rows = []
+        for name, spec in specs.items():
+            slow = spec.kind == "planner" and spec.options.get("model") == "simulator"
+            rows += _trials("main", spec, cfg, original, factor=cfg.sim_trials_factor if slow else 1.0)
+        experiments["main"] = rows
+    plan = dict(cem=cfg.cem, replan_every=cfg.replan_every)
+    if "generalisation" in cfg.experiments:
+        rows = []
+        for name, reward in (("lorel", ck.reward), ("lorel_pm", ck.reward_pm)):
+            if _exists(reward) and _exists(ck.dynamics):
+                spec = MethodSpec(name, "planner", dict(model="learned", cost="lorel", reward=reward,
+                                                        dynamics=ck.dynamics, **plan))
+                rows += _trials("generalisation", spec, cfg, reph, categories=CATEGORIES)
+            else:
+                skipped[f"generalisation/{name}"] = "needs its reward checkpoint and the dynamics checkpoint"
+        experiments["generalisation"] = rows
+    if "ablations" in cfg.experiments:
+        rows = []
+        for name, reward in (("lorel", ck.reward), ("lorel_no_flipped_negatives", ck.reward_no_flipped),
+                             ("lorel_no_diff_instr_negatives", ck.reward_no_diff)):
+            if _exists(reward) and _exists(ck.dynamics):
+                spec = MethodSpec(name, "planner", dict(model="learned", cost="lorel", reward=reward,
+                                                        dynamics=ck.dynamics, **plan))
+                rows += _trials("ablations", spec, cfg, original)
+            else:
+                skipped[f"ablations/{name}"] = "needs its reward checkpoint and the dynamics checkpoint"
+        experiments["ablations"] = rows
+    return experiments, skipped
+
+
+def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    experiments, skipped = plan_experiments(cfg)
+    all_specs = [s for rows in experiments.values() for s in rows]
+    # The same (method, task, seed, trial, instruction) in two experiments is run once.
+    unique = {}
+    for s in all_specs:
+        unique.setdefault(_identity(s), s)
+    done = {_identity(s): r for s, r in zip(unique.values(),
+                                            run_trials(list(unique.values()), out / "trials.jsonl",
+                                                       workers=cfg.workers, progress=progress))}
+    summary = {"skipped": skipped, "config": {"trials_per_task_per_seed": cfg.trials, "seeds": cfg.seeds,
+                                             "cem": cfg.cem, "replan_every": cfg.replan_every}}
+    for name, specs in experiments.items():
+        rows = [dict(done[_identity(s)], experiment=name, category=s.category) for s in specs]
+        summary[name] = write_experiment(name, rows, out, skipped)
+    report.write_json(summary, out / "summary.json")
+    return summary
+
+
+def _identity(s: TrialSpec):
+    return (s.method.name, s.task, s.seed, s.trial, s.instruction)
+
+
+def write_experiment(name: str, rows: list[dict], out: Path, skipped: dict) -> dict:
+    with open(out / f"{name}_trials.json", "w") as f:
+        json.dump(rows, f)
+    if name == "main":
+        table = report.success_table(rows)
+        md = report.markdown_main(table, MAIN_ORDER)
+        report.bar_chart(table, MAIN_ORDER, out / "main_average.png", "Six-task average success",
+                         paper=report.PAPER_AVERAGE)
+        report.per_task_chart(table, MAIN_ORDER, out / "main_per_task.png", "Success per task")
+    elif name == "generalisation":
+        tables = {}
+        md_parts = []
+        for method in sorted({r["method"] for r in rows}):
+            t = report.success_table([r for r in rows if r["method"] == method], group="category")
+            tables[method] = t
+            col = 0 if method == "lorel" else 1
+            paper = {k: v[col] for k, v in report.PAPER_GENERALISATION.items()}
+            md_parts.append(f"### {method}\n\n" + report.markdown_grouped(t, CATEGORIES, paper))
+            report.bar_chart(t, CATEGORIES, out / f"generalisation_{method}.png",
+                             f"Rephrased instructions: {method}", paper=paper)
+        md = "\n\n".join(md_parts)
+        table = tables
+    else:
+        table = report.success_table(rows)
+        order = ["lorel", "lorel_no_flipped_negatives", "lorel_no_diff_instr_negatives"]
+        md = report.markdown_grouped(table, order, report.PAPER_ABLATIONS)
+        report.bar_chart(table, order, out / "ablations.png", "Ablations", paper=report.PAPER_ABLATIONS)
+    notes = [f"- {k}: not run ({v})" for k, v in skipped.items() if k.startswith(f"{name}/") or
+             (name == "main" and "/" not in k)]
+    text = f"## {name}\n\n{md}\n" + ("\n" + "\n".join(notes) + "\n" if notes else "")
+    (out / f"{name}.md").write_text(text)
+    return {"table": table, "markdown": text}
+
+
+def env_checkpoints() -> Checkpoints:
+    """Defaults from LOREL_*_CHECKPOINT variables."""
+    g = os.environ.get
+    return Checkpoints(reward=g("LOREL_REWARD_CHECKPOINT"), dynamics=g("LOREL_DYNAMICS_CHECKPOINT"),
+                       lpips_weights=g("LOREL_LPIPS_WEIGHTS"))

@@ -1,0 +1,160 @@
+"""Trial runner: N trials per task per seed, success checked after every step.
+
+Every trial is one JSON line in ``trials.jsonl``; a rerun skips the trials the
+file already holds, so an interrupted evaluation resumes where it stopped.
+Trials are spread over worker processes, each with its own simulator and its
+own copy of the method's models (loaded once per worker).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ..envs import TASKS
+
+# Evaluation start states come from their own seed stream, disjoint from the
+# collection seeds (which seed np.random.default_rng(episode_seed) directly).
+EVAL_STREAM = 0x10BE1
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A method by name plus the options its factory takes (picklable, sent to workers)."""
+
+    name: str
+    kind: str
+    options: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    experiment: str
+    method: MethodSpec
+    task: str
+    seed: int
+    trial: int
+    instruction: str
+    category: str = "original"
+
+    @property
+    def key(self) -> str:
+        return f"{self.experiment}|{self.method.name}|{self.task}|{self.category}|{self.instruction}|{self.seed}|{self.trial}"
+
+
+def trial_rng(task: str, seed: int, trial: int) -> np.random.Generator:
+    task_index = list(TASKS).index(task)
+    return np.random.default_rng([EVAL_STREAM, seed, task_index, trial])
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(cameras):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    torch.set_num_threads(1)
+    from ..envs import LorelTabletopEnv
+
+    _WORKER["env"] = LorelTabletopEnv(cameras=tuple(cameras))
+    _WORKER["methods"] = {}
+
+
+def _method(spec: MethodSpec):
+    from .methods import build_method
+
+    key = (spec.name, spec.kind, json.dumps(spec.options, sort_keys=True))
+    m = _WORKER["methods"].get(key)
+    if m is None:
+        m = _WORKER["methods"][key] = build_method(spec)
+    return m
+
+
+def run_trial(spec: TrialSpec, env=None, method=None) -> dict:
+    env = env if env is not None else _WORKER["env"]
+    method = method if method is not None else _method(spec.method)
+    task = TASKS[spec.task]
+    rng = trial_rng(spec.task, spec.seed, spec.trial)
+    layout = task.start(rng)
+    obs, _ = env.reset(options={"layout": layout})
+    s0 = env.qpos_state
+    t0 = time.perf_counter()
+    method.start(env, task, spec.instruction, layout, np.random.default_rng([EVAL_STREAM + 1, spec.seed, spec.trial]))
+    success_step = None
+    best_progress = 0.0
+    for t in range(20):
+        action = method.act(env, obs, t)
+        obs, *_ = env.step(action)
+        s = env.qpos_state
+        best_progress = max(best_progress, task.progress(s0, s))
+        if task.success(s0, s):
+            success_step = t + 1
+            break
+    return {
+        "key": spec.key, "experiment": spec.experiment, "method": spec.method.name, "task": spec.task,
+        "seed": spec.seed, "trial": spec.trial, "instruction": spec.instruction, "category": spec.category,
+        "success": success_step is not None, "success_step": success_step,
+        "best_progress": float(best_progress), "wall_s": time.perf_counter() - t0,
+        **method.trial_info(),
+    }
+
+
+def _run_in_worker(spec: TrialSpec) -> dict:
+    return run_trial(spec)
+
+
+def load_done(path: Path) -> dict[str, dict]:
+    done = {}
+    if path.exists():
+        with open(path) as f:
+            for line in f:
+                line = line.strip()
+                if not line:
+                    continue
+                try:
+                    row = json.loads(line)
+                except ValueError:
+                    continue  # a line cut short by a kill; that trial runs again
+                done[row["key"]] = row
+    return done
+
+
+def run_trials(specs: list[TrialSpec], out_jsonl: str | os.PathLike, workers: int = 2,
+               cameras=("lorel_front",), progress: bool = True) -> list[dict]:
+    out_jsonl = Path(out_jsonl)
+    out_jsonl.parent.mkdir(parents=True, exist_ok=True)
+    done = load_done(out_jsonl)
+    todo = [s for s in specs if s.key not in done]
+    # Group by method so each worker keeps few models in memory at once.
+    todo.sort(key=lambda s: (s.method.name, s.task, s.seed, s.trial))
+    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="trials", unit="trial", disable=not progress)
+    with open(out_jsonl, "a") as f:
+        def record(row):
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            done[row["key"]] = row
+            bar.update()
+            bar.set_postfix_str(f"{row['method']}/{row['task']}")
+
+        if todo and workers <= 1:
+            _worker_init(cameras)
+            for s in todo:
+                record(run_trial(s))
+        elif todo:
+            with mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(tuple(cameras),)) as pool:
+                for row in pool.imap_unordered(_run_in_worker, todo, chunksize=1):
+                    record(row)
+    bar.close()
+    return [done[s.key] for s in specs]
+
+
+def to_dict(spec: TrialSpec) -> dict:
+    return asdict(spec)
