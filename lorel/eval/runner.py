@@ -136,6 +136,13 @@ def run_trials(specs: list[TrialSpec], out_jsonl: str | os.PathLike, workers: in
     # Group by method so each worker keeps few models in memory at once.
     todo.sort(key=lambda s: (s.method.name, s.task, s.seed, s.trial))
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="trials", unit="trial", disable=not progress)
+    if out_jsonl.exists() and out_jsonl.stat().st_size:
+        with open(out_jsonl, "rb") as f:
+            f.seek(-1, os.SEEK_END)
+            torn = f.read(1) != b"\n"
+        if torn:  # a killed run left half a line: end it so the next record starts clean
+            with open(out_jsonl, "a") as f:
+                f.write("\n")
     with open(out_jsonl, "a") as f:
         def record(row):
             f.write(json.dumps(row) + "\n")

@@ -1,0 +1,119 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from lorel.envs import TASKS, LorelTabletopEnv
+from lorel.eval import report
+from lorel.eval.goal_image import LPIPS, PixelGoalCost, load_lpips
+from lorel.eval.harness import CATEGORIES, Checkpoints, EvalConfig, main_methods, plan_experiments, rephrasings
+from lorel.eval.methods import PlannerMethod, build_method, render_goal
+from lorel.eval.runner import MethodSpec, TrialSpec, load_done, run_trial, run_trials, trial_rng
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = LorelTabletopEnv()
+    yield e
+    e.close()
+
+
+def test_rephrasings_cover_every_task_and_category():
+    r = rephrasings()
+    assert set(r) == set(TASKS)
+    for task, cats in r.items():
+        assert cats["original"] == [TASKS[task].instruction]
+        for c in CATEGORIES[1:]:
+            assert cats[c] and all(p != TASKS[task].instruction for p in cats[c])
+
+
+def test_trial_start_states_are_seeded_and_distinct():
+    a = TASKS["open_drawer"].start(trial_rng("open_drawer", 0, 3))
+    b = TASKS["open_drawer"].start(trial_rng("open_drawer", 0, 3))
+    c = TASKS["open_drawer"].start(trial_rng("open_drawer", 1, 3))
+    assert a.drawer == b.drawer and a.drawer != c.drawer
+    # Disjoint from collection: collection seeds np.random.default_rng(seed) with an int seed.
+    collected = {float(np.random.default_rng(s).random()) for s in range(2000)}
+    assert float(trial_rng("open_drawer", 0, 0).random()) not in collected
+
+
+def test_runner_resumes_and_tolerates_a_torn_line(tmp_path):
+    spec = MethodSpec("random", "random")
+    specs = [TrialSpec("main", spec, "close_drawer", 0, i, "close drawer") for i in range(3)]
+    out = tmp_path / "trials.jsonl"
+    rows = run_trials(specs[:2], out, workers=1, progress=False)
+    assert len(rows) == 2 and len(out.read_text().splitlines()) == 2
+    with open(out, "a") as f:
+        f.write('{"key": "torn')  # a kill in the middle of a write
+    rows = run_trials(specs, out, workers=1, progress=False)
+    assert [r["trial"] for r in rows] == [0, 1, 2]
+    assert len(load_done(out)) == 3
+    # Same seed, same trial: same outcome.
+    again = run_trial(specs[0], env=LorelTabletopEnv(render=True), method=build_method(spec))
+    assert again["success"] == rows[0]["success"] and again["best_progress"] == pytest.approx(rows[0]["best_progress"])
+
+
+def test_success_table_mean_and_standard_error_over_seeds():
+    rows = []
+    for seed, wins in ((0, [1, 1, 0, 0]), (1, [1, 1, 1, 1])):
+        rows += [{"method": "m", "task": "close_drawer", "seed": seed, "success": w} for w in wins]
+    t = report.success_table(rows)["m"]
+    assert t["per_task"]["close_drawer"] == pytest.approx((75.0, 25.0))
+    assert t["n"] == 8
+    md = report.markdown_main({"random": t}, ["random"])
+    assert "paper: lcbc" in md and "| 50 | 0 | 12 | 31 | 73 | 6 |" in md
+
+
+def test_oracle_planner_beats_random_on_the_true_simulator(env):
+    oracle = PlannerMethod(model="simulator", cost="oracle", cem={"samples": 30, "iterations": 2})
+    rnd = build_method(MethodSpec("random", "random"))
+    wins = {"oracle": 0, "random": 0}
+    for trial in range(3):
+        for name, m in (("oracle", oracle), ("random", rnd)):
+            spec = TrialSpec("t", MethodSpec(name, "x"), "move_white_mug_down", 0, trial, "move white mug down")
+            wins[name] += run_trial(spec, env=env, method=m)["success"]
+    assert wins["oracle"] == 3 and wins["oracle"] > wins["random"]
+
+
+def test_goal_image_shows_the_goal_and_leaves_the_state_alone(env):
+    task = TASKS["open_drawer"]
+    layout = task.start(trial_rng("open_drawer", 0, 0))
+    env.reset(options={"layout": layout})
+    before_state, before_img = env.get_state(), env.render_images()
+    goal = render_goal(env, task, layout)
+    after = env.get_state()
+    assert np.array_equal(after[:31], before_state[:31])  # time, qpos, qvel exactly
+    np.testing.assert_allclose(after, before_state, atol=1e-6)  # solver warm start may differ in the last bits
+    assert (np.abs(goal.astype(int) - before_img.astype(int)).sum(-1) > 30).sum() > 20
+    from lorel.plan.models import Observation, Rollout, images_to_tensor
+
+    score = PixelGoalCost(goal).bind(Observation(images=before_img))
+    s = score(Rollout(frames=torch.cat([images_to_tensor(goal), images_to_tensor(before_img)])))
+    assert s[0] == 0 and s[1] < 0
+
+
+def test_lpips_needs_its_weights_and_loads_them_in_the_published_layouts(tmp_path):
+    with pytest.raises(FileNotFoundError, match="LPIPS weights not found"):
+        load_lpips(tmp_path)
+    ref = LPIPS()
+    torch.save({f"features.{k}": v for k, v in ref.net.features.state_dict().items()}
+               | {"classifier.1.weight": torch.zeros(1)}, tmp_path / "alexnet-owt-test.pth")
+    torch.save({f"lin{i}.model.1.weight": m.weight.detach().abs() for i, m in enumerate(ref.lins)},
+               tmp_path / "alex.pth")
+    m = load_lpips(tmp_path)
+    x, y = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    assert torch.allclose(m(x, x), torch.zeros(2))
+    assert (m(x, y) > 0).all()
+    assert torch.allclose(m.net.features[0].weight, ref.net.features[0].weight)
+
+
+def test_experiment_plan_names_what_cannot_run(tmp_path):
+    cfg = EvalConfig(out=str(tmp_path), checkpoints=Checkpoints(), trials=2, seeds=2)
+    exps, skipped = plan_experiments(cfg)
+    methods = {s.method.name for s in exps["main"]}
+    assert methods == {"random", "oracle"}
+    assert "lorel" in skipped and "lpips" in skipped and "generalisation/lorel" in skipped
+    assert len(exps["main"]) == 2 * 6 * 2 * 2
+    specs, _ = main_methods(Checkpoints(dynamics=str(tmp_path)), cfg)
+    assert "pixel" in specs
