@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 import os
 from dataclasses import dataclass
 
@@ -72,6 +73,9 @@ class Renderer:
         self.cameras = tuple(cameras)
         self.size = size
         self._r = mujoco.Renderer(model, size, size)
+        # Free the GL context before interpreter shutdown tears EGL down
+        # (otherwise MuJoCo's destructor prints EGL errors at exit).
+        atexit.register(self.close)
 
     def render(self, data) -> np.ndarray:
         """(V, H, W, 3) uint8, one upright image per camera."""
@@ -82,7 +86,10 @@ class Renderer:
         return out
 
     def close(self):
-        self._r.close()
+        if self._r is not None:
+            self._r.close()
+            self._r = None
+        atexit.unregister(self.close)
 
 
 class LorelTabletopEnv(gym.Env):
