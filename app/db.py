@@ -128,7 +128,7 @@ def check_schema(engine: Engine) -> None:
         return
     where = engine.url.render_as_string(hide_password=True)
     if cur is None:
-        tables = inspect(engine).get_table_names()
+        tables = [t for t in inspect(engine).get_table_names() if t != "alembic_version"]
         state = "has no lorel schema" if not tables else f"has tables {tables[:4]} but no schema version"
         raise SchemaError(f"database {where} {state}: run `lorel db upgrade` (or `lorel serve`, which upgrades)")
     raise SchemaError(f"database {where} is at schema revision {cur}, this code needs {head}: "

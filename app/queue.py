@@ -13,6 +13,10 @@ Slots: an episode's taken slots are its submitted human labels plus live (unexpi
 annotators. Expired leases simply stop counting, so their episodes go back to the pool without a
 sweeper; a late submit on an expired lease is still accepted if the episode has room.
 Procedural labels (simulation) do not take slots: they are not the crowd's work.
+
+Time: the clock is read after the locks are taken, so lease decisions follow the lock order (reading
+it before a lock wait let a lease that expired during the wait count as live; the 50-annotator test
+caught that). Service nodes are assumed to have synchronised clocks.
 """
 
 from __future__ import annotations
@@ -82,9 +86,10 @@ def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: f
               dataset_id: int | None = None, study: Study | None = None,
               external_assignment_id: str | None = None, now: dt.datetime | None = None) -> Task | None:
     """The annotator's live lease if any, else a new lease on an episode that still needs labels; None if none."""
-    now = now or utcnow()
+    fixed = now
     me = annotator.id
     _lock_annotator(s, me)
+    now = fixed or utcnow()  # read the clock after each lock wait, so lease checks follow the lock order
     live = (select(Assignment).join(Episode, Episode.id == Assignment.episode_id)
             .where(Assignment.annotator_id == me, Assignment.state == "leased", Assignment.lease_expires_at > now))
     if dataset_id is not None:
@@ -109,6 +114,7 @@ def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: f
         if ep is None:
             return None
         # The search ran on the statement's snapshot; recount now that the row is ours.
+        now = fixed or utcnow()
         taken = ep.human_labels + s.scalar(select(_live_leases_of_others(ep.id, me, now)))
         if taken >= target:
             tried.append(ep.id)
@@ -147,7 +153,6 @@ def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, d
            cant_tell: bool = False, target: int, max_chars: int,
            now: dt.datetime | None = None) -> tuple[Annotation, bool]:
     """Store the label of an assignment. Returns (annotation, created); a repeated identical submit is a no-op."""
-    now = now or utcnow()
     text = validate_label(text, did_nothing, cant_tell, max_chars)
     me = annotator.id
     _lock_annotator(s, me)
@@ -157,6 +162,9 @@ def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, d
     if a.annotator_id != me:
         raise Forbidden(f"assignment {assignment_id} belongs to another annotator")
     ep = _lock_episode(s, a.episode_id)
+    # The clock is read once both locks are held: whoever held the episode before us has committed, so
+    # "my lease is still live" and "others took my slot" cannot both be true.
+    now = now or utcnow()
     existing = s.scalar(select(Annotation).where(Annotation.episode_id == ep.id, Annotation.annotator_id == me))
     if existing is not None:
         if (existing.text, existing.did_nothing, existing.cant_tell) == (text, did_nothing, cant_tell):
