@@ -1,0 +1,261 @@
+"""Training pairs for the reward classifier, drawn as index arrays from a snapshot.
+
+A batch is a set of (episode, first frame, second frame, instruction, label)
+index arrays; frames are gathered from the snapshot's memory map afterwards,
+so nothing but the batch is ever in RAM and the sampler itself is cheap to
+test. Kinds (FACTS.md):
+
+* positive: (s_i, s_j, l) of an episode labelled l, i <= alpha*(T-1),
+  j >= (1-alpha)*(T-1) (alpha < 0.5, so always i < j);
+* different-instruction negative: frames of an episode that does *not*
+  carry l among its labels, with l;
+* flipped negative: (s_j, s_i, l) of an episode labelled l.
+
+Every ablation switch of the paper maps onto a constructor flag; the negative
+quota (2 x positives, as the original 32 + 64) is shared by the enabled kinds.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..data.snapshot import Snapshot, SnapshotError
+
+POSITIVE, DIFFERENT, FLIPPED = 0, 1, 2
+KIND_NAMES = {POSITIVE: "positive", DIFFERENT: "different_instruction", FLIPPED: "flipped"}
+
+
+class RewardDataError(ValueError):
+    """A snapshot that cannot train a reward model (the message names the snapshot and the problem)."""
+
+
+@dataclass
+class PairBatch:
+    episode: np.ndarray  # (B,) int64, episode index in the snapshot
+    t_first: np.ndarray  # (B,) frame index of the "s0" input
+    t_second: np.ndarray  # (B,) frame index of the "s" input
+    instruction: np.ndarray  # (B,) int64 into RewardData.instructions
+    label: np.ndarray  # (B,) float32, 1 = s completes the instruction from s0
+    kind: np.ndarray  # (B,) int8, POSITIVE / DIFFERENT / FLIPPED
+
+    def __len__(self) -> int:
+        return len(self.label)
+
+    def subset(self, sl) -> "PairBatch":
+        return PairBatch(*(getattr(self, f)[sl] for f in ("episode", "t_first", "t_second", "instruction",
+                                                           "label", "kind")))
+
+
+def gather_frames(frames: np.ndarray, batch: PairBatch) -> tuple[np.ndarray, np.ndarray]:
+    """(B, V, H, W, 3) uint8 arrays for s0 and s; reads only these frames from the memory map."""
+    order = np.argsort(batch.episode, kind="stable")  # ascending reads are kinder to the page cache
+    inv = np.empty_like(order)
+    inv[order] = np.arange(len(order))
+    ep = batch.episode[order]
+    s0 = frames[ep, :, batch.t_first[order]]
+    s = frames[ep, :, batch.t_second[order]]
+    return np.ascontiguousarray(s0[inv]), np.ascontiguousarray(s[inv])
+
+
+def open_snapshot(path: str | os.PathLike) -> Snapshot:
+    try:
+        return Snapshot(path)
+    except SnapshotError as exc:
+        raise RewardDataError(f"cannot read snapshot: {exc}") from exc
+    except (OSError, ValueError) as exc:
+        raise RewardDataError(f"{path}: cannot read snapshot frames ({exc})") from exc
+
+
+class RewardData:
+    """The usable label rows of a snapshot, split 90/10 by episode with a seed, checked for training."""
+
+    def __init__(self, snapshot: Snapshot | str | os.PathLike, *, filter_do_nothing: bool = True,
+                 test_fraction: float = 0.1, split_seed: int = 0, test_episodes: list[int] | None = None):
+        self.snapshot = snapshot if isinstance(snapshot, Snapshot) else open_snapshot(snapshot)
+        snap = self.snapshot
+        self.frames = snap.frames
+        n_ep, self.views, self.num_frames = snap.frames.shape[:3]
+        self.image_size = snap.frames.shape[3]
+        where = str(snap.path)
+        if self.num_frames < 2:
+            raise RewardDataError(f"{where}: episodes have {self.num_frames} frame(s); pairs need at least 2")
+        if snap.frames.shape[3] != snap.frames.shape[4]:
+            raise RewardDataError(f"{where}: frames are {snap.frames.shape[3]}x{snap.frames.shape[4]}, need square")
+        rows = snap.usable_labels(drop_flagged=filter_do_nothing)
+        if not rows:
+            raise RewardDataError(
+                f"{where}: no usable positives: all {len(snap.labels)} label rows are flagged "
+                f"'did nothing'/'can't tell' or empty" + (" (filtering is on)" if filter_do_nothing else ""))
+        bad = sorted({r["episode_index"] for r in rows if not 0 <= r["episode_index"] < n_ep})
+        if bad:
+            raise RewardDataError(f"{where}: labels refer to episodes {bad[:5]} but frames.npy holds {n_ep} "
+                                  f"episodes (missing frames)")
+        self.instructions = sorted({r["instruction"] for r in rows})
+        if len(self.instructions) < 2:
+            raise RewardDataError(f"{where}: only one instruction ({self.instructions[0]!r}) among the usable labels;"
+                                  f" the classifier needs at least two to learn what language means")
+        ids = {t: i for i, t in enumerate(self.instructions)}
+        self.row_episode = np.array([r["episode_index"] for r in rows], np.int64)
+        self.row_instruction = np.array([ids[r["instruction"]] for r in rows], np.int64)
+        self._check_frames(np.unique(self.row_episode))
+        # Split by episode over the whole snapshot, so every ablation sees the same held-out episodes.
+        if test_episodes is None:
+            perm = np.random.default_rng(split_seed).permutation(n_ep)
+            n_test = max(1, int(round(test_fraction * n_ep))) if test_fraction > 0 else 0
+            test_episodes = perm[:n_test]
+        self.test_episodes = np.sort(np.asarray(test_episodes, np.int64))
+        is_test = np.isin(self.row_episode, self.test_episodes)
+        self.split_rows = {"train": np.flatnonzero(~is_test), "test": np.flatnonzero(is_test)}
+        if len(self.split_rows["train"]) == 0:
+            raise RewardDataError(f"{where}: no usable label rows left for training after the split")
+        # (episode, instruction) membership, for "does this episode carry l?" in one vectorised lookup.
+        self._member = np.unique(self.row_episode * len(self.instructions) + self.row_instruction)
+
+    def _check_frames(self, episodes: np.ndarray) -> None:
+        """An episode whose first and last frames are all zero was never written (missing frames)."""
+        blank = []
+        ends = np.array([0, self.num_frames - 1])[None, :]
+        for c in np.array_split(episodes, len(episodes) // 1024 + 1):
+            if len(c):
+                px = np.asarray(self.frames[c[:, None], :, ends])  # (n, 2, V, H, W, 3), only these frames
+                blank += c[px.reshape(len(c), -1).max(1) == 0].tolist()
+        if blank:
+            raise RewardDataError(f"{self.snapshot.path}/frames.npy: episodes {blank[:5]} have blank first/last "
+                                  f"frames (missing frames)")
+
+    def has_instruction(self, episode: np.ndarray, instruction: np.ndarray) -> np.ndarray:
+        return np.isin(episode * len(self.instructions) + instruction, self._member)
+
+    def episode_instructions(self, episode: int) -> list[str]:
+        return [self.instructions[i] for i in self.row_instruction[self.row_episode == episode]]
+
+    def summary(self) -> dict:
+        tr, te = self.split_rows["train"], self.split_rows["test"]
+        return {"label_rows": int(len(self.row_episode)), "instructions": len(self.instructions),
+                "train_rows": int(len(tr)), "test_rows": int(len(te)),
+                "train_episodes": int(len(np.unique(self.row_episode[tr]))),
+                "test_episodes_labelled": int(len(np.unique(self.row_episode[te]))),
+                "test_episode_count": int(len(self.test_episodes))}
+
+
+class PairSampler:
+    """Balanced batches from one split: ``n_pos`` positives + ``2 * n_pos`` negatives."""
+
+    def __init__(self, data: RewardData, split: str = "train", *, n_pos: int = 32, alpha: float = 0.0,
+                 flipped_negatives: bool = True, different_negatives: bool = True, seed: int = 0):
+        if not 0.0 <= alpha < 0.5:
+            raise ValueError(f"alpha must be in [0, 0.5), got {alpha}")
+        if not (flipped_negatives or different_negatives):
+            raise ValueError("at least one kind of negative (flipped or different-instruction) must be enabled")
+        self.data = data
+        self.rows = data.split_rows[split]
+        if len(self.rows) == 0:
+            raise RewardDataError(f"{data.snapshot.path}: the {split} split has no usable label rows")
+        self.split = split
+        self.n_pos = n_pos
+        self.alpha = alpha
+        self.kinds = [k for k, on in ((DIFFERENT, different_negatives), (FLIPPED, flipped_negatives)) if on]
+        self.pool = np.unique(data.row_episode[self.rows])  # episodes that may serve as negatives
+        self.rng = np.random.default_rng(seed)
+        if different_negatives:
+            self._check_negatives_exist()
+        last = data.num_frames - 1
+        w = int(np.floor(alpha * last))
+        self.first_range = (0, w)  # inclusive
+        self.second_range = (last - w, last)
+
+    def _check_negatives_exist(self) -> None:
+        d = self.data
+        instr = np.unique(d.row_instruction[self.rows])
+        # Episodes per instruction within the pool; an instruction carried by every pool episode has no negative.
+        keys = np.unique(d.row_episode[self.rows] * len(d.instructions) + d.row_instruction[self.rows])
+        counts = np.bincount(keys % len(d.instructions), minlength=len(d.instructions))
+        full = instr[counts[instr] >= len(self.pool)]
+        if len(full):
+            raise RewardDataError(
+                f"{d.snapshot.path}: every {self.split} episode carries the instruction "
+                f"{d.instructions[full[0]]!r}, so there is no different-instruction negative for it")
+
+    @property
+    def batch_size(self) -> int:
+        return 3 * self.n_pos
+
+    def _windows(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        i = self.rng.integers(self.first_range[0], self.first_range[1] + 1, n)
+        j = self.rng.integers(self.second_range[0], self.second_range[1] + 1, n)
+        return i, j
+
+    def _other_episodes(self, instruction: np.ndarray) -> np.ndarray:
+        """For each instruction, a pool episode that does not carry it (vectorised rejection sampling)."""
+        out = self.pool[self.rng.integers(0, len(self.pool), len(instruction))]
+        bad = self.data.has_instruction(out, instruction)
+        for _ in range(1000):
+            if not bad.any():
+                return out
+            idx = np.flatnonzero(bad)
+            out[idx] = self.pool[self.rng.integers(0, len(self.pool), len(idx))]
+            bad[idx] = self.data.has_instruction(out[idx], instruction[idx])
+        raise RewardDataError("could not find different-instruction negatives (instruction on nearly every episode)")
+
+    def sample(self) -> PairBatch:
+        d, n = self.data, self.n_pos
+        parts = []
+        rows = self.rows[self.rng.integers(0, len(self.rows), n)]
+        i, j = self._windows(n)
+        parts.append((d.row_episode[rows], i, j, d.row_instruction[rows], 1.0, POSITIVE))
+        quota = [2 * n // len(self.kinds)] * len(self.kinds)
+        quota[0] += 2 * n - sum(quota)
+        for kind, m in zip(self.kinds, quota):
+            rows = self.rows[self.rng.integers(0, len(self.rows), m)]
+            i, j = self._windows(m)
+            instr = d.row_instruction[rows]
+            if kind == DIFFERENT:
+                parts.append((self._other_episodes(instr), i, j, instr, 0.0, DIFFERENT))
+            else:
+                parts.append((d.row_episode[rows], j, i, instr, 0.0, FLIPPED))
+        return _concat(parts)
+
+    def state(self) -> dict:
+        return self.rng.bit_generator.state
+
+    def set_state(self, state: dict) -> None:
+        self.rng.bit_generator.state = state
+
+
+def _concat(parts) -> PairBatch:
+    ep, a, b, ins, lab, kind = [], [], [], [], [], []
+    for e, i, j, l, y, k in parts:
+        ep.append(e), a.append(i), b.append(j), ins.append(l)
+        lab.append(np.full(len(e), y, np.float32)), kind.append(np.full(len(e), k, np.int8))
+    return PairBatch(*(np.concatenate(x) for x in (ep, a, b, ins)), np.concatenate(lab), np.concatenate(kind))
+
+
+def eval_pairs(data: RewardData, split: str, *, max_rows: int | None = None, seed: int = 12345) -> PairBatch:
+    """A fixed evaluation set: for each (sampled) row its positive (s0, sT, l), the flipped pair and one
+    different-instruction negative. Same kinds for every ablation, so their accuracies compare."""
+    rows = data.split_rows[split]
+    rng = np.random.default_rng(seed)
+    if max_rows is not None and len(rows) > max_rows:
+        rows = np.sort(rng.choice(rows, max_rows, replace=False))
+    if len(rows) == 0:
+        raise RewardDataError(f"{data.snapshot.path}: the {split} split has no usable label rows to evaluate")
+    last = data.num_frames - 1
+    ep, instr = data.row_episode[rows], data.row_instruction[rows]
+    pool = np.unique(data.row_episode[data.split_rows[split]])
+    other = pool[rng.integers(0, len(pool), len(rows))]
+    bad = data.has_instruction(other, instr)
+    for _ in range(1000):
+        if not bad.any():
+            break
+        idx = np.flatnonzero(bad)
+        other[idx] = pool[rng.integers(0, len(pool), len(idx))]
+        bad[idx] = data.has_instruction(other[idx], instr[idx])
+    keep = ~bad  # rows whose instruction is on every episode of the split get no different negative
+    n = len(rows)
+    zeros, lasts = np.zeros(n, np.int64), np.full(n, last, np.int64)
+    return _concat([(ep, zeros, lasts, instr, 1.0, POSITIVE),
+                    (other[keep], zeros[keep], lasts[keep], instr[keep], 0.0, DIFFERENT),
+                    (ep, lasts, zeros, instr, 0.0, FLIPPED)])

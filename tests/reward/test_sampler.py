@@ -1,0 +1,186 @@
+"""Sampler correctness on the real 48-episode snapshot, the split, and the bad-input cases."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+
+import numpy as np
+import pytest
+
+from lorel.data.snapshot import EpisodeRef, LabelRow, Snapshot, write_snapshot
+from lorel.reward.sampler import (DIFFERENT, FLIPPED, POSITIVE, PairSampler, RewardData, RewardDataError,
+                                  eval_pairs, gather_frames)
+
+
+@pytest.fixture(scope="module")
+def data(sim_snapshot_path):
+    return RewardData(sim_snapshot_path, test_fraction=0.25)
+
+
+def _labels_of(data, ep):
+    return set(data.episode_instructions(int(ep)))
+
+
+def _check_batch(data, b, alpha=0.0):
+    last = data.num_frames - 1
+    w = int(np.floor(alpha * last))
+    for ep, i, j, ins, y, k in zip(b.episode, b.t_first, b.t_second, b.instruction, b.label, b.kind):
+        text = data.instructions[ins]
+        if k == POSITIVE:
+            assert y == 1.0
+            assert i < j, "a positive is never a flipped pair"
+            assert 0 <= i <= w and last - w <= j <= last
+            assert text in _labels_of(data, ep)
+        elif k == FLIPPED:
+            assert y == 0.0
+            assert i > j and last - w <= i and j <= w
+            assert text in _labels_of(data, ep)  # the episode's own instruction, reversed in time
+        else:
+            assert k == DIFFERENT and y == 0.0
+            assert text not in _labels_of(data, ep), "negatives never share the instruction"
+
+
+def test_batches_are_correct_and_balanced(data):
+    s = PairSampler(data, "train", n_pos=32, seed=3)
+    train_eps = set(data.row_episode[data.split_rows["train"]].tolist())
+    for _ in range(20):
+        b = s.sample()
+        assert len(b) == 96
+        assert np.bincount(b.kind, minlength=3).tolist() == [32, 32, 32]
+        assert set(b.episode.tolist()) <= train_eps
+        _check_batch(data, b)
+
+
+def test_noisy_positive_window(data):
+    s = PairSampler(data, "train", n_pos=64, alpha=0.25, seed=1)
+    firsts, seconds = [], []
+    for _ in range(10):
+        b = s.sample()
+        _check_batch(data, b, alpha=0.25)
+        pos = b.kind == POSITIVE
+        firsts += b.t_first[pos].tolist()
+        seconds += b.t_second[pos].tolist()
+    assert set(firsts) == set(range(0, 6)) and set(seconds) == set(range(15, 21))
+    with pytest.raises(ValueError, match="alpha"):
+        PairSampler(data, "train", alpha=0.5)
+
+
+def test_ablation_switches(data, sim_snapshot_path):
+    b = PairSampler(data, "train", n_pos=8, flipped_negatives=False, seed=0).sample()
+    assert np.bincount(b.kind, minlength=3).tolist() == [8, 16, 0]
+    _check_batch(data, b)
+    b = PairSampler(data, "train", n_pos=8, different_negatives=False, seed=0).sample()
+    assert np.bincount(b.kind, minlength=3).tolist() == [8, 0, 16]
+    with pytest.raises(ValueError, match="at least one kind of negative"):
+        PairSampler(data, "train", flipped_negatives=False, different_negatives=False)
+    # "do nothing" filtering: the fixture's snapshot keeps flagged rows; the switch decides.
+    assert "do nothing" not in data.instructions
+    unfiltered = RewardData(sim_snapshot_path, filter_do_nothing=False, test_fraction=0.25)
+    assert "do nothing" in unfiltered.instructions
+    assert len(unfiltered.row_episode) > len(data.row_episode)
+    assert np.array_equal(unfiltered.test_episodes, data.test_episodes)  # same split for every ablation
+
+
+def test_sampler_is_reproducible_and_resumable(data):
+    a, b = PairSampler(data, "train", seed=7), PairSampler(data, "train", seed=7)
+    a.sample()
+    b.set_state(a.state())
+    x, y = a.sample(), b.sample()
+    assert all(np.array_equal(getattr(x, f), getattr(y, f)) for f in ("episode", "t_first", "instruction", "kind"))
+    z = PairSampler(data, "train", seed=8).sample()
+    assert not np.array_equal(x.episode, z.episode)
+
+
+def test_split_by_episode(sim_snapshot_path, data):
+    tr = set(data.row_episode[data.split_rows["train"]].tolist())
+    te = set(data.row_episode[data.split_rows["test"]].tolist())
+    assert tr and te and not tr & te
+    assert len(data.test_episodes) == 12  # 25% of 48
+    again = RewardData(sim_snapshot_path, test_fraction=0.25)
+    other = RewardData(sim_snapshot_path, test_fraction=0.25, split_seed=1)
+    assert np.array_equal(again.test_episodes, data.test_episodes)
+    assert not np.array_equal(other.test_episodes, data.test_episodes)
+
+
+def test_eval_pairs_fixed_and_complete(data):
+    ev = eval_pairs(data, "test")
+    n = len(data.split_rows["test"])
+    assert (ev.kind == POSITIVE).sum() == n and (ev.kind == FLIPPED).sum() == n
+    _check_batch(data, ev)
+    ev2 = eval_pairs(data, "test")
+    assert np.array_equal(ev.episode, ev2.episode)
+    assert set(ev.episode.tolist()) <= set(data.test_episodes.tolist())
+
+
+def test_gather_frames_reads_the_right_frames(data):
+    b = PairSampler(data, "train", n_pos=5, alpha=0.2, seed=2).sample()
+    s0, s = gather_frames(data.frames, b)
+    assert s0.shape == (15, data.views, 64, 64, 3) and s0.dtype == np.uint8
+    for k in range(len(b)):
+        assert np.array_equal(s0[k], data.frames[b.episode[k], :, b.t_first[k]])
+        assert np.array_equal(s[k], data.frames[b.episode[k], :, b.t_second[k]])
+
+
+# -- bad input -----------------------------------------------------------------------------------------
+
+def _small_snapshot(tmp_path, sim_episode_dir, labels_for):
+    paths = sorted(sim_episode_dir.glob("*.mcap"))[:6]
+    refs = [EpisodeRef(p.stem, str(p)) for p in paths]
+    rows = [LabelRow(r.episode_id, *labels_for(i)) for i, r in enumerate(refs)]
+    return write_snapshot(tmp_path / "snap", refs, rows, progress=False)
+
+
+def test_no_usable_positives(tmp_path, sim_episode_dir):
+    snap = _small_snapshot(tmp_path, sim_episode_dir, lambda i: ("do nothing", "procedural", "procedural", True))
+    with pytest.raises(RewardDataError, match="no usable positives"):
+        RewardData(snap)
+
+
+def test_one_instruction_only(tmp_path, sim_episode_dir):
+    snap = _small_snapshot(tmp_path, sim_episode_dir, lambda i: ("open drawer",))
+    with pytest.raises(RewardDataError, match="only one instruction.*'open drawer'"):
+        RewardData(snap)
+
+
+def test_missing_frames_file(tmp_path, sim_snapshot_path):
+    snap = tmp_path / "snap"
+    shutil.copytree(sim_snapshot_path, snap)
+    (snap / "frames.npy").unlink()
+    with pytest.raises(RewardDataError, match="missing frames.npy"):
+        RewardData(snap)
+
+
+def test_truncated_frames_file(tmp_path, sim_snapshot_path):
+    snap = tmp_path / "snap"
+    shutil.copytree(sim_snapshot_path, snap)
+    with open(snap / "frames.npy", "r+b") as f:
+        f.truncate(1 << 20)
+    with pytest.raises(RewardDataError, match="frames"):
+        RewardData(snap)
+
+
+def test_blank_episode_frames(tmp_path, sim_snapshot_path, data):
+    snap = tmp_path / "snap"
+    shutil.copytree(sim_snapshot_path, snap)
+    ep = int(data.row_episode[0])
+    fr = np.load(snap / "frames.npy", mmap_mode="r+")
+    fr[ep] = 0
+    fr.flush()
+    del fr
+    with pytest.raises(RewardDataError, match=rf"episodes \[{ep}\] have blank.*missing frames"):
+        RewardData(snap)
+
+
+def test_label_beyond_the_frames(tmp_path, sim_snapshot_path):
+    snap = tmp_path / "snap"
+    shutil.copytree(sim_snapshot_path, snap)
+    rows = list(csv.DictReader(open(snap / "labels.csv")))
+    rows.append(dict(rows[0], episode_index="999", instruction="open drawer", did_nothing="0"))
+    with open(snap / "labels.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, rows[0].keys())
+        w.writeheader()
+        w.writerows(rows)
+    assert len(Snapshot(snap)) == 48
+    with pytest.raises(RewardDataError, match=r"episodes \[999\].*missing frames"):
+        RewardData(snap)

@@ -1,0 +1,155 @@
+"""Training: run folder contents, checkpoint round trip, exact resume, ablations, -PM, multi-camera."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from lorel.data.episode import Episode, read_episode, write_episode
+from lorel.data.snapshot import EpisodeRef, LabelRow, write_snapshot
+from lorel.reward import load_checkpoint, load_reward, save_checkpoint
+from lorel.reward.checkpoint import CheckpointError, find_checkpoint, load_train_state
+from lorel.reward.sampler import RewardData, eval_pairs, gather_frames
+from lorel.reward.train import METRIC_FIELDS, train
+from lorel.text import ScratchTextEncoder
+
+
+def _rows(run):
+    with open(run / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_run_folder(tiny_run, sim_snapshot_path):
+    for name in ("best/model.safetensors", "best/config.json", "last/model.safetensors", "last/config.json",
+                 "last/train_state.pt", "metrics.csv", "learning_curve.png", "split.json", "summary.json"):
+        assert (tiny_run / name).is_file(), name
+    assert not (tiny_run / "best" / "train_state.pt").exists()
+    rows = _rows(tiny_run)
+    assert [int(r["step"]) for r in rows] == [2, 4]
+    assert list(rows[0].keys()) == METRIC_FIELDS
+    assert int(rows[-1]["samples"]) == 4 * 12
+    cfg = json.loads((tiny_run / "last" / "config.json").read_text())
+    assert cfg["model_class"] == "RewardClassifier" and cfg["format"] == "lorel-reward/1"
+    assert cfg["text_encoder"]["name"] == "sentence-transformers/all-MiniLM-L6-v2"
+    assert cfg["text_encoder"]["dim"] == 384
+    snap = json.loads((sim_snapshot_path / "manifest.json").read_text())
+    assert cfg["snapshot"]["content_hash"] == snap["content_hash"]
+    assert cfg["hyperparameters"]["lr"] == 3e-4 and cfg["step"] == 4
+    assert set(cfg["metrics"]) >= {"test_acc", "test_precision", "test_recall", "train_acc"}
+    best = json.loads((tiny_run / "best" / "config.json").read_text())
+    best_acc = max(float(r["test_acc"]) for r in rows)
+    assert best["metrics"]["test_acc"] == pytest.approx(best_acc)
+    first_best = next(int(r["step"]) for r in rows if float(r["test_acc"]) == best_acc)
+    assert best["step"] == first_best
+    split = json.loads((tiny_run / "split.json").read_text())
+    assert split["test_episodes"] == cfg["split"]["test_episodes"] and len(split["test_episodes"]) == 12
+
+
+def test_checkpoint_round_trip(tiny_run, tmp_path, text_cache_dir):
+    model, cfg, folder = load_checkpoint(tiny_run, "last")
+    assert folder == tiny_run / "last"
+    saved = load_file(tiny_run / "last" / "model.safetensors")
+    assert all(torch.equal(saved[k], v) for k, v in model.state_dict().items())
+    cfg = {k: v for k, v in cfg.items() if k not in ("format", "model_class")}
+    save_checkpoint(tmp_path / "copy", model, cfg)
+    again, cfg2, _ = load_checkpoint(tmp_path / "copy")
+    assert all(torch.equal(again.state_dict()[k], v) for k, v in model.state_dict().items())
+    assert cfg2["hyperparameters"] == cfg["hyperparameters"]
+    # The scorer built from the checkpoint agrees with the model on snapshot pairs.
+    scorer = load_reward(tmp_path / "copy", cache_dir=text_cache_dir)
+    data = RewardData(cfg["snapshot"]["path"], test_episodes=cfg["split"]["test_episodes"])
+    ev = eval_pairs(data, "test")
+    s0, s = gather_frames(data.frames, ev)
+    emb = scorer.encode([data.instructions[i] for i in ev.instruction])
+    r = scorer.score(s0, s, emb)
+    model.eval()
+    with torch.no_grad():
+        ref = torch.sigmoid(model(torch.from_numpy(s0).permute(0, 1, 4, 2, 3).float() / 255,
+                                  torch.from_numpy(s).permute(0, 1, 4, 2, 3).float() / 255, emb))
+    assert torch.allclose(r, ref, atol=1e-6)
+    with pytest.raises(CheckpointError, match="not a reward checkpoint"):
+        load_reward(tmp_path)
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_reward(tmp_path / "nothing")
+
+
+def test_resume_is_exact(sim_snapshot_path, text_cache_dir, tmp_path, tiny_config):
+    straight = tmp_path / "straight"
+    train(tiny_config(sim_snapshot_path, straight, text_cache_dir, steps=6, eval_every=3))
+    split = tmp_path / "split"
+    train(tiny_config(sim_snapshot_path, split, text_cache_dir, steps=3, eval_every=3))
+    assert load_train_state(split / "last")["step"] == 3
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(tiny_config(sim_snapshot_path, split, text_cache_dir, steps=6, eval_every=3))
+    train(tiny_config(sim_snapshot_path, split, text_cache_dir, steps=6, eval_every=3, resume=True))
+    a = load_file(straight / "last" / "model.safetensors")
+    b = load_file(split / "last" / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    sa, sb = load_train_state(straight / "last"), load_train_state(split / "last")
+    assert sa["step"] == sb["step"] == 6
+    assert sa["optimizer"]["state"][0]["exp_avg"].equal(sb["optimizer"]["state"][0]["exp_avg"])
+    ra, rb = _rows(straight), _rows(split)
+    assert len(ra) == len(rb) == 2
+    for x, y in zip(ra, rb):
+        assert {k: v for k, v in x.items() if k != "elapsed_s"} == {k: v for k, v in y.items() if k != "elapsed_s"}
+
+
+def test_ablations_and_scratch_text_encoder(sim_snapshot_path, text_cache_dir, tmp_path, tiny_config):
+    run = tmp_path / "pm"
+    train(tiny_config(sim_snapshot_path, run, text_cache_dir, steps=2, eval_every=2, pretrained_lm=False,
+                      flipped_negatives=False, filter_do_nothing=False, alpha=0.2, augment=False))
+    cfg = json.loads((run / "best" / "config.json").read_text())
+    assert cfg["text_encoder"]["kind"] == "scratch" and "do" in cfg["text_encoder"]["vocab"]
+    hp = cfg["hyperparameters"]
+    assert (hp["pretrained_lm"], hp["flipped_negatives"], hp["filter_do_nothing"]) == (False, False, False)
+    scorer = load_reward(run)
+    assert scorer.text_encoder is None  # no pretrained model involved
+    emb = scorer.encode(["open drawer", "do nothing", "spin the nozzle"])
+    assert emb.shape == (3, 128)
+    s = np.zeros((3, 64, 64, 3), np.uint8)
+    r = scorer.score(s, s, emb)
+    assert r.shape == (3,) and ((r >= 0) & (r <= 1)).all()
+    # The scratch encoder was trained with the classifier: its weights moved away from their seeded init.
+    model, _, _ = load_checkpoint(run)
+    torch.manual_seed(0)
+    init = ScratchTextEncoder(cfg["text_encoder"]["vocab"], dim=128)
+    assert not torch.equal(model.text.gru.weight_hh_l0, init.gru.weight_hh_l0)
+    assert torch.allclose(model.text.gru.weight_hh_l0, init.gru.weight_hh_l0, atol=0.01)
+
+
+def test_multi_camera_training(sim_episode_dir, text_cache_dir, tmp_path, tiny_config):
+    """Two views per frame (the second a mirrored copy): grouped conv end to end."""
+    refs, rows = [], []
+    for p in sorted(sim_episode_dir.glob("*.mcap"))[:16]:
+        ep = read_episode(p)
+        (cam, fr), = ep.frames.items()
+        two = Episode(frames={cam: fr, "mirror": np.ascontiguousarray(fr[:, :, ::-1])}, actions=ep.actions,
+                      states=ep.states, metadata=ep.metadata)
+        out = tmp_path / "eps" / p.name
+        out.parent.mkdir(exist_ok=True)
+        write_episode(out, two)
+        refs.append(EpisodeRef(p.stem, str(out)))
+        rows.append(LabelRow(p.stem, ep.metadata["procedural_label"],
+                             did_nothing=ep.metadata["procedural_label"] == "do nothing"))
+    snap = write_snapshot(tmp_path / "snap", refs, rows, progress=False)
+    run = tmp_path / "run"
+    train(tiny_config(snap, run, text_cache_dir, steps=2, eval_every=2, test_fraction=0.3))
+    scorer = load_reward(run, cache_dir=text_cache_dir)
+    assert scorer.views == 2 and scorer.model.conv[0].groups == 2
+    x = np.zeros((4, 2, 64, 64, 3), np.uint8)
+    assert scorer.score(x, x, scorer.encode(["open drawer"])[0]).shape == (4,)
+    assert json.loads((run / "best" / "config.json").read_text())["cameras"] == [cam, "mirror"]
+
+
+def test_find_checkpoint_survives_an_interrupted_swap(tiny_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copytree(tiny_run / "last", run / ".last.old-123")  # the crash left only the previous copy
+    assert find_checkpoint(run, "last") == run / ".last.old-123"
