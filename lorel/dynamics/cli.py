@@ -21,6 +21,7 @@ def _train(args) -> int:
                       batch_size=args.batch_size, lr=args.lr, decode_steps=args.decode_steps,
                       val_fraction=args.val_fraction, seed=args.seed, eval_every=args.eval_every,
                       log_every=args.log_every, ckpt_every=args.ckpt_every, max_minutes=args.max_minutes,
+                      stop_after=args.stop_after,
                       device=args.device, threads=args.threads, val_episodes=args.val_episodes,
                       warmup=min(args.warmup, max(1, args.steps // 10)) if args.warmup else 0,
                       progress=not args.no_progress)
@@ -71,6 +72,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--log-every", type=int, default=25)
     t.add_argument("--ckpt-every", type=int, default=200)
     t.add_argument("--max-minutes", type=float, default=0.0, help="stop and save after this long (resume later)")
+    t.add_argument("--stop-after", type=int, default=0, help="stop and save after this many steps (resume later)")
     t.add_argument("--device", default="auto")
     t.add_argument("--threads", type=int, default=0)
     t.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")

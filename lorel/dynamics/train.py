@@ -58,6 +58,7 @@ class TrainConfig:
     log_every: int = 25
     ckpt_every: int = 200
     max_minutes: float = 0.0  # stop (and save) after this wall time; 0 = no limit
+    stop_after: int = 0  # stop (and save) after this many steps in this invocation; 0 = run to `steps`
     device: str = "auto"
     threads: int = 0  # torch CPU threads; 0 = leave as is
     progress: bool = True
@@ -208,7 +209,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict:
         "snapshot": str(snap.path), "snapshot_hash": snap.content_hash, "episodes": int(n),
         "split": {"val_fraction": cfg.val_fraction, "split_seed": cfg.split_seed, "train": len(train_idx),
                   "val": len(val_idx), "val_digest": indices_digest(val_idx)},
-        "train": {k: v for k, v in asdict(cfg).items() if k not in ("snapshot", "out", "progress")},
+        "train": {k: v for k, v in asdict(cfg).items()
+                  if k not in ("snapshot", "out", "progress", "max_minutes", "stop_after", "threads")},
         "world_size": world, "device": device.type, "cameras": snap.cameras,
     }
 
@@ -253,7 +255,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict:
         step += 1
         running.append(loss.item())
         bar.update(1)
-        timeout = cfg.max_minutes > 0 and (time.time() - t0) > cfg.max_minutes * 60
+        timeout = (cfg.max_minutes > 0 and (time.time() - t0) > cfg.max_minutes * 60) or \
+            (cfg.stop_after > 0 and step - start >= cfg.stop_after)
         if distributed:  # every process must agree to stop at the same step
             flag = torch.tensor([1.0 if timeout else 0.0], device=device)
             dist.all_reduce(flag)
@@ -284,9 +287,21 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict:
               "elapsed_s": round(time.time() - t0, 1), "world_size": world, "device": device.type,
               "val": _brief(last_metrics)}
     if distributed:
+        result["replicas_in_sync"] = _replicas_in_sync(model)
         dist.barrier()
         dist.destroy_process_group()
     return result
+
+
+def _replicas_in_sync(model: torch.nn.Module) -> bool:
+    """Every process holds the same weights after training (what DDP promises; checked, not assumed)."""
+    flat = torch.cat([p.detach().flatten().double() for p in model.parameters()])
+    sig = torch.stack([flat.sum(), flat.abs().sum(), (flat * torch.arange(len(flat), dtype=torch.float64,
+                                                                           device=flat.device)).sum()])
+    lo, hi = sig.clone(), sig.clone()
+    dist.all_reduce(lo, op=dist.ReduceOp.MIN)
+    dist.all_reduce(hi, op=dist.ReduceOp.MAX)
+    return bool(torch.equal(lo, hi))
 
 
 def _brief(m: dict | None) -> dict | None:

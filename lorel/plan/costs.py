@@ -1,0 +1,91 @@
+"""What the planner maximises. A cost is a small class: say what it needs from a rollout
+(frames, states) and turn (s0, rollout) into one score per candidate, higher is better.
+
+New costs (goal-image Pixel/LPIPS, ...) subclass ``Cost`` and implement ``bind``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .models import Observation, Rollout, images_to_tensor
+
+
+class Cost:
+    name = "cost"
+    needs_frames = True
+    needs_states = False
+
+    @property
+    def version(self) -> str:
+        return self.name
+
+    def bind(self, s0: Observation):
+        """-> function(Rollout) -> (M,) scores; s0 is the start observation R compares against."""
+        raise NotImplementedError
+
+
+class LorelRewardCost(Cost):
+    """R(s0, s_H, l) of the LOReL classifier; the instruction is encoded once."""
+
+    name = "lorel_reward"
+
+    def __init__(self, scorer, instruction: str, reward_version: str = ""):
+        if not instruction or not instruction.strip():
+            raise ValueError("instruction must not be empty")
+        self.scorer = scorer
+        self.instruction = instruction.strip()
+        self.text_emb = scorer.encode([self.instruction])[0]
+        self._version = reward_version or "reward"
+
+    @property
+    def version(self) -> str:
+        return self._version
+
+    def bind(self, s0: Observation):
+        x0 = images_to_tensor(s0.images, self.scorer.device)
+
+        def score(r: Rollout) -> Tensor:
+            return self.scorer.score(x0, r.frames.to(self.scorer.device), self.text_emb)
+
+        return score
+
+
+class OracleCost(Cost):
+    """The task's true progress from simulator states (an upper bound for diagnostics)."""
+
+    name = "oracle"
+    needs_frames = False
+    needs_states = True
+
+    def __init__(self, task):
+        self.task = task
+
+    @property
+    def version(self) -> str:
+        return f"oracle:{self.task.name}"
+
+    def bind(self, s0: Observation):
+        if s0.qpos is None:
+            raise ValueError("the oracle cost needs the start observation's qpos state")
+        q0 = torch.as_tensor(s0.qpos, dtype=torch.float32)
+
+        def score(r: Rollout) -> Tensor:
+            if r.states is None:
+                raise ValueError("the oracle cost needs simulator states (use the simulator model)")
+            return torch.tensor([self.task.progress(q0.numpy(), s.numpy()) for s in r.states])
+
+        return score
+
+
+class CallableCost(Cost):
+    """Wrap any f(s0 (1, V, 3, H, W), frames (M, V, 3, H, W)) -> (M,), e.g. for tests or notebooks."""
+
+    def __init__(self, fn, name: str = "callable"):
+        self.fn = fn
+        self.name = name
+
+    def bind(self, s0: Observation):
+        x0 = images_to_tensor(s0.images)
+        return lambda r: self.fn(x0, r.frames)

@@ -1,0 +1,157 @@
+"""What the planner rolls candidates through: the learned video model or the true simulator.
+
+A model is bound to the current observation once per plan, giving a function
+actions (M, H, A) -> Rollout; costs say whether they need final frames, final
+simulator states, or both, so the simulator renders only when a cost looks at
+images.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+
+@dataclass
+class Observation:
+    """The current view: images (V, H, W, 3) uint8; for the simulator model and the oracle cost also
+    the full simulator state (LorelTabletopEnv.get_state()) and the qpos vector."""
+
+    images: np.ndarray
+    sim_state: np.ndarray | None = None
+    qpos: np.ndarray | None = None
+
+
+@dataclass
+class Rollout:
+    frames: Tensor | None = None  # (M, V, 3, H, W) float in [0, 1]: the predicted last frame
+    states: Tensor | None = None  # (M, S) float: the last qpos (simulator model only)
+
+
+RolloutFn = Callable[[Tensor], Rollout]
+
+
+class RolloutModel(Protocol):
+    name: str
+    version: str
+    views: int
+    image_size: int
+
+    def bind(self, obs: Observation, need_frames: bool = True, need_states: bool = False) -> RolloutFn: ...
+
+
+def images_to_tensor(images: np.ndarray | Tensor, device="cpu") -> Tensor:
+    """(V, H, W, 3) or (B, V, H, W, 3) uint8 -> float (B, V, 3, H, W) in [0, 1]."""
+    t = torch.as_tensor(np.ascontiguousarray(images)) if isinstance(images, np.ndarray) else images
+    if t.dim() == 4:
+        t = t.unsqueeze(0)
+    if t.dim() != 5 or t.shape[-1] != 3 or t.dtype != torch.uint8:
+        raise ValueError(f"images must be uint8 (V, H, W, 3), got {tuple(t.shape)} {t.dtype}")
+    return t.to(device).permute(0, 1, 4, 2, 3).float().div_(255.0)
+
+
+class LearnedDynamics:
+    """The trained video predictor: context encoded once, candidates rolled in latent space,
+    only the final frame decoded, in chunks so memory stays flat for large M."""
+
+    name = "learned"
+
+    def __init__(self, loaded, device="cpu", chunk: int = 256):
+        self.loaded = loaded
+        self.model = loaded.model.to(device).eval()
+        self.device = torch.device(device)
+        self.version = loaded.version
+        self.views = self.model.cfg.views
+        self.image_size = self.model.cfg.image_size
+        self.action_dim = self.model.cfg.action_dim
+        self.chunk = chunk
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, device="cpu") -> "LearnedDynamics":
+        from ..dynamics import load_dynamics
+
+        return cls(load_dynamics(path, device), device)
+
+    def bind(self, obs: Observation, need_frames: bool = True, need_states: bool = False) -> RolloutFn:
+        if need_states:
+            raise ValueError("the learned dynamics model predicts images only; this cost needs simulator states "
+                             "(use the simulator model)")
+        x = images_to_tensor(obs.images, self.device)
+        if x.shape[1:] != (self.views, 3, self.image_size, self.image_size):
+            raise ValueError(f"dynamics model expects {self.views} view(s) of {self.image_size}x{self.image_size}, "
+                             f"got {x.shape[1]} of {x.shape[3]}x{x.shape[4]}")
+        with torch.no_grad():
+            ctx = self.model.encode(x)
+
+        def rollout(actions: Tensor) -> Rollout:
+            actions = actions.to(self.device)
+            with torch.no_grad():
+                frames = torch.cat([self.model.predict_final(ctx, actions[i:i + self.chunk])
+                                    for i in range(0, actions.shape[0], self.chunk)])
+            return Rollout(frames=frames)
+
+        return rollout
+
+    def rollout_one_by_one(self, obs: Observation) -> RolloutFn:
+        """The naive baseline of the latency benchmark: the same model, one candidate per call."""
+        x = images_to_tensor(obs.images, self.device)
+
+        def rollout(actions: Tensor) -> Rollout:
+            with torch.no_grad():
+                frames = [self.model.predict_final(self.model.encode(x), actions[i:i + 1].to(self.device))
+                          for i in range(actions.shape[0])]
+            return Rollout(frames=torch.cat(frames))
+
+        return rollout
+
+
+class SimulatorModel:
+    """The true simulator as the model (diagnostics): each candidate is rolled from the saved state
+    with rendering off, and only its final frame is rendered."""
+
+    name = "simulator"
+
+    def __init__(self, image_size: int = 64, cameras=("lorel_front",)):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        from ..envs import LorelTabletopEnv
+        from ..envs.tabletop import Renderer
+
+        self.env = LorelTabletopEnv(image_size=image_size, cameras=tuple(cameras), render=False,
+                                    max_episode_steps=10**9)
+        self.renderer = Renderer(self.env.model, image_size, tuple(cameras))
+        self.views = len(cameras)
+        self.image_size = image_size
+        self.action_dim = 5
+        self.version = "mujoco-" + __import__("mujoco").__version__
+
+    def bind(self, obs: Observation, need_frames: bool = True, need_states: bool = False) -> RolloutFn:
+        if obs.sim_state is None:
+            raise ValueError("the simulator model needs the simulator state (Observation.sim_state)")
+        state = np.asarray(obs.sim_state, np.float64)
+
+        def rollout(actions: Tensor) -> Rollout:
+            acts = actions.detach().cpu().numpy()
+            m = acts.shape[0]
+            frames = np.empty((m, self.views, self.image_size, self.image_size, 3), np.uint8) if need_frames else None
+            states = np.empty((m, 15), np.float32) if need_states else None
+            for i in range(m):
+                self.env.set_state(state)
+                for a in acts[i]:
+                    self.env.step(a)
+                if need_frames:
+                    frames[i] = self.renderer.render(self.env.data)
+                if need_states:
+                    states[i] = self.env.qpos_state
+            return Rollout(frames=images_to_tensor(frames) if need_frames else None,
+                           states=torch.from_numpy(states) if need_states else None)
+
+        return rollout
+
+    def close(self):
+        self.renderer.close()
+        self.env.close()

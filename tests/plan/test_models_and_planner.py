@@ -1,0 +1,120 @@
+"""Rollout models against the real environment, costs, and the planner on real tasks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lorel.dynamics import load_dynamics
+from lorel.envs import TASKS, LorelTabletopEnv
+from lorel.plan import (PRESETS, CallableCost, CEMConfig, LearnedDynamics, LorelRewardCost, Observation,
+                        OracleCost, Planner, SimulatorModel, run_task_episode)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    m = SimulatorModel()
+    yield m
+    m.close()
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = LorelTabletopEnv()
+    yield e
+    e.close()
+
+
+def test_simulator_model_reproduces_the_real_environment(sim, env, start_view):
+    img, state, qpos = start_view
+    acts = torch.rand(3, 20, 5, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    r = sim.bind(Observation(img, state, qpos), need_frames=True, need_states=True)(acts)
+    assert r.frames.shape == (3, 1, 3, 64, 64) and r.states.shape == (3, 15)
+    for i in range(3):
+        env.set_state(state)
+        for a in acts[i].numpy():
+            obs, *_ = env.step(a)
+        want = torch.from_numpy(obs["image"]).permute(0, 3, 1, 2).float() / 255
+        assert torch.equal(r.frames[i], want)
+        assert np.array_equal(r.states[i].numpy(), obs["state"])
+    # states only: nothing rendered
+    assert sim.bind(Observation(img, state, qpos), need_frames=False, need_states=True)(acts).frames is None
+
+
+def test_learned_model_rolls_all_candidates_at_once(plan_dynamics_ckpt, start_view):
+    img = start_view[0]
+    dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
+    acts = torch.rand(7, 20, 5, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    r = dyn.bind(Observation(img))(acts)
+    x = torch.from_numpy(img).permute(0, 3, 1, 2).float().div(255).unsqueeze(0)
+    model = load_dynamics(plan_dynamics_ckpt).model
+    with torch.no_grad():
+        want = model(x.expand(7, -1, -1, -1, -1), acts)[:, -1]
+    assert torch.allclose(r.frames, want, atol=1e-5)
+    dyn.chunk = 3  # chunking changes memory use, not the answer
+    assert torch.allclose(dyn.bind(Observation(img))(acts).frames, r.frames, atol=1e-6)
+    naive = dyn.rollout_one_by_one(Observation(img))(acts)
+    assert torch.allclose(naive.frames, r.frames, atol=1e-5)
+    with pytest.raises(ValueError, match="needs simulator states"):
+        dyn.bind(Observation(img), need_states=True)
+    with pytest.raises(ValueError, match="1 view"):
+        dyn.bind(Observation(np.zeros((2, 64, 64, 3), np.uint8)))
+
+
+@pytest.mark.parametrize("task", ["turn_faucet_left", "move_black_mug_right"])
+def test_oracle_planning_through_the_simulator_solves_tasks(sim, env, task):
+    planner = Planner(sim, OracleCost(TASKS[task]), CEMConfig(samples=30))
+    res = run_task_episode(env, TASKS[task], planner, seed=11)
+    assert res.success, res.to_dict()
+    assert res.plans == 1 and res.steps == res.success_step <= 20
+    assert res.frames.shape[0] == res.steps + 1
+
+
+def test_planning_is_deterministic_given_a_seed(sim, start_view):
+    img, state, qpos = start_view
+    planner = Planner(sim, OracleCost(TASKS["open_drawer"]), CEMConfig(samples=12, iterations=2))
+    obs = Observation(img, state, qpos)
+    a = planner.plan(obs, seed=5, with_frame=False)
+    b = planner.plan(obs, seed=5, with_frame=False)
+    c = planner.plan(obs, seed=6, with_frame=False)
+    assert np.array_equal(a.actions, b.actions) and a.score == b.score
+    assert not np.array_equal(a.actions, c.actions)
+
+
+def test_reward_cost_scores_the_returned_plan(plan_dynamics_ckpt, plan_scorer, start_view):
+    img = start_view[0]
+    dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
+    cost = LorelRewardCost(plan_scorer, "open drawer", "tiny")
+    planner = Planner(dyn, cost, CEMConfig(samples=16, iterations=2))
+    res = planner.plan(Observation(img), seed=0)
+    assert res.actions.shape == (20, 5) and np.abs(res.actions).max() <= 1
+    assert 0.0 <= res.score <= 1.0
+    assert res.final_frame.shape == (1, 64, 64, 3) and res.final_frame.dtype == np.uint8
+    # the reported score is R(s0, model's final frame for the returned actions, instruction)
+    frames = dyn.bind(Observation(img))(torch.from_numpy(res.actions)[None]).frames
+    emb = plan_scorer.encode(["open drawer"])[0]
+    again = plan_scorer.score(img[None], frames, emb)
+    assert abs(float(again[0]) - res.score) < 1e-5
+    assert res.versions == {"model": f"learned:{dyn.version}", "cost": "tiny"}
+    with pytest.raises(ValueError, match="instruction must not be empty"):
+        LorelRewardCost(plan_scorer, "  ")
+
+
+def test_robot_preset_replans_every_five_steps_with_s0_fixed(plan_dynamics_ckpt, env):
+    seen = []
+
+    def record(s0, frames):
+        seen.append(s0.clone())
+        return frames.mean(dim=(1, 2, 3, 4))
+
+    dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
+    cfg = PRESETS["robot"].with_options(samples=8)
+    planner = Planner(dyn, CallableCost(record), cfg)
+    never = type(TASKS["open_drawer"])("never", "x", TASKS["open_drawer"].start, lambda s0, s: False,
+                                       TASKS["open_drawer"].goal)
+    res = run_task_episode(env, never, planner, seed=2)
+    assert res.steps == 30 and res.plans == 6 and not res.success
+    assert len(seen) == 6 * cfg.iterations
+    first = torch.from_numpy(res.frames[0]).permute(0, 3, 1, 2).float().div(255)
+    assert all(torch.equal(s[0], first) for s in seen)
