@@ -26,6 +26,7 @@ ROUTE_MODULES = [
     "app.routes.admin",
     "app.routes.exports",
     # >>> planner endpoint (POST /api/plan) goes here: add the line "app.routes.plan", <<<
+    "app.routes.plan",
     "app.routes.pages",
 ]
 

@@ -112,7 +112,7 @@ def load_plan_models(settings) -> PlanModels:
         try:
             from lorel.reward import load_reward
 
-            pm.reward = load_reward(settings.reward_checkpoint, device=device)
+            pm.reward = load_reward(settings.reward_checkpoint, device=device, cache_dir=settings.cache_dir)
             pm.reward_version = _reward_version(pm.reward.config)
         except (ValueError, OSError, ImportError) as exc:
             pm.problems.append(f"reward model {settings.reward_checkpoint} could not be loaded ({exc}); "

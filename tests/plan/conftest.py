@@ -61,9 +61,15 @@ def start_view():
     return obs["image"], state, info["state"]
 
 
-def png_b64(img: np.ndarray, fmt: str = "PNG") -> str:
+def _png_b64(img: np.ndarray, fmt: str = "PNG") -> str:
     from PIL import Image
 
     buf = io.BytesIO()
     Image.fromarray(img).save(buf, format=fmt)
     return base64.b64encode(buf.getvalue()).decode()
+
+
+@pytest.fixture(scope="session")
+def png_b64():
+    """A function (H, W, 3) uint8 [, "PNG"/"JPEG"] -> base64 string of the encoded image."""
+    return _png_b64
