@@ -1,0 +1,80 @@
+"""The closed-loop client against a real uvicorn on loopback: simulator <-> HTTP <-> planner."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(plan_dynamics_ckpt, plan_reward_run, plan_text_cache, tmp_path_factory):
+    data = tmp_path_factory.mktemp("uvicorn")
+    port = _free_port()
+    env = dict(os.environ, LOREL_DATA_DIR=str(data), LOREL_MIGRATE_ON_START="true", OMP_NUM_THREADS="1",
+               LOREL_DYNAMICS_CHECKPOINT=str(plan_dynamics_ckpt), LOREL_REWARD_CHECKPOINT=str(plan_reward_run),
+               LOREL_CACHE_DIR=str(plan_text_cache))
+    log = open(data / "server.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory", "--host",
+                             "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+                            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 180
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"uvicorn exited: {(data / 'server.log').read_text()[-2000:]}")
+            try:
+                if httpx.get(f"{url}/openapi.json", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.time() > deadline:
+                raise RuntimeError("uvicorn did not start in 180 s")
+            time.sleep(0.5)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        log.close()
+
+
+def test_closed_loop_client_runs_an_episode_over_http(server):
+    cmd = [sys.executable, str(ROOT / "scripts" / "plan_client.py"), "--url", server, "--task", "open_drawer",
+           "--preset", "robot", "--samples", "8", "--iterations", "2", "--episode-steps", "10", "--seed", "1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT,
+                          env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
+    ep, summary = lines[0], lines[-1]
+    assert ep["task"] == "open_drawer" and 1 <= ep["steps"] <= 10
+    # robot preset: 5 actions per plan, so 10 steps take 2 plans unless the task succeeded in the first 5
+    assert ep["plans"] == (1 if ep["success"] and ep["success_step"] <= 5 else 2)
+    assert ep["models"]["dynamics"].startswith("LatentRecurrentPredictor")
+    assert all(c["round_trip_s"] > 0 for c in ep["plan_calls"])
+    assert summary["episodes"] == 1
+
+
+def test_client_reports_service_errors(server):
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "plan_client.py"), "--url", server + "/nope",
+                           "--episode-steps", "1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode != 0
+    assert "404" in proc.stderr
