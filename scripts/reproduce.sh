@@ -2,15 +2,17 @@
 # The whole chain, collection to tables: scripts/reproduce.sh --scale small|paper [--out DIR]
 #
 #   small  fits about 2 hours of background running on a 2-core CPU:
-#          2,000 episodes; reward 3,000 steps (x4: LOReL, -PM, two ablations);
-#          dynamics 3,000 steps; LCBC/LCRL 2,000 steps each; 10 trials per task per seed, 2 seeds
-#          (the true-simulator planners 5). Results are copied to results/small/.
+#          2,000 episodes; LOReL reward 1,500 steps, the -PM and two ablation rewards 800 each;
+#          dynamics 1,200 steps; LCBC/LCRL 800 steps each (two trainings at a time, one thread each);
+#          8 trials per task per seed, 2 seeds (true-simulator planners 4; rephrasings 4 per category).
+#          Results are copied to results/small/.
 #   paper  the paper's sizes, for a GPU machine: 50,000 episodes, reward 400k steps at lr 1e-5,
 #          dynamics 300k steps, 3 seeds x 100 trials.
 #
 # Every stage resumes after an interruption: collection skips finished episodes, training
 # continues its last checkpoint (--resume), evaluation skips trials already in trials.jsonl;
-# finished stages are marked in $OUT/.done and skipped. Each stage's time goes to stage_times.txt.
+# finished stages are marked in $OUT/.done and skipped. Each stage's time goes to stage_times.txt,
+# each training's output to $OUT/<stage>.log.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -20,7 +22,7 @@ while [ $# -gt 0 ]; do
   case "$1" in
     --scale) SCALE=$2; shift 2 ;;
     --out) OUT=$2; shift 2 ;;
-    -h|--help) sed -n 2,15p "$0"; exit 0 ;;
+    -h|--help) sed -n 2,16p "$0"; exit 0 ;;
     *) echo "reproduce.sh: unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -28,21 +30,24 @@ OUT=${OUT:-runs/reproduce-$SCALE}
 LOREL=${LOREL:-.venv/bin/lorel}
 PY=${PY:-.venv/bin/python}
 WORKERS=${WORKERS:-$(nproc)}
-THREADS=${THREADS:-$(nproc)}
+# Trainings run two at a time; each gets half the cores.
+THREADS=${THREADS:-$(( $(nproc) > 1 ? $(nproc) / 2 : 1 ))}
 
 case "$SCALE" in
   small)
-    EPISODES=2000; SEED=0
-    REWARD_ARGS="--steps 3000 --eval-every 250"
-    DYN_ARGS="--steps 3000"
-    BL_ARGS="--steps 2000"
-    EVAL_ARGS="--trials 10 --seeds 2 --sim-trials-factor 0.5"
+    EPISODES=2000
+    REWARD_ARGS="--steps 1500 --eval-every 150 --lr 1e-3 --max-minutes 40"
+    ABL_ARGS="--steps 800 --eval-every 100 --lr 1e-3 --max-minutes 20"
+    DYN_ARGS="--steps 1200 --eval-every 300 --ckpt-every 300 --max-minutes 40"
+    BL_ARGS="--steps 800 --lr 1e-4 --eval-every 200 --ckpt-every 200 --max-minutes 15"
+    EVAL_ARGS="--trials 8 --seeds 2 --sim-trials-factor 0.5 --gen-trials 4"
     ;;
   paper)
-    EPISODES=50000; SEED=0
+    EPISODES=50000
     REWARD_ARGS="--steps 400000 --lr 1e-5 --eval-every 5000"
-    DYN_ARGS="--steps 300000"
-    BL_ARGS="--steps 400000 --lr 1e-5"
+    ABL_ARGS=$REWARD_ARGS
+    DYN_ARGS="--steps 300000 --eval-every 5000 --ckpt-every 5000"
+    BL_ARGS="--steps 400000 --lr 1e-5 --eval-every 5000 --ckpt-every 5000"
     EVAL_ARGS="--trials 100 --seeds 3"
     ;;
   *) echo "reproduce.sh: --scale must be small or paper" >&2; exit 2 ;;
@@ -54,43 +59,70 @@ EPS=$OUT/episodes
 SNAP=$OUT/snapshot
 CK=$OUT/checkpoints
 
-stage() {
+stage() {  # name, then a function or command
   local name=$1; shift
-  if [ -f "$OUT/.done/$name" ]; then echo "== $name: done before, skipped"; return; fi
-  echo "== $name: $*"
+  if [ -f "$OUT/.done/$name" ]; then echo "== $name: done before, skipped"; return 0; fi
+  echo "== $name: started $(date -u +%H:%M:%S)"
   local t0; t0=$(date +%s)
-  "$@"
+  if ! "$@"; then echo "== $name: FAILED (see $OUT/$name.log)"; return 1; fi
   local dt=$(( $(date +%s) - t0 ))
   echo "$name ${dt}s" >> "$OUT/stage_times.txt"
   touch "$OUT/.done/$name"
   echo "== $name: ${dt}s"
 }
 
+both() {  # two stages side by side (one per core pair); fails if either fails
+  local rc=0
+  stage "$1" "$1" & local a=$!
+  stage "$2" "$2" & local b=$!
+  wait $a || rc=1
+  wait $b || rc=1
+  return $rc
+}
+
+collect() { $LOREL collect --episodes $EPISODES --workers "$WORKERS" --seed 0 --out "$EPS"; }
 snapshot() {
   # A half-written snapshot never has a manifest; start such a folder over.
   [ -f "$SNAP/manifest.json" ] || rm -rf "$SNAP"
   $LOREL snapshot --episodes "$EPS" --out "$SNAP" > "$OUT/snapshot.json"
 }
-
-reward() {  # name, extra flags
-  local name=$1; shift
-  $LOREL reward train --snapshot "$SNAP" --out "$CK/$name" --threads "$THREADS" --resume $REWARD_ARGS "$@"
+train_reward() {  # run name, step flags, extra flags
+  local name=$1 args=$2; shift 2
+  $LOREL reward train --snapshot "$SNAP" --out "$CK/$name" --threads "$THREADS" --resume --quiet $args "$@" \
+    > "$OUT/$name.log" 2>&1
+}
+reward() { train_reward reward "$REWARD_ARGS"; }
+reward_pm() { train_reward reward_pm "$ABL_ARGS" --no-pretrained-lm; }
+reward_no_flipped() { train_reward reward_no_flipped "$ABL_ARGS" --no-flipped-negatives; }
+reward_no_diff() { train_reward reward_no_diff "$ABL_ARGS" --no-different-negatives; }
+dynamics() {
+  $LOREL dynamics train --snapshot "$SNAP" --out "$CK/dynamics" --threads "$THREADS" --resume --no-progress \
+    $DYN_ARGS > "$OUT/dynamics.log" 2>&1
+}
+lcbc() {
+  $LOREL baselines train-lcbc --snapshot "$SNAP" --out "$CK/lcbc" --threads "$THREADS" --resume --no-progress \
+    $BL_ARGS > "$OUT/lcbc.log" 2>&1
+}
+lcrl() {
+  $LOREL baselines train-lcrl --snapshot "$SNAP" --out "$CK/lcrl" --threads "$THREADS" --resume --no-progress \
+    $BL_ARGS > "$OUT/lcrl.log" 2>&1
+}
+reward_report() { $LOREL reward report --checkpoint "$CK/reward" --out "$OUT/reward_report" --quiet > "$OUT/reward_report.log" 2>&1; }
+dynamics_report() { $LOREL dynamics report --checkpoint "$CK/dynamics" --out "$OUT/dynamics_report" > "$OUT/dynamics_report.log" 2>&1; }
+evaluate() {
+  $LOREL evaluate --experiment all --out "$OUT/eval" --workers "$WORKERS" $EVAL_ARGS \
+    --reward "$CK/reward" --reward-pm "$CK/reward_pm" --reward-no-flipped "$CK/reward_no_flipped" \
+    --reward-no-diff "$CK/reward_no_diff" --dynamics "$CK/dynamics" --lcbc "$CK/lcbc" --lcrl "$CK/lcrl"
 }
 
-stage collect      $LOREL collect --episodes $EPISODES --workers "$WORKERS" --seed $SEED --out "$EPS"
-stage snapshot     snapshot
-stage reward       reward reward
-stage dynamics     $LOREL dynamics train --snapshot "$SNAP" --out "$CK/dynamics" --threads "$THREADS" --resume $DYN_ARGS
-stage reward_pm    reward reward_pm --no-pretrained-lm
-stage reward_no_flipped reward reward_no_flipped --no-flipped-negatives
-stage reward_no_diff    reward reward_no_diff --no-different-negatives
-stage lcbc         $LOREL baselines train-lcbc --snapshot "$SNAP" --out "$CK/lcbc" --threads "$THREADS" --resume $BL_ARGS
-stage lcrl         $LOREL baselines train-lcrl --snapshot "$SNAP" --out "$CK/lcrl" --threads "$THREADS" --resume $BL_ARGS
-stage reward_report   $LOREL reward report --checkpoint "$CK/reward" --out "$OUT/reward_report"
-stage dynamics_report $LOREL dynamics report --checkpoint "$CK/dynamics" --out "$OUT/dynamics_report"
-stage evaluate     $LOREL evaluate --experiment all --out "$OUT/eval" --workers "$WORKERS" $EVAL_ARGS \
-                     --reward "$CK/reward" --reward-pm "$CK/reward_pm" --reward-no-flipped "$CK/reward_no_flipped" \
-                     --reward-no-diff "$CK/reward_no_diff" --dynamics "$CK/dynamics" --lcbc "$CK/lcbc" --lcrl "$CK/lcrl"
+stage collect collect
+stage snapshot snapshot
+both reward dynamics
+both reward_pm reward_no_flipped
+both reward_no_diff lcbc
+both lcrl reward_report
+stage dynamics_report dynamics_report
+stage evaluate evaluate
 
 if [ "$SCALE" = small ]; then
   $PY scripts/collect_results.py --run "$OUT" --dest results/small --scale "$SCALE"

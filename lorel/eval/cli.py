@@ -20,7 +20,8 @@ def _evaluate(args) -> int:
     exps = ("main", "generalisation", "ablations") if args.experiment == "all" else (args.experiment,)
     cfg = EvalConfig(out=args.out, checkpoints=ck, trials=args.trials, seeds=args.seeds, workers=args.workers,
                      experiments=exps, methods=tuple(args.methods) if args.methods else None, cem=cem,
-                     replan_every=args.replan_every, sim_trials_factor=args.sim_trials_factor)
+                     replan_every=args.replan_every, sim_trials_factor=args.sim_trials_factor,
+                     generalisation_trials=args.gen_trials)
     summary = evaluate(cfg)
     for name in exps:
         print(summary[name]["markdown"])
@@ -43,6 +44,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lpips-weights", help="folder with alexnet*.pth and alex.pth (LPIPS baseline)")
     p.add_argument("--methods", nargs="+", help="restrict the main table to these methods")
     p.add_argument("--trials", type=int, default=10, help="trials per task per seed")
+    p.add_argument("--gen-trials", type=int, help="trials per task, category and seed in the generalisation "
+                   "experiment (default: --trials)")
     p.add_argument("--seeds", type=int, default=2)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--cem", help='planner options as JSON, e.g. \'{"samples": 200, "iterations": 3}\'')

@@ -45,6 +45,7 @@ class EvalConfig:
     cem: dict = field(default_factory=dict)
     replan_every: int | None = None
     sim_trials_factor: float = 1.0  # fewer trials for the slow true-simulator methods if < 1
+    generalisation_trials: int | None = None  # per task, category and seed (default: trials)
 
 
 def _exists(p) -> bool:
@@ -121,7 +122,8 @@ def plan_experiments(cfg: EvalConfig) -> tuple[dict[str, list[TrialSpec]], dict[
             if _exists(reward) and _exists(ck.dynamics):
                 spec = MethodSpec(name, "planner", dict(model="learned", cost="lorel", reward=reward,
                                                         dynamics=ck.dynamics, **plan))
-                rows += _trials("generalisation", spec, cfg, reph, categories=CATEGORIES)
+                factor = (cfg.generalisation_trials or cfg.trials) / cfg.trials
+                rows += _trials("generalisation", spec, cfg, reph, categories=CATEGORIES, factor=factor)
             else:
                 skipped[f"generalisation/{name}"] = "needs its reward checkpoint and the dynamics checkpoint"
         experiments["generalisation"] = rows
