@@ -65,17 +65,32 @@ def _serve(args) -> int:
         ensure_demo(store, episodes=args.demo_episodes, procedural_labels=args.procedural_labels,
                     workers=args.collect_workers)
     links = sign_in_links(store, demo=args.demo)
-    store.dispose()
-    print("", flush=True)
-    for title, url in links:
-        print(f"  {title:<22} {url}", flush=True)
-    print(f"  {'API docs':<22} {settings.base_url()}/docs\n", flush=True)
-    # The worker processes build the app from LOREL_* variables, so pass on what the command line chose.
-    os.environ["LOREL_DATABASE_URL"] = settings.database_url
-    os.environ["LOREL_DATA_DIR"] = str(settings.data_dir)
-    os.environ["LOREL_HOST"], os.environ["LOREL_PORT"] = settings.host, str(settings.port)
-    uvicorn.run("app.main:create_app", factory=True, host=settings.host, port=settings.port,
-                workers=args.workers, log_level=args.log_level, timeout_graceful_shutdown=5)
+    banner = "\n" + "".join(f"  {title:<22} {url}\n" for title, url in links) + \
+        f"  {'API docs':<22} {settings.base_url()}/docs\n"
+    if args.workers > 1:
+        store.dispose()
+        print(banner, flush=True)
+        # Worker processes build the app from LOREL_* variables, so pass on what the command line chose.
+        os.environ["LOREL_DATABASE_URL"] = settings.database_url
+        os.environ["LOREL_DATA_DIR"] = str(settings.data_dir)
+        os.environ["LOREL_HOST"], os.environ["LOREL_PORT"] = settings.host, str(settings.port)
+        uvicorn.run("app.main:create_app", factory=True, host=settings.host, port=settings.port,
+                    workers=args.workers, log_level=args.log_level, timeout_graceful_shutdown=5)
+        return 0
+    from .main import create_app
+
+    class _Server(uvicorn.Server):
+        async def startup(self, sockets=None):
+            await super().startup(sockets)
+            if self.started:  # the links last, where the eye lands once the server is up
+                print(banner, flush=True)
+
+    config = uvicorn.Config(create_app(settings, store), host=settings.host, port=settings.port,
+                            log_level=args.log_level, timeout_graceful_shutdown=5)
+    try:
+        _Server(config).run()
+    finally:
+        store.dispose()
     return 0
 
 
@@ -245,11 +260,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("db", help="database schema: upgrade, current, downgrade")
-    _common(p)
     dsub = p.add_subparsers(dest="db_command", required=True)
-    dsub.add_parser("upgrade", help="apply all migrations (creates the SQLite file if needed)")
-    dsub.add_parser("current", help="print the schema revision")
+    _common(dsub.add_parser("upgrade", help="apply all migrations (creates the SQLite file if needed)"))
+    _common(dsub.add_parser("current", help="print the schema revision"))
     d = dsub.add_parser("downgrade", help="revert to a revision (base = empty)")
+    _common(d)
     d.add_argument("revision")
     d.add_argument("--yes", action="store_true")
     p.set_defaults(func=_db)
@@ -276,15 +291,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_export)
 
     p = sub.add_parser("users", help="annotators and admins: add, link (new sign-in link), list")
-    _common(p)
     usub = p.add_subparsers(dest="users_command", required=True)
-    u = usub.add_parser("add")
+    u = usub.add_parser("add", help="a new annotator (or --admin); prints its sign-in link once")
+    _common(u)
     u.add_argument("name")
     u.add_argument("--admin", action="store_true")
     u = usub.add_parser("link", help="a new sign-in link (tokens are stored hashed, old ones cannot be shown)")
+    _common(u)
     u.add_argument("name")
     u.add_argument("--revoke-old", action="store_true")
-    usub.add_parser("list")
+    _common(usub.add_parser("list"))
     p.set_defaults(func=_users)
 
     p = sub.add_parser("studies", help="create a crowd study link (MTurk / Prolific)")

@@ -17,7 +17,7 @@ from lorel.data.episode import EpisodeFileError, EpisodeReader, file_sha256
 from lorel.data.labels import DO_NOTHING
 
 from .db import Store
-from .media import write_sheet
+from .media import cache_path, write_sheet
 from .models import Annotation, Dataset, Episode
 from .users import procedural_annotator
 
@@ -72,6 +72,24 @@ def _read(path: Path, cache_dir: Path) -> tuple[dict, str]:
         meta.get("procedural_label")
 
 
+_ROW_FIELDS = ("cameras", "num_frames", "num_steps", "fps", "frame_height", "frame_width", "source", "meta")
+
+
+def _known(store: Store, path: Path, cache_dir: Path) -> tuple[dict, str | None] | None:
+    """The catalogue row of an identical file (same sha256) already read in full, if its frame sheet is cached:
+    the same file ingested into another dataset need not be decoded again."""
+    digest = file_sha256(path)
+    if not cache_path(cache_dir, digest).is_file():
+        return None
+    with store.reading() as s:
+        row = s.execute(select(*[getattr(Episode, f) for f in _ROW_FIELDS])
+                        .where(Episode.content_hash == digest).limit(1)).first()
+    if row is None:
+        return None
+    out = dict(row._asdict(), path=str(path.resolve()), content_hash=digest)
+    return out, out["meta"].get("procedural_label")
+
+
 def ingest_folder(store: Store, folder: str | Path, *, dataset: str | None = None, procedural_labels: bool = False,
                   open_for_labelling: bool = True, description: str = "", progress: bool = True) -> IngestReport:
     folder = Path(folder)
@@ -108,7 +126,7 @@ def ingest_folder(store: Store, folder: str | Path, *, dataset: str | None = Non
                     batch.append((key, None, _label_of(path, rep)))
                 continue
             try:
-                row, label = _read(path, cache)
+                row, label = _known(store, path, cache) or _read(path, cache)
             except (EpisodeFileError, OSError) as exc:
                 rep.problems.append(str(exc) if isinstance(exc, EpisodeFileError) else f"{path}: {exc}")
                 continue

@@ -22,13 +22,14 @@ caught that). Service nodes are assumed to have synchronised clocks.
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import unicodedata
 from dataclasses import dataclass
 
-from sqlalchemy import and_, exists, func, select
+from sqlalchemy import and_, bindparam, exists, func, select
 from sqlalchemy.orm import Session
 
-from .models import Annotation, Annotator, Assignment, Dataset, Episode, Study, utcnow
+from .models import Annotation, Annotator, Assignment, Dataset, Episode, Study, UTCDateTime, utcnow
 
 
 class QueueError(Exception):
@@ -62,24 +63,53 @@ class Task:
     resumed: bool  # an unexpired lease the annotator already held (page reload, second tab)
 
 
-def _lock_annotator(s: Session, annotator_id: int) -> None:
-    s.execute(select(Annotator.id).where(Annotator.id == annotator_id).with_for_update())
+# Statements are built once with bind parameters: building SQLAlchemy expressions per call cost more than
+# running them (profiled with benchmarks/load_service.py).
+_ME, _NOW, _TARGET = bindparam("me"), bindparam("now", type_=UTCDateTime()), bindparam("target")
+
+_LOCK_ANNOTATOR = select(Annotator.id).where(Annotator.id == bindparam("me")).with_for_update()
+_LOCK_EPISODE = (select(Episode).where(Episode.id == bindparam("ep")).with_for_update()
+                 .execution_options(populate_existing=True))
 
 
-def _lock_episode(s: Session, episode_id: int) -> Episode | None:
-    return s.scalar(select(Episode).where(Episode.id == episode_id).with_for_update()
-                    .execution_options(populate_existing=True))
-
-
-def _live_leases_of_others(episode_id, annotator_id: int, now: dt.datetime):
+def _live_leases_of_others(episode_id):
     return (select(func.count(Assignment.id))
-            .where(Assignment.episode_id == episode_id, Assignment.annotator_id != annotator_id,
-                   Assignment.state == "leased", Assignment.lease_expires_at > now)
+            .where(Assignment.episode_id == episode_id, Assignment.annotator_id != _ME,
+                   Assignment.state == "leased", Assignment.lease_expires_at > _NOW)
             .scalar_subquery())
 
 
-def _labelled_by(annotator_id: int):
-    return exists().where(Annotation.episode_id == Episode.id, Annotation.annotator_id == annotator_id)
+_LABELLED_BY_ME = exists().where(Annotation.episode_id == Episode.id, Annotation.annotator_id == _ME)
+_LIVE_OTHERS = select(_live_leases_of_others(bindparam("ep")))
+_MY_ROW = select(Assignment).where(Assignment.episode_id == bindparam("ep"), Assignment.annotator_id == _ME)
+_MY_ANNOTATION = select(Annotation).where(Annotation.episode_id == bindparam("ep"), Annotation.annotator_id == _ME)
+_NEEDS_LABELS = (Dataset.open_for_labelling.is_(True), Episode.human_labels < _TARGET, ~_LABELLED_BY_ME)
+
+
+@functools.cache
+def _statements(by_dataset: bool) -> dict:
+    in_ds = (Episode.dataset_id == bindparam("ds"),) if by_dataset else ()
+    live = (select(Assignment).join(Episode, Episode.id == Assignment.episode_id)
+            .where(Assignment.annotator_id == _ME, Assignment.state == "leased", Assignment.lease_expires_at > _NOW,
+                   *in_ds).order_by(Assignment.id).limit(1))
+    # Finish episodes that already have labels first, so complete pairs appear early.
+    candidate = (select(Episode).join(Dataset, Dataset.id == Episode.dataset_id)
+                 .where(*_NEEDS_LABELS, Episode.human_labels + _live_leases_of_others(Episode.id) < _TARGET,
+                        Episode.id.not_in(bindparam("tried", expanding=True)), *in_ds)
+                 .order_by(Episode.human_labels.desc(), Episode.id).limit(1)
+                 .with_for_update(of=Episode, skip_locked=True).execution_options(populate_existing=True))
+    # Progress ignores leases: "episodes that still need labels and that you have not labelled".
+    available = (select(func.count(Episode.id)).join(Dataset, Dataset.id == Episode.dataset_id)
+                 .where(*_NEEDS_LABELS, *in_ds))
+    return {"live": live, "candidate": candidate, "available": available}
+
+
+def _lock_annotator(s: Session, annotator_id: int) -> None:
+    s.execute(_LOCK_ANNOTATOR, {"me": annotator_id})
+
+
+def _lock_episode(s: Session, episode_id: int) -> Episode | None:
+    return s.scalar(_LOCK_EPISODE, {"ep": episode_id})
 
 
 def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: float,
@@ -88,38 +118,26 @@ def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: f
     """The annotator's live lease if any, else a new lease on an episode that still needs labels; None if none."""
     fixed = now
     me = annotator.id
+    st = _statements(dataset_id is not None)
     _lock_annotator(s, me)
     now = fixed or utcnow()  # read the clock after each lock wait, so lease checks follow the lock order
-    live = (select(Assignment).join(Episode, Episode.id == Assignment.episode_id)
-            .where(Assignment.annotator_id == me, Assignment.state == "leased", Assignment.lease_expires_at > now))
-    if dataset_id is not None:
-        live = live.where(Episode.dataset_id == dataset_id)
-    a = s.scalar(live.order_by(Assignment.id).limit(1))
+    params = {"me": me, "now": now, "target": target, "ds": dataset_id}
+    a = s.scalar(st["live"], params)
     if a is not None:
         return Task(a, s.get(Episode, a.episode_id), resumed=True)
 
     tried: list[int] = []
     while True:
-        q = (select(Episode).join(Dataset, Dataset.id == Episode.dataset_id)
-             .where(Dataset.open_for_labelling.is_(True), Episode.human_labels < target, ~_labelled_by(me),
-                    Episode.human_labels + _live_leases_of_others(Episode.id, me, now) < target))
-        if dataset_id is not None:
-            q = q.where(Episode.dataset_id == dataset_id)
-        if tried:
-            q = q.where(Episode.id.not_in(tried))
-        # Finish episodes that already have labels first, so complete pairs appear early.
-        q = (q.order_by(Episode.human_labels.desc(), Episode.id).limit(1)
-             .with_for_update(of=Episode, skip_locked=True).execution_options(populate_existing=True))
-        ep = s.scalar(q)
+        ep = s.scalar(st["candidate"], {**params, "tried": tried})
         if ep is None:
             return None
         # The search ran on the statement's snapshot; recount now that the row is ours.
         now = fixed or utcnow()
-        taken = ep.human_labels + s.scalar(select(_live_leases_of_others(ep.id, me, now)))
+        taken = ep.human_labels + s.scalar(_LIVE_OTHERS, {"ep": ep.id, "me": me, "now": now})
         if taken >= target:
             tried.append(ep.id)
             continue
-        a = s.scalar(select(Assignment).where(Assignment.episode_id == ep.id, Assignment.annotator_id == me))
+        a = s.scalar(_MY_ROW, {"ep": ep.id, "me": me})
         expires = now + dt.timedelta(seconds=lease_seconds)
         if a is None:
             a = Assignment(episode_id=ep.id, annotator_id=me, state="leased", leased_at=now, lease_expires_at=expires)
@@ -165,7 +183,7 @@ def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, d
     # The clock is read once both locks are held: whoever held the episode before us has committed, so
     # "my lease is still live" and "others took my slot" cannot both be true.
     now = now or utcnow()
-    existing = s.scalar(select(Annotation).where(Annotation.episode_id == ep.id, Annotation.annotator_id == me))
+    existing = s.scalar(_MY_ANNOTATION, {"ep": ep.id, "me": me})
     if existing is not None:
         if (existing.text, existing.did_nothing, existing.cant_tell) == (text, did_nothing, cant_tell):
             return existing, False
@@ -173,7 +191,7 @@ def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, d
     if a.state != "leased":
         raise Conflict(f"assignment {assignment_id} is {a.state}; take the next episode")
     if a.lease_expires_at <= now:
-        others = s.scalar(select(_live_leases_of_others(ep.id, me, now)))
+        others = s.scalar(_LIVE_OTHERS, {"ep": ep.id, "me": me, "now": now})
         if ep.human_labels + others >= target:
             raise Conflict(f"your lease on episode {ep.id} expired and others took its place; "
                            f"please take the next episode")
@@ -197,23 +215,23 @@ class Progress:
     completion_code: str | None  # shown once done >= goal
 
 
+_DONE = select(func.count(Annotation.id)).where(Annotation.annotator_id == _ME, Annotation.source == "human")
+_DONE_IN_STUDY = (_DONE.join(Assignment, Assignment.id == Annotation.assignment_id)
+                  .where(Assignment.study_id == bindparam("study")))
+
+
 def progress(s: Session, annotator: Annotator, *, target: int, dataset_id: int | None = None,
-             study: Study | None = None, now: dt.datetime | None = None) -> Progress:
-    now = now or utcnow()
+             study: Study | None = None) -> Progress:
     me = annotator.id
-    done_q = select(func.count(Annotation.id)).where(Annotation.annotator_id == me, Annotation.source == "human")
     if study is not None:
-        done_q = done_q.join(Assignment, Assignment.id == Annotation.assignment_id).where(
-            Assignment.study_id == study.id)
-    done = s.scalar(done_q)
-    avail_q = (select(func.count(Episode.id)).join(Dataset, Dataset.id == Episode.dataset_id)
-               .where(Dataset.open_for_labelling.is_(True), Episode.human_labels < target, ~_labelled_by(me),
-                      Episode.human_labels + _live_leases_of_others(Episode.id, me, now) < target))
-    if dataset_id is not None:
-        avail_q = avail_q.where(Episode.dataset_id == dataset_id)
+        done = s.scalar(_DONE_IN_STUDY, {"me": me, "study": study.id})
+    else:
+        done = s.scalar(_DONE, {"me": me})
+    available = s.scalar(_statements(dataset_id is not None)["available"],
+                         {"me": me, "target": target, "ds": dataset_id})
     goal = study.episodes_per_worker if study is not None else None
     code = study.completion_code if study is not None and done >= goal else None
-    return Progress(done=done, goal=goal, available=s.scalar(avail_q), completion_code=code)
+    return Progress(done=done, goal=goal, available=available, completion_code=code)
 
 
 def episode_counts(s: Session, dataset_id: int, target: int) -> dict:

@@ -1,0 +1,149 @@
+"""The service's `lorel` subcommands: db, ingest, users, export, studies (both backends), and `lorel serve --demo`
+as a real process on a fresh data dir."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from lorel.cli import main
+from lorel.data.snapshot import Snapshot
+
+from .conftest import free_port
+
+LOREL = str(Path(sys.executable).with_name("lorel"))  # the installed console script, as a user runs it
+
+
+def run(capsys, *argv) -> tuple[int, str, str]:
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_cli_store_commands(capsys, tmp_path, small_episode_dir, db_url):
+    from app.db import downgrade
+
+    downgrade(db_url, "base")  # start from an empty database, as a new deployment would
+    common = ["--data-dir", str(tmp_path / "data"), "--database-url", db_url]
+
+    rc, out, err = run(capsys, "ingest", str(small_episode_dir), *common)
+    assert rc == 2 and "lorel db upgrade" in err
+    rc, out, _ = run(capsys, "db", "upgrade", *common)
+    assert rc == 0 and "revision 0001" in out
+    rc, out, _ = run(capsys, "db", "current", *common)
+    assert "revision 0001" in out
+
+    bad = tmp_path / "bad"
+    shutil.copytree(small_episode_dir, bad)
+    (bad / "broken.mcap").write_bytes(b"\x89MCAP0\r\n truncated")
+    rc, out, err = run(capsys, "ingest", str(bad), "--dataset", "sim", "--procedural-labels", *common)
+    rep = json.loads(out)
+    assert rc == 0 and (rep["added"], rep["procedural_labels_added"]) == (8, 8)
+    assert "skipped:" in err and "broken.mcap" in err
+    rc, out, _ = run(capsys, "ingest", str(bad), "--dataset", "sim", "--procedural-labels", *common)
+    assert (json.loads(out)["added"], json.loads(out)["already_present"]) == (0, 8)
+    rc, _, err = run(capsys, "ingest", str(tmp_path / "nope"), *common)
+    assert rc == 2 and "not a folder" in err
+
+    rc, out, _ = run(capsys, "users", "add", "alice", *common)
+    assert rc == 0 and re.search(r"/annotate#token=lorel_\S+", out)
+    rc, _, err = run(capsys, "users", "add", "alice", *common)
+    assert rc == 2 and "already exists" in err
+    rc, out, _ = run(capsys, "users", "add", "root", "--admin", *common)
+    assert "/admin#token=lorel_" in out
+    rc, out, _ = run(capsys, "users", "link", "alice", "--revoke-old", *common)
+    assert "revoked 1" in out and "/annotate#token=" in out
+    rc, out, _ = run(capsys, "users", "list", *common)
+    assert {u["name"]: u["labels"] for u in json.loads(out)} == {"procedural": 8, "alice": 0, "root": 0}
+
+    snap_dir = tmp_path / "snap"
+    rc, out, _ = run(capsys, "export", "--dataset", "sim", "--out", str(snap_dir), "--drop-did-nothing", *common)
+    assert rc == 0, out
+    rec = json.loads(out)
+    snap = Snapshot(snap_dir)
+    labels = {(lab["episode_id"], lab["instruction"]) for lab in snap.labels}
+    from lorel.data.episode import EpisodeReader
+
+    expected = set()
+    for p in sorted(small_episode_dir.glob("*.mcap")):
+        with EpisodeReader(p) as r:
+            if r.metadata["procedural_label"] != "do nothing":
+                expected.add((p.stem, r.metadata["procedural_label"]))
+    assert labels == expected and all(lab["source"] == "procedural" for lab in snap.labels)
+    assert len(snap) == 8 and snap.manifest["filters"]["drop_did_nothing"]
+    assert rec["content_hash"] == snap.content_hash and rec["counts"]["labels"] == len(expected)
+    rc, _, err = run(capsys, "export", "--dataset", "sim", "--out", str(snap_dir), *common)
+    assert rc == 2 and "immutable" in err
+    rc, _, err = run(capsys, "export", "--dataset", "nosuch", "--out", str(tmp_path / "x"), *common)
+    assert rc == 2 and "no dataset" in err
+
+    rc, out, _ = run(capsys, "studies", "pilot", "--platform", "prolific", "--dataset", "sim", "--episodes", "3",
+                     *common)
+    st = json.loads(out)
+    assert st["episodes_per_worker"] == 3 and "PROLIFIC_PID" in st["link"] and st["key"] in st["link"]
+
+
+def test_serve_no_upgrade_refuses_an_empty_database(tmp_path):
+    env = {**os.environ, "LOREL_DATA_DIR": str(tmp_path)}
+    env.pop("LOREL_DATABASE_URL", None)
+    p = subprocess.run([LOREL, "serve", "--no-upgrade", "--port", str(free_port())],
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "no lorel schema" in p.stderr and "lorel db upgrade" in p.stderr
+
+
+def test_serve_demo_on_a_fresh_data_dir(tmp_path):
+    """What README's first command does: upgrade, simulate + ingest a small dataset, print links, serve."""
+    port = free_port()
+    env = {**os.environ, "LOREL_DATA_DIR": str(tmp_path / "data"), "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    env.pop("LOREL_DATABASE_URL", None)
+    proc = subprocess.Popen([LOREL, "serve", "--demo", "--demo-episodes", "6",
+                             "--port", str(port), "--log-level", "warning"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+    lines: list[str] = []
+    try:
+        deadline = time.time() + 300
+        links = {}
+        while "admin" not in links:
+            assert time.time() < deadline, "no sign-in links printed:\n" + "".join(lines)
+            line = proc.stdout.readline()
+            assert line or proc.poll() is None, "serve exited:\n" + "".join(lines)
+            lines.append(line)
+            m = re.search(r"(annotator|admin) sign-in:\s+(\S+)", line)
+            if m:
+                links[m.group(1)] = m.group(2)
+        ann = links["annotator"].split("#token=")[1]
+        adm = links["admin"].split("#token=")[1]
+        assert links["annotator"].startswith(f"http://127.0.0.1:{port}/annotate#token=")
+        base = f"http://127.0.0.1:{port}"
+        for _ in range(100):
+            try:
+                if httpx.get(f"{base}/annotate", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        ds = httpx.get(f"{base}/api/admin/datasets", headers={"Authorization": f"Bearer {adm}"}).json()
+        assert [(d["name"], d["episodes"], d["procedural_labels"], d["open_for_labelling"]) for d in ds] == \
+            [("demo", 6, 0, True)]
+        r = httpx.post(f"{base}/api/tasks/next", headers={"Authorization": f"Bearer {ann}"}).json()
+        assert r["task"]["episode"]["num_frames"] == 21
+        png = httpx.get(base + r["task"]["episode"]["frames_url"], headers={"Authorization": f"Bearer {ann}"})
+        assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+        assert (tmp_path / "data" / "lorel.db").is_file()
+        assert len(list((tmp_path / "data" / "episodes" / "demo").glob("*.mcap"))) == 6
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
