@@ -91,6 +91,9 @@ class LatentRecurrentPredictor(nn.Module):
         self.out = nn.ConvTranspose2d(dc[3], 4 * cfg.views, 4, 2, 1)
         with torch.no_grad():
             self.out.bias[3 * cfg.views:] = cfg.mask_bias
+        # channels-last weights and activations: oneDNN's fast path for (transposed) convs on CPU,
+        # about 2-4x faster here than NCHW for the decoder at planning batch sizes
+        self.to(memory_format=torch.channels_last)
 
     # -- pieces --------------------------------------------------------------
     def encode(self, frame: Tensor) -> Context:
@@ -99,7 +102,7 @@ class LatentRecurrentPredictor(nn.Module):
         if v != self.cfg.views or c != 3 or h != self.cfg.image_size or w != self.cfg.image_size:
             raise ValueError(f"dynamics model expects frames (B, {self.cfg.views}, 3, {self.cfg.image_size}, "
                              f"{self.cfg.image_size}), got {tuple(frame.shape)}")
-        x = frame.reshape(b, v * 3, h, w)
+        x = frame.reshape(b, v * 3, h, w).contiguous(memory_format=torch.channels_last)
         feats = []
         y = x * 2 - 1
         for conv in self.enc:
@@ -126,7 +129,7 @@ class LatentRecurrentPredictor(nn.Module):
         v, s = self.cfg.views, self.cfg.image_size
         dc = self.cfg.dec_channels
         y = self.dec_fc(self.post(hs.reshape(b * k, -1))).view(b * k, dc[0], self.base, self.base)
-        y = F.relu(y)
+        y = F.relu(y).contiguous(memory_format=torch.channels_last)
 
         def rep(t: Tensor) -> Tensor:  # (b, ...) -> (b*k, ...)
             return t.unsqueeze(1).expand(b, k, *t.shape[1:]).reshape(b * k, *t.shape[1:])
@@ -137,7 +140,7 @@ class LatentRecurrentPredictor(nn.Module):
         rgb = torch.sigmoid(y[:, :3 * v])
         mask = torch.sigmoid(y[:, 3 * v:]).repeat_interleave(3, dim=1)
         img = mask * rgb + (1 - mask) * rep(ctx.frame)
-        return img.view(b, k, v, 3, s, s)
+        return img.reshape(b, k, v, 3, s, s)
 
     # -- use -----------------------------------------------------------------
     def forward(self, frame: Tensor, actions: Tensor, steps: Tensor | list[int] | None = None) -> Tensor:

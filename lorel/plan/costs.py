@@ -31,10 +31,13 @@ class LorelRewardCost(Cost):
 
     name = "lorel_reward"
 
-    def __init__(self, scorer, instruction: str, reward_version: str = ""):
+    def __init__(self, scorer, instruction: str, reward_version: str = "", channels_last: bool = True):
         if not instruction or not instruction.strip():
             raise ValueError("instruction must not be empty")
         self.scorer = scorer
+        if channels_last and getattr(scorer, "device", torch.device("cpu")).type == "cpu":
+            # same numbers, about twice as fast for the classifier's convs on CPU (oneDNN); idempotent
+            scorer.model.to(memory_format=torch.channels_last)
         self.instruction = instruction.strip()
         self.text_emb = scorer.encode([self.instruction])[0]
         self._version = reward_version or "reward"
