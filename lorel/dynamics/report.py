@@ -61,8 +61,11 @@ def save_strip(model, data: EpisodeTensors, out_png: Path, episodes: int = 4, st
             show(axes[2 * e + 1, j + 1], pred[e, j, 0])
     fig.tight_layout(pad=0.2)
     tmp = out_png.with_name(f".{out_png.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
+    fig.savefig(tmp, dpi=80)
     plt.close(fig)
+    from PIL import Image
+
+    Image.open(tmp).convert("RGB").quantize(256).save(tmp, optimize=True)  # a third of the size, same look
     os.replace(tmp, out_png)
 
 
