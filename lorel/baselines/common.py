@@ -312,8 +312,8 @@ class MetricsLog:
 
 
 def plot_curve(log: MetricsLog, out_png: Path, title: str, panels: Sequence[tuple[str, Sequence[str]]],
-               hlines: dict[str, float] | None = None) -> None:
-    """One panel per (y label, columns); dashed horizontal reference lines on the first panel."""
+               hlines: dict[str, float] | None = None, hline_panel: int = -1) -> None:
+    """One panel per (y label, columns); reference levels as dashed lines on panel ``hline_panel``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -327,15 +327,14 @@ def plot_curve(log: MetricsLog, out_png: Path, title: str, panels: Sequence[tupl
         for c in cols:
             pts = [(int(r["step"]), float(r[c])) for r in rows if r.get(c)]
             if pts:
-                ax.plot(*zip(*pts), "o-" if c.startswith("val") else "-", ms=3, label=c)
+                ax.plot(*zip(*pts), "o-" if c.startswith("val") else "-", ms=3, lw=1, label=c)
         ax.set_xlabel("step")
         ax.set_ylabel(ylabel)
-    for name, y in (hlines or {}).items():
-        axes[0][0].axhline(y, ls="--", c="gray", lw=1)
-        axes[0][0].annotate(name, (0, y), textcoords="offset points", xytext=(4, 3), fontsize=8, color="gray")
+    for (name, y), ls in zip((hlines or {}).items(), ("--", ":", "-.")):
+        axes[0][hline_panel].axhline(y, ls=ls, c="gray", lw=1, label=f"{name} ({y:.4g})")
     for ax in axes[0]:
         if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8)
+            ax.legend(fontsize=7)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     tmp = out_png.with_name(f".{out_png.name}.tmp.png")

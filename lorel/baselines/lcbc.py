@@ -35,7 +35,8 @@ class LCBC:
     method = "lcbc"
     train_fields = ["train_mse"]
     val_fields = ["val_mse"]
-    panels = [("MSE to the data's actions", ["train_mse", "val_mse"])]
+    panels = [("MSE to the data's actions", ["train_mse", "val_mse"]),
+              ("held-out MSE and constant predictors", ["val_mse"])]
 
     def __init__(self, cfg: LCBCConfig, data: LabelledTransitions, device: torch.device):
         self.cfg, self.data, self.device = cfg, data, device

@@ -82,7 +82,8 @@ def _train(cfg: CommonConfig, algo_cls, resume: bool, text_encoder, keep_model: 
         "reference": reference,
     }
     out.mkdir(parents=True, exist_ok=True)
-    t0 = time.time() - elapsed0
+    t0 = time.time() - elapsed0  # elapsed_s counts every session of the run
+    started = time.time()  # max_minutes limits this session
     last_val: dict = {}
     if has_ckpt:
         last_val = read_config(out).get("val") or {}
@@ -92,8 +93,11 @@ def _train(cfg: CommonConfig, algo_cls, resume: bool, text_encoder, keep_model: 
         save_checkpoint(out, algo.model, {**meta, "step": step, "elapsed_s": round(elapsed, 1), "val": last_val},
                         {"optimizer": algo.opt.state_dict(), "extra": algo.extra_state(), "elapsed_s": elapsed,
                          "running": running})
-        plot_curve(log, out / CURVE, f"{algo.method.upper()} on {snap.path.name} ({data.describe()['train_rows']} "
-                   f"train labels)", algo.panels, algo.hlines(reference))
+        plot(step)
+
+    def plot(step: int) -> None:
+        plot_curve(log, out / CURVE, f"{algo.method.upper()} on snapshot {snap.content_hash[:10]} "
+                   f"({data.describe()['train_rows']} train labels), step {step}", algo.panels, algo.hlines(reference))
 
     bar = tqdm(total=cfg.steps, initial=start, desc=algo.method, unit="step", disable=not cfg.progress)
     step = start
@@ -107,7 +111,7 @@ def _train(cfg: CommonConfig, algo_cls, resume: bool, text_encoder, keep_model: 
             running.setdefault(k, []).append(float(v))
         step += 1
         bar.update(1)
-        timeout = cfg.max_minutes > 0 and (time.time() - t0) > cfg.max_minutes * 60
+        timeout = cfg.max_minutes > 0 and (time.time() - started) > cfg.max_minutes * 60
         done = step >= cfg.steps or timeout
         if step % cfg.log_every == 0 or done:
             row = {"step": step, "examples": step * cfg.batch_size, "elapsed_s": round(time.time() - t0, 1)}

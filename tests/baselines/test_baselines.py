@@ -363,3 +363,14 @@ def test_cli(sim_snapshot_path, no_usable_snapshot_path, tmp_path, capsys):
     assert main(["baselines", "train-lcbc", "--snapshot", str(tmp_path / "nope"), "--out",
                  str(tmp_path / "z"), "--steps", "1", "--no-progress"]) == 2
     assert "not a snapshot" in capsys.readouterr().err
+
+
+def test_time_limit_stops_and_saves_each_session(sim_snapshot_path, text_encoder, tmp_path):
+    cfg = LCBCConfig(str(sim_snapshot_path), str(tmp_path / "t"), steps=5, max_minutes=1e-6, **_small(LCBCConfig),
+                     **FAST)
+    first = train_lcbc(cfg, text_encoder=text_encoder)
+    assert first["stopped_early"] and first["step"] == 1
+    assert load_policy(tmp_path / "t", text_encoder=text_encoder).config["step"] == 1
+    # the limit is per session: a resumed run gets its own time, not what is left of the first one's
+    again = train_lcbc(cfg, resume=True, text_encoder=text_encoder)
+    assert again["stopped_early"] and again["step"] == 2
