@@ -28,7 +28,7 @@ def next_task(caller: CallerDep, store: StoreDep, settings: SettingsDep,
         prog = queue.progress(s, caller.user, target=target, dataset_id=dataset_id, study=study)
         if prog.goal is not None and prog.done >= prog.goal:
             return NextTaskOut(task=None, progress=progress_out(prog),
-                               message="You have labelled all episodes of this study. Thank you!")
+                               message="You have labelled all the episodes this study asks for.")
         task = queue.next_task(s, caller.user, target=target, lease_seconds=settings.lease_seconds,
                                dataset_id=dataset_id, study=study,
                                external_assignment_id=body.external_assignment_id)

@@ -301,3 +301,13 @@ def test_openapi_lists_the_api(client):
             "/api/admin/annotations", "/api/admin/exports", "/api/crowd/session"} <= paths
     assert "HTTPBearer" in json.dumps(spec["components"]["securitySchemes"])
     assert client.get("/docs").status_code == 200
+
+
+def test_pages_are_served_with_a_strict_csp(client):
+    for path in ("/annotate", "/admin"):
+        r = client.get(path)
+        assert r.status_code == 200 and f'src="/static{path}.js"' in r.text
+        csp = r.headers["content-security-policy"]
+        assert "script-src 'self'" in csp and "unsafe-inline" not in csp
+    assert client.get("/", follow_redirects=False).headers["location"] == "/annotate"
+    assert client.get("/static/common.js").status_code == 200

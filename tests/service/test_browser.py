@@ -201,3 +201,41 @@ def test_annotate_then_review_and_export(live, browser, output_dir):
     assert not dialogs, dialogs
     assert not errors, errors
     ctx.close()
+
+
+def test_crowd_worker_gets_a_completion_code(live, browser, output_dir):
+    """A Mechanical Turk worker arrives with the platform's parameters, labels the study's goal, gets the code."""
+    import httpx
+
+    srv, sd = live
+    r = httpx.post(f"{srv.url}/api/admin/studies", headers=bearer(sd.admin_token),
+                   json={"name": "hit-1", "platform": "mturk", "episodes_per_worker": 2, "completion_code": "THANKS42"})
+    key = r.json()["key"]
+    ctx = browser.new_context(viewport={"width": 1100, "height": 800}, bypass_csp=True)
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    q = f"study={key}&hitId=H1&turkSubmitTo=https%3A%2F%2Fworkersandbox.mturk.com&workerId=AWORKER7"
+    page.goto(f"{srv.url}/annotate?{q}&assignmentId=ASSIGNMENT_ID_NOT_AVAILABLE")
+    page.wait_for_selector("#preview:not(.hidden)")  # MTurk's preview: nothing is leased yet
+    page.goto(f"{srv.url}/annotate?{q}&assignmentId=ASG9")
+    page.wait_for_selector("#views canvas")
+    assert "0 of 2" in page.inner_text("#progress-text")
+    first = _episode(page)
+    page.keyboard.press("t")
+    page.keyboard.type("push the black mug to the right")
+    page.keyboard.press("Enter")
+    page.wait_for_function(f"document.body.dataset.episode !== '{first}'")
+    assert page.inner_text("#progress-text").startswith("1 of 2")
+    page.keyboard.press("c")  # can't tell
+    page.wait_for_selector("#done:not(.hidden)")
+    assert page.inner_text("#done-code") == "THANKS42"
+    form = page.locator("#done-return form")
+    assert form.get_attribute("action") == "https://workersandbox.mturk.com/mturk/externalSubmit"
+    assert form.locator("input[name=assignmentId]").get_attribute("value") == "ASG9"
+    page.screenshot(path=str(output_dir / "service_crowd_done.png"))
+    users = httpx.get(f"{srv.url}/api/admin/users", headers=bearer(sd.admin_token)).json()
+    worker = next(u for u in users if u["external_worker_id"] == "AWORKER7")
+    assert (worker["platform"], worker["labels"]) == ("mturk", 2)
+    assert not errors, errors
+    ctx.close()

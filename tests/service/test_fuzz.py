@@ -57,7 +57,7 @@ def test_no_server_errors(fuzz_env, mode):
         documented = {str(k) for k in (op.definition.raw.get("responses") or {})}
 
         @given(case=op.as_strategy(generation_mode=GenerationMode(mode)))
-        @settings(max_examples=12 if mode == "positive" else 8, deadline=None, derandomize=True, database=None,
+        @settings(max_examples=25 if mode == "positive" else 15, deadline=None, derandomize=True, database=None,
                   suppress_health_check=list(HealthCheck))
         def run(case):
             response = case.call(headers=headers)

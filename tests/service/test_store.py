@@ -108,6 +108,15 @@ def test_ingest_is_idempotent_reports_bad_files_and_loads_procedural_labels(stor
             assert a.text == meta["procedural_label"] and a.did_nothing == (a.text == "do nothing")
         assert s.scalar(select(func.sum(Episode.human_labels))) == 0  # procedural labels take no crowd slots
 
+    # The same files in a second dataset: new episodes, same content (the catalogue row is reused, not re-read).
+    rep_copy = ingest_folder(store, folder, dataset="copy", progress=False)
+    assert rep_copy.added == len(good)
+    with store.read() as s:
+        by_ds = {}
+        for ep in s.scalars(select(Episode)):
+            by_ds.setdefault(ep.dataset_id, {})[ep.key] = (ep.content_hash, ep.num_frames, ep.cameras, ep.meta)
+    assert len(by_ds) == 2 and by_ds[rep.dataset_id] == by_ds[rep_copy.dataset_id]
+
     # A changed file under a known name is reported, not silently replaced.
     shutil.copy(good[1], good[0])
     rep4 = ingest_folder(store, folder, dataset="d", progress=False)
