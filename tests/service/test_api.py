@@ -311,3 +311,28 @@ def test_pages_are_served_with_a_strict_csp(client):
         assert "script-src 'self'" in csp and "unsafe-inline" not in csp
     assert client.get("/", follow_redirects=False).headers["location"] == "/annotate"
     assert client.get("/static/common.js").status_code == 200
+
+
+def test_frame_sheet_has_one_row_per_camera(store, tmp_path):
+    """A real-robot style episode with two cameras: the sheet stacks cameras as rows, frames as columns."""
+    from app.ingest import ingest_folder
+    from app.media import cache_path
+    from lorel.data.episode import Episode, write_episode
+
+    rng = np.random.default_rng(0)
+    frames = {cam: rng.integers(0, 255, (5, 64, 64, 3), dtype=np.uint8) for cam in ("left", "wrist")}
+    write_episode(tmp_path / "eps" / "robot_0001.mcap",
+                  Episode(frames=frames, actions=np.zeros((4, 7), np.float32), states=np.zeros((5, 9), np.float32),
+                          metadata={"source": "robot"}))
+    rep = ingest_folder(store, tmp_path / "eps", dataset="robot", progress=False)
+    assert rep.added == 1, rep.problems
+    with store.read() as s:
+        from app.models import Episode as Row
+
+        ep = s.scalars(select(Row)).one()
+    assert (ep.cameras, ep.num_frames, ep.source) == (["left", "wrist"], 5, "robot")
+    sheet = np.asarray(Image.open(cache_path(store.settings.cache_dir, ep.content_hash)).convert("RGB"))
+    assert sheet.shape == (2 * 64, 5 * 64, 3)
+    for v, cam in enumerate(("left", "wrist")):
+        for t in range(5):
+            assert np.array_equal(sheet[v * 64:(v + 1) * 64, t * 64:(t + 1) * 64], frames[cam][t])
