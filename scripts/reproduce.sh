@@ -2,9 +2,10 @@
 # The whole chain, collection to tables: scripts/reproduce.sh --scale small|paper [--out DIR]
 #
 #   small  fits about 2 hours of background running on a 2-core CPU:
-#          2,000 episodes; LOReL reward 1,500 steps, the -PM and two ablation rewards 800 each;
-#          dynamics 1,200 steps; LCBC/LCRL 800 steps each (two trainings at a time, one thread each);
-#          8 trials per task per seed, 2 seeds (true-simulator planners 4; rephrasings 4 per category).
+#          2,000 episodes; LOReL reward 1,500 steps, the -PM and two ablation rewards 500 each;
+#          dynamics 1,200 steps; LCBC/LCRL 500 steps each (two trainings at a time, one thread each;
+#          every training also stops at a wall-time cap and says so in its log);
+#          6 trials per task per seed, 2 seeds (true-simulator planners 3; rephrasings 3 per category).
 #          Results are copied to results/small/.
 #   paper  the paper's sizes, for a GPU machine: 50,000 episodes, reward 400k steps at lr 1e-5,
 #          dynamics 300k steps, 3 seeds x 100 trials.
@@ -37,10 +38,10 @@ case "$SCALE" in
   small)
     EPISODES=2000
     REWARD_ARGS="--steps 1500 --eval-every 150 --lr 1e-3 --max-minutes 40"
-    ABL_ARGS="--steps 800 --eval-every 100 --lr 1e-3 --max-minutes 20"
+    ABL_ARGS="--steps 500 --eval-every 100 --lr 1e-3 --max-minutes 10"
     DYN_ARGS="--steps 1200 --eval-every 300 --ckpt-every 300 --max-minutes 40"
-    BL_ARGS="--steps 800 --lr 1e-4 --eval-every 200 --ckpt-every 200 --max-minutes 15"
-    EVAL_ARGS="--trials 8 --seeds 2 --sim-trials-factor 0.5 --gen-trials 4"
+    BL_ARGS="--steps 500 --lr 1e-4 --eval-every 100 --ckpt-every 100 --max-minutes 8"
+    EVAL_ARGS="--trials 6 --seeds 2 --sim-trials-factor 0.5 --gen-trials 3"
     ;;
   paper)
     EPISODES=50000
