@@ -113,6 +113,26 @@ async def annotator(client, token: str, deadline: float, lat: dict, codes: Count
             codes[("transport", type(exc).__name__)] += 1
 
 
+async def static_baseline(base: str, clients: int, seconds: float) -> tuple[list[float], float]:
+    """The same number of clients fetching a small static file: the server + client ceiling right now."""
+    import httpx
+
+    lat: list[float] = []
+    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    async with httpx.AsyncClient(base_url=base, limits=limits, timeout=60) as client:
+        deadline = time.perf_counter() + seconds
+
+        async def one():
+            while time.perf_counter() < deadline:
+                t0 = time.perf_counter()
+                await client.get("/static/favicon.svg")
+                lat.append(time.perf_counter() - t0)
+
+        t0 = time.perf_counter()
+        await asyncio.gather(*(one() for _ in range(clients)))
+        return lat, time.perf_counter() - t0
+
+
 async def drive(base: str, tokens: list[str], seconds: float) -> tuple[dict, Counter, set, float]:
     import httpx
 
@@ -177,12 +197,16 @@ def run_backend(name: str, url: str, args, episodes: Path, work: Path) -> dict:
           f"{len(tokens)} annotators in {time.perf_counter() - t0:.1f}s", flush=True)
     port = free_port()
     proc = start_server(url, data_dir, port, args.workers)
+    base = f"http://127.0.0.1:{port}"
     try:
-        lat, codes, acked, elapsed = asyncio.run(drive(f"http://127.0.0.1:{port}", tokens, args.seconds))
+        static, static_elapsed = asyncio.run(static_baseline(base, args.annotators, min(5.0, args.seconds)))
+        load = os.getloadavg()[0]
+        lat, codes, acked, elapsed = asyncio.run(drive(base, tokens, args.seconds))
     finally:
         stop_server(proc)
     check = integrity(url, acked)
-    return {"lat": lat, "codes": codes, "elapsed": elapsed, "check": check}
+    return {"lat": lat, "codes": codes, "elapsed": elapsed, "check": check, "static": static,
+            "static_rps": len(static) / static_elapsed, "load": load}
 
 
 def report(results: dict[str, dict], args) -> None:
@@ -200,6 +224,10 @@ def report(results: dict[str, dict], args) -> None:
         print(f"{name:<11}{'all':<9}{total:>9}{total / r['elapsed']:>9.1f}"
               f"{'':>18}  labels/s {len(r['lat']['submit']) / r['elapsed']:.1f}"
               + (f"; transport errors {dict(other)}" if other else ""))
+        st = r["static"]
+        print(f"{name:<11}{'static':<9}{len(st):>9}{r['static_rps']:>9.1f}{pct(st, .5):>9.1f}{pct(st, .99):>9.1f}"
+              f"  baseline: a static file, same clients, just before (1-min load average {r['load']:.1f})")
+        print(f"{'':<11}API requests/s = {total / r['elapsed'] / r['static_rps']:.2f} x the static baseline")
         print(f"{'':<11}integrity: {r['check']}")
     if len(results) == 2:
         (a, ra), (b, rb) = results.items()

@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 import httpx
-import pytest
 
 from lorel.cli import main
 from lorel.data.snapshot import Snapshot

@@ -13,7 +13,7 @@ import pytest
 from sqlalchemy import func, select
 
 from app import queue
-from app.models import Annotation, Annotator, Assignment, Episode
+from app.models import Annotation, Annotator, Episode
 from app.users import add_user
 
 from .conftest import seed
