@@ -28,7 +28,7 @@ def _pg_base_url() -> str:
 
 
 @pytest.fixture(scope="session")
-def pg_database():
+def pg_database(request):
     """A fresh PostgreSQL database for this run, upgraded to head; (url, None) or (None, reason)."""
     from sqlalchemy import create_engine, text
     from sqlalchemy.engine import make_url
@@ -42,7 +42,9 @@ def pg_database():
     except Exception as exc:  # no server (a laptop without PostgreSQL): skip those cases, say why
         reason = f"PostgreSQL not reachable at {base.render_as_string(hide_password=True)}: {type(exc).__name__}: " \
                  f"{str(exc).splitlines()[0][:200]}"
-        print(f"\n[tests/service] skipping PostgreSQL store tests: {reason}")
+        capture = request.config.pluginmanager.getplugin("capturemanager")
+        with capture.global_and_fixture_disabled():  # shown even under capture / -q
+            print(f"\n[tests/service] skipping the PostgreSQL cases: {reason}")
         yield None, reason
         return
     url = base.set(database=name).render_as_string(hide_password=False)
