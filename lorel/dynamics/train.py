@@ -154,6 +154,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict:
     world, rank, local_rank = _dist_info()
     distributed = world > 1
     device = pick_device(cfg.device, local_rank)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
     if distributed and not dist.is_initialized():
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if cfg.threads:
