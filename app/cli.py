@@ -44,6 +44,11 @@ def _upgrade(settings) -> str:
         raise CLIError(f"cannot reach database {redacted(settings.database_url)}: {exc.orig}") from exc
 
 
+# Idle keep-alive connections are kept this long (uvicorn's 5 s default makes clients that pool connections,
+# like the load benchmark's, race the server's close and see dropped requests).
+KEEP_ALIVE_S = 30
+
+
 # --- serve ---------------------------------------------------------------------------------------------------
 
 def _serve(args) -> int:
@@ -75,7 +80,8 @@ def _serve(args) -> int:
         os.environ["LOREL_DATA_DIR"] = str(settings.data_dir)
         os.environ["LOREL_HOST"], os.environ["LOREL_PORT"] = settings.host, str(settings.port)
         uvicorn.run("app.main:create_app", factory=True, host=settings.host, port=settings.port,
-                    workers=args.workers, log_level=args.log_level, timeout_graceful_shutdown=5)
+                    workers=args.workers, log_level=args.log_level, timeout_graceful_shutdown=5,
+                    timeout_keep_alive=KEEP_ALIVE_S)
         return 0
     from .main import create_app
 
@@ -86,7 +92,7 @@ def _serve(args) -> int:
                 print(banner, flush=True)
 
     config = uvicorn.Config(create_app(settings, store), host=settings.host, port=settings.port,
-                            log_level=args.log_level, timeout_graceful_shutdown=5)
+                            log_level=args.log_level, timeout_graceful_shutdown=5, timeout_keep_alive=KEEP_ALIVE_S)
     try:
         _Server(config).run()
     finally:
