@@ -61,4 +61,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run the canonical module so subcommands' `lorel.cli.CLIError` is the class caught here.
+    from lorel.cli import main as _main
+
+    sys.exit(_main())
