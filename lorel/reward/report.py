@@ -224,8 +224,20 @@ def reward_report(checkpoint: str | os.PathLike, out: str | os.PathLike, *, snap
             e = scorer.encode([labels[i] for i in own])
             pos = scorer.score(f0[own], fT[own], e).cpu().numpy()
             flip = scorer.score(fT[own], f0[own], e).cpu().numpy()
+            # Another fresh episode's (different) label on this episode's transition should score < 0.5.
+            rng = np.random.default_rng(fresh_seed)
+            other = []
+            for i in own:
+                cands = [labels[j] for j in own if labels[j] != labels[i]]
+                other.append(cands[rng.integers(len(cands))] if cands else None)
+            keep = [k for k, o in enumerate(other) if o is not None]
             fresh["own_label_positive_rate"] = _safe((pos > 0.5).mean())
             fresh["own_label_flipped_negative_rate"] = _safe((flip < 0.5).mean())
+            if keep:
+                sel = [own[k] for k in keep]
+                diff = scorer.score(f0[sel], fT[sel], scorer.encode([other[k] for k in keep])).cpu().numpy()
+                fresh["other_label_negative_rate"] = _safe((diff < 0.5).mean())
+                fresh["label_agreement"] = _safe(np.mean(np.r_[pos > 0.5, flip < 0.5, diff < 0.5]))
             fresh["own_label_unseen_instruction_share"] = _safe(np.mean([labels[i] not in set(data.instructions)
                                                                          for i in own]))
         per_task, all_s, all_y = {}, [], []

@@ -45,7 +45,7 @@ class TrainConfig:
     out: str = "runs/reward"
     steps: int = 3000
     n_pos: int = 32  # positives per batch; batch = 3 x n_pos (32 + 64 as the original)
-    lr: float = 3e-4  # paper: 1e-5 for ~400k steps; our CPU runs are ~100x shorter (use --lr 1e-5 for the paper)
+    lr: float = 1e-3  # paper: 1e-5 for ~400k steps; our CPU runs are ~300x shorter (--lr 1e-5 for the paper)
     weight_decay: float = 0.0
     alpha: float = 0.0  # noisy-positive window; 0 in simulation, 0.25 on robot data
     flipped_negatives: bool = True
@@ -357,6 +357,12 @@ class Trainer:
                 if stop:
                     stopped = "time"
                     break
+        except KeyboardInterrupt:
+            if not self.distributed and self.step > 0:  # keep the work: --resume continues from here
+                bar.close()
+                print(f"interrupted at step {self.step}; saving {self.out / 'last'}")
+                self._log_and_save()
+            raise
         finally:
             bar.close()
         summary = {"step": self.step, "stopped": stopped, "best": self.best,

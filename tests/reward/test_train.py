@@ -39,7 +39,7 @@ def test_run_folder(tiny_run, sim_snapshot_path):
     assert cfg["text_encoder"]["dim"] == 384
     snap = json.loads((sim_snapshot_path / "manifest.json").read_text())
     assert cfg["snapshot"]["content_hash"] == snap["content_hash"]
-    assert cfg["hyperparameters"]["lr"] == 3e-4 and cfg["step"] == 4
+    assert cfg["hyperparameters"]["lr"] == 1e-3 and cfg["step"] == 4
     assert set(cfg["metrics"]) >= {"test_acc", "test_precision", "test_recall", "train_acc"}
     best = json.loads((tiny_run / "best" / "config.json").read_text())
     best_acc = max(float(r["test_acc"]) for r in rows)
