@@ -57,6 +57,14 @@ class ImageEncoder(nn.Module):
             width = fc_width
         self.fc = nn.Sequential(*fcs, nn.Linear(width, latent))
         self.views = views
+        # He initialisation. With PyTorch's default (kaiming_uniform, a=sqrt(5): a third of He's variance) the
+        # difference between two images shrinks ~3x per layer through these 12 ReLU layers: on our frames the
+        # output varied by 3e-7 across images at init, below float32 resolution of its 0.08 norm, and training
+        # (Adam, 1e-4 and 1e-3) never revived it, so the policy saw only the text. He keeps it at ~0.02.
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.Linear)):
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                nn.init.zeros_(m.bias)
 
     def forward(self, s0: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         b, v, _, h, w = s.shape

@@ -374,3 +374,17 @@ def test_time_limit_stops_and_saves_each_session(sim_snapshot_path, text_encoder
     # the limit is per session: a resumed run gets its own time, not what is left of the first one's
     again = train_lcbc(cfg, resume=True, text_encoder=text_encoder)
     assert again["stopped_early"] and again["step"] == 2
+
+
+def test_image_encoder_output_depends_on_the_image(sim_snapshot_path):
+    """Guards the initialisation: a deep ReLU stack with too small weights outputs the same vector for every
+    image (it did with PyTorch's default init), and the policies then ignore what they see."""
+    from lorel.baselines.nets import BCNet, QNet, to_float_images
+
+    fr = torch.from_numpy(np.array(Snapshot(sim_snapshot_path).frames[:32]))
+    s0, s = to_float_images(fr[:, :, 0]), to_float_images(fr[:, :, -1])
+    for net in (BCNet(text_dim=8), QNet(text_dim=8)):
+        with torch.no_grad():
+            z = net.encoder(s0, s)
+        spread = z.std(0).mean() / z.norm(dim=1).mean()
+        assert spread > 1e-3, spread
