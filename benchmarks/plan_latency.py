@@ -65,53 +65,54 @@ def naive_score_fn(dyn, scorer, x0_img, emb):
     return score
 
 
-def run_service(args, body: dict, repeats: int) -> dict:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    data = tempfile.mkdtemp(prefix="plan-bench-")
-    env = dict(os.environ, LOREL_DATA_DIR=data, LOREL_MIGRATE_ON_START="true",
-               LOREL_DYNAMICS_CHECKPOINT=str(Path(args.dynamics).resolve()),
-               LOREL_REWARD_CHECKPOINT=str(Path(args.reward).resolve()), OMP_NUM_THREADS=str(args.threads))
-    log = open(Path(data) / "server.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory", "--host",
-                             "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-                            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-    import httpx
+class Service:
+    """A real uvicorn on loopback serving the same checkpoints; `plan()` times one POST /api/plan."""
 
-    url = f"http://127.0.0.1:{port}/api/plan"
-    try:
+    def __init__(self, args):
+        import httpx
+
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        self.data = Path(tempfile.mkdtemp(prefix="plan-bench-"))
+        env = dict(os.environ, LOREL_DATA_DIR=str(self.data), LOREL_MIGRATE_ON_START="true",
+                   LOREL_DYNAMICS_CHECKPOINT=str(Path(args.dynamics).resolve()),
+                   LOREL_REWARD_CHECKPOINT=str(Path(args.reward).resolve()), OMP_NUM_THREADS=str(args.threads))
+        self.log = open(self.data / "server.log", "w")
+        self.proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory", "--host",
+                                      "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+                                     cwd=ROOT, env=env, stdout=self.log, stderr=subprocess.STDOUT)
+        self.url = f"http://127.0.0.1:{port}/api/plan"
+        self.client = httpx.Client(timeout=600)
         deadline = time.time() + 300
         while True:
-            if proc.poll() is not None:
-                raise SystemExit(f"uvicorn exited: {(Path(data) / 'server.log').read_text()[-2000:]}")
+            if self.proc.poll() is not None:
+                raise SystemExit(f"uvicorn exited: {(self.data / 'server.log').read_text()[-2000:]}")
             try:
-                if httpx.get(f"http://127.0.0.1:{port}/openapi.json", timeout=2).status_code == 200:
+                if self.client.get(f"http://127.0.0.1:{port}/openapi.json", timeout=2).status_code == 200:
                     break
             except httpx.HTTPError:
                 pass
             if time.time() > deadline:
                 raise SystemExit("uvicorn did not start in 300 s")
             time.sleep(0.5)
-        rtt, server = [], []
-        with httpx.Client(timeout=600) as c:
-            for i in range(repeats + 1):  # the first call is a warm-up
-                t = time.perf_counter()
-                r = c.post(url, json={**body, "options": {**body["options"], "seed": i}})
-                dt = time.perf_counter() - t
-                if r.status_code != 200:
-                    raise SystemExit(f"service answered {r.status_code}: {r.text[:500]}")
-                if i:
-                    rtt.append(dt)
-                    server.append(r.json()["timing"]["plan_s"])
-        return {"round_trip": rtt, "server_plan": server}
-    finally:
-        proc.terminate()
+
+    def plan(self, body: dict, seed: int) -> tuple[float, float]:
+        t = time.perf_counter()
+        r = self.client.post(self.url, json={**body, "options": {**body["options"], "seed": seed}})
+        dt = time.perf_counter() - t
+        if r.status_code != 200:
+            raise SystemExit(f"service answered {r.status_code}: {r.text[:500]}")
+        return dt, r.json()["timing"]["plan_s"]
+
+    def close(self):
+        self.client.close()
+        self.proc.terminate()
         try:
-            proc.wait(timeout=20)
+            self.proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
+            self.proc.kill()
+        self.log.close()
 
 
 def main(argv=None) -> int:
@@ -141,13 +142,35 @@ def main(argv=None) -> int:
     img = start_view("open_drawer", 0)
     obs = Observation(img)
 
+    service = None
+    if not args.no_service:
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(img[0]).save(buf, format="PNG")
+        body = {"instruction": instruction, "images": [base64.b64encode(buf.getvalue()).decode()],
+                "options": {"samples": args.samples, "horizon": args.horizon, "iterations": args.iterations}}
+        server = Service(args)
+        service = {"round_trip": [], "server_plan": []}
+
+    # Library and service calls alternate, so both see the same load from whatever else runs on the machine.
     planner.plan(obs, seed=0)  # warm-up (allocator, oneDNN kernels)
+    if service is not None:
+        server.plan(body, 0)
     batched, parts = [], []
-    for i in range(args.repeats):
-        t = time.perf_counter()
-        r = planner.plan(obs, seed=i, with_frame=True)
-        batched.append(time.perf_counter() - t)
-        parts.append((r.timing["model_s"], r.timing["cost_s"]))
+    try:
+        for i in range(args.repeats):
+            t = time.perf_counter()
+            r = planner.plan(obs, seed=i, with_frame=True)
+            batched.append(time.perf_counter() - t)
+            parts.append((r.timing["model_s"], r.timing["cost_s"]))
+            if service is not None:
+                rtt, plan_s = server.plan(body, i)
+                service["round_trip"].append(rtt)
+                service["server_plan"].append(plan_s)
+    finally:
+        if service is not None:
+            server.close()
 
     emb = cost.text_emb
     naive = []
@@ -155,16 +178,6 @@ def main(argv=None) -> int:
         t = time.perf_counter()
         cem(naive_score_fn(dyn, scorer, img, emb), cfg, torch.Generator().manual_seed(i))
         naive.append(time.perf_counter() - t)
-
-    service = None
-    if not args.no_service:
-        buf = io.BytesIO()
-        from PIL import Image
-
-        Image.fromarray(img[0]).save(buf, format="PNG")
-        body = {"instruction": instruction, "images": [base64.b64encode(buf.getvalue()).decode()],
-                "options": {"samples": args.samples, "horizon": args.horizon, "iterations": args.iterations}}
-        service = run_service(args, body, args.repeats)
 
     load = os.getloadavg()
     res = {

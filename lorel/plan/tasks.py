@@ -114,5 +114,8 @@ def save_task_figures(result: dict, out: str | os.PathLike) -> None:
                 if i == 0:
                     axes[i, j].set_title(f"t={t}", fontsize=7)
         fig.tight_layout(pad=0.2)
-        fig.savefig(out / "episodes.png", dpi=90)
+        fig.savefig(out / "episodes.png", dpi=80)
         plt.close(fig)
+        from PIL import Image
+
+        Image.open(out / "episodes.png").convert("RGB").quantize(256).save(out / "episodes.png", optimize=True)
