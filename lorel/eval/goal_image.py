@@ -81,13 +81,15 @@ class LPIPS(nn.Module):
 
 
 def load_lpips(folder: str | os.PathLike | None = None) -> LPIPS:
-    folder = Path(folder or os.environ.get("LOREL_LPIPS_WEIGHTS", "")).expanduser()
+    where = folder or os.environ.get("LOREL_LPIPS_WEIGHTS", "")
+    need = "need the AlexNet backbone state dict (alexnet*.pth) and the LPIPS v0.1 linear heads (alex.pth)"
+    if not where:
+        raise FileNotFoundError(f"LPIPS weights not found: no folder given (--lpips-weights or LOREL_LPIPS_WEIGHTS); {need}")
+    folder = Path(where).expanduser()
     backbone = sorted(folder.glob("alexnet*.pth")) if folder.is_dir() else []
     linear = folder / "alex.pth"
     if not backbone or not linear.is_file():
-        raise FileNotFoundError(
-            f"LPIPS weights not found in {str(folder) or '(LOREL_LPIPS_WEIGHTS unset)'}: need the AlexNet backbone "
-            "state dict (alexnet*.pth) and the LPIPS v0.1 linear heads (alex.pth)")
+        raise FileNotFoundError(f"LPIPS weights not found in {folder}: {need}")
     m = LPIPS()
     sd = torch.load(backbone[0], map_location="cpu", weights_only=True)
     m.net.load_state_dict({k: v for k, v in sd.items() if k.startswith("features.")})

@@ -44,22 +44,26 @@ def success_table(rows: list[dict], group: str = "method") -> dict:
         for task, seeds in tasks.items():
             rates = [np.mean(v) for v in seeds.values()]
             n += sum(len(v) for v in seeds.values())
-            per_task[task] = (100 * float(np.mean(rates)), 100 * _sem(rates))
+            sem = _sem(rates)
+            per_task[task] = (100 * float(np.mean(rates)), None if sem is None else 100 * sem)
             for s, v in seeds.items():
                 seed_avgs[s].append(np.mean(v))
         avgs = [np.mean(v) for v in seed_avgs.values()]
-        out[g] = {"per_task": per_task, "average": (100 * float(np.mean(avgs)), 100 * _sem(avgs)), "n": n}
+        sem = _sem(avgs)
+        out[g] = {"per_task": per_task, "average": (100 * float(np.mean(avgs)), None if sem is None else 100 * sem),
+                  "n": n}
     return out
 
 
-def _sem(x) -> float:
+def _sem(x) -> float | None:
+    """Standard error over seeds; None with one seed (no spread to report)."""
     x = np.asarray(x, float)
-    return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
+    return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else None
 
 
 def _fmt(ms) -> str:
     m, s = ms
-    return f"{m:.0f} ± {s:.0f}" if s else f"{m:.0f}"
+    return f"{m:.0f} ± {s:.0f}" if s is not None else f"{m:.0f}"
 
 
 def markdown_main(table: dict, order: list[str]) -> str:
@@ -100,7 +104,7 @@ def bar_chart(table: dict, order: list[str], path: str | Path, title: str, paper
 
     names = [m for m in order if m in table]
     means = [table[m]["average"][0] for m in names]
-    errs = [table[m]["average"][1] for m in names]
+    errs = [table[m]["average"][1] or 0 for m in names]
     fig, ax = plt.subplots(figsize=(max(5, 1.1 * len(names) + 2), 3.6))
     x = np.arange(len(names))
     ax.bar(x - 0.2, means, 0.4, yerr=errs, capsize=3, label="ours", color="#3b6ea8")
@@ -129,7 +133,7 @@ def per_task_chart(table: dict, order: list[str], path: str | Path, title: str) 
     x = np.arange(len(TASK_ORDER))
     for i, m in enumerate(names):
         vals = [table[m]["per_task"].get(t, (0, 0)) for t in TASK_ORDER]
-        ax.bar(x + (i - (len(names) - 1) / 2) * w, [v[0] for v in vals], w, yerr=[v[1] for v in vals], capsize=2,
+        ax.bar(x + (i - (len(names) - 1) / 2) * w, [v[0] for v in vals], w, yerr=[v[1] or 0 for v in vals], capsize=2,
                label=m)
     ax.set_xticks(x, [TASK_SHORT[t] for t in TASK_ORDER])
     ax.set_ylabel("success rate (%)")
