@@ -7,7 +7,7 @@
 - raw: the single-frame render rate of the fast settings in one process,
   times the number of cores: the ceiling collection can approach.
 
-    python benchmarks/collect.py --episodes 40 --naive-episodes 4
+    python benchmarks/collect.py --episodes 100 --naive-episodes 4
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def raw_render_fps(frames: int = 300) -> float:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--episodes", type=int, default=40)
+    ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--naive-episodes", type=int, default=4)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     args = ap.parse_args(argv)
