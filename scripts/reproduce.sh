@@ -2,7 +2,8 @@
 # The whole chain, collection to tables: scripts/reproduce.sh --scale small|paper [--out DIR]
 #
 #   small  fits about 2 hours of background running on a 2-core CPU:
-#          2,000 episodes; LOReL reward 1,500 steps, the -PM and two ablation rewards 500 each;
+#          2,000 episodes; LOReL reward 1,500 steps, the -PM and no-different-negatives rewards 500 each,
+#          the no-flipped-negatives reward 1,200;
 #          dynamics 1,200 steps; LCBC/LCRL 500 steps each (two trainings at a time, one thread each;
 #          every training also stops at a wall-time cap and says so in its log);
 #          6 trials per task per seed, 2 seeds (true-simulator planners 3; rephrasings 3 per category).
@@ -39,6 +40,9 @@ case "$SCALE" in
     EPISODES=2000
     REWARD_ARGS="--steps 1500 --eval-every 150 --lr 1e-3 --max-minutes 40"
     ABL_ARGS="--steps 500 --eval-every 100 --lr 1e-3 --max-minutes 10"
+    # Without flipped negatives the classifier sits at the class prior for longer (374 steps were not
+    # enough in the first small run), so this ablation gets more steps.
+    NOFLIP_ARGS="--steps 1200 --eval-every 150 --lr 1e-3 --max-minutes 20"
     DYN_ARGS="--steps 1200 --eval-every 300 --ckpt-every 300 --max-minutes 40"
     BL_ARGS="--steps 500 --lr 1e-4 --eval-every 100 --ckpt-every 100 --max-minutes 8"
     EVAL_ARGS="--trials 6 --seeds 2 --sim-trials-factor 0.5 --gen-trials 3"
@@ -47,6 +51,7 @@ case "$SCALE" in
     EPISODES=50000
     REWARD_ARGS="--steps 400000 --lr 1e-5 --eval-every 5000"
     ABL_ARGS=$REWARD_ARGS
+    NOFLIP_ARGS=$REWARD_ARGS
     DYN_ARGS="--steps 300000 --eval-every 5000 --ckpt-every 5000"
     BL_ARGS="--steps 400000 --lr 1e-5 --eval-every 5000 --ckpt-every 5000"
     EVAL_ARGS="--trials 100 --seeds 3"
@@ -94,7 +99,7 @@ train_reward() {  # run name, step flags, extra flags
 }
 reward() { train_reward reward "$REWARD_ARGS"; }
 reward_pm() { train_reward reward_pm "$ABL_ARGS" --no-pretrained-lm; }
-reward_no_flipped() { train_reward reward_no_flipped "$ABL_ARGS" --no-flipped-negatives; }
+reward_no_flipped() { train_reward reward_no_flipped "$NOFLIP_ARGS" --no-flipped-negatives; }
 reward_no_diff() { train_reward reward_no_diff "$ABL_ARGS" --no-different-negatives; }
 dynamics() {
   $LOREL dynamics train --snapshot "$SNAP" --out "$CK/dynamics" --threads "$THREADS" --resume --no-progress \
