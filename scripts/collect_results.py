@@ -52,8 +52,9 @@ def main(argv=None):
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(p, target)
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                                text=True).stdout.strip())
+    # The results folder itself is being rewritten now; only changes elsewhere make the commit inexact.
+    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                 f":(exclude){dest}"], capture_output=True, text=True).stdout.strip())
     try:
         import torch
 
