@@ -23,7 +23,7 @@ import hashlib
 import json
 import os
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -208,10 +208,6 @@ class Snapshot:
             raise SnapshotError(f"{self.path}: content hash {actual[:12]} does not match manifest "
                                 f"{self.content_hash[:12]} (files changed after the snapshot was made)")
 
-    def episode_frames(self, i: int) -> np.ndarray:
-        """(V, T, H, W, 3) of one episode, read from disk."""
-        return np.asarray(self.frames[i])
-
     def usable_labels(self, drop_flagged: bool = True) -> list[dict]:
         """Label rows for training: by default without 'did nothing' / 'can't tell' rows."""
         if not drop_flagged:
@@ -249,4 +245,4 @@ def snapshot_from_folder(episode_dir, out, *, drop_do_nothing: bool = False, pro
 
 
 __all__ = ["EpisodeRef", "LabelRow", "Snapshot", "SnapshotError", "write_snapshot", "snapshot_from_folder",
-           "procedural_rows", "asdict"]
+           "procedural_rows"]

@@ -67,7 +67,7 @@ def _fmt(ms) -> str:
 
 
 def markdown_main(table: dict, order: list[str]) -> str:
-    tasks = [t for t in TASK_ORDER]
+    tasks = TASK_ORDER
     head = "| method | " + " | ".join(TASK_SHORT[t] for t in tasks) + " | average | paper average | trials |"
     lines = [head, "|" + " --- |" * (len(tasks) + 4)]
     for m in order:

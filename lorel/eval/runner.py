@@ -12,7 +12,7 @@ import json
 import multiprocessing as mp
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -161,7 +161,3 @@ def run_trials(specs: list[TrialSpec], out_jsonl: str | os.PathLike, workers: in
                     record(row)
     bar.close()
     return [done[s.key] for s in specs]
-
-
-def to_dict(spec: TrialSpec) -> dict:
-    return asdict(spec)
