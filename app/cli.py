@@ -186,7 +186,7 @@ def _users(args) -> int:
         if args.users_command == "add":
             try:
                 with store.writing() as s:
-                    a, token = add_user(s, args.name, "admin" if args.admin else "annotator")
+                    a, token = add_user(s, args.name, "admin" if args.admin else args.role)
                     role = a.role
             except UserError as exc:
                 raise CLIError(str(exc)) from exc
@@ -298,10 +298,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("users", help="annotators and admins: add, link (new sign-in link), list")
     usub = p.add_subparsers(dest="users_command", required=True)
-    u = usub.add_parser("add", help="a new annotator (or --admin); prints its sign-in link once")
+    u = usub.add_parser("add", help="a new annotator (or --admin, or --role planner for robot clients); "
+                                    "prints its sign-in link once")
     _common(u)
     u.add_argument("name")
-    u.add_argument("--admin", action="store_true")
+    u.add_argument("--admin", action="store_true", help="the same as --role admin")
+    u.add_argument("--role", choices=["annotator", "admin", "planner"], default="annotator",
+                   help="planner: a robot or client program that may call POST /api/plan and nothing else")
     u = usub.add_parser("link", help="a new sign-in link (tokens are stored hashed, old ones cannot be shown)")
     _common(u)
     u.add_argument("name")

@@ -56,5 +56,12 @@ def get_admin(caller: Annotated[Caller, Depends(get_caller)]) -> Caller:
     return caller
 
 
+def get_planner(caller: Annotated[Caller, Depends(get_caller)]) -> Caller:
+    if caller.user.role not in ("planner", "admin"):
+        raise HTTPException(403, "planning needs a planner token (`lorel users add NAME --role planner`) or an admin")
+    return caller
+
+
 CallerDep = Annotated[Caller, Depends(get_caller)]
 AdminDep = Annotated[Caller, Depends(get_admin)]
+PlannerDep = Annotated[Caller, Depends(get_planner)]

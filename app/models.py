@@ -8,7 +8,7 @@ from sqlalchemy import (JSON, Boolean, CheckConstraint, DateTime, Float, Foreign
                         String, Text, TypeDecorator, UniqueConstraint)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-ROLES = ("annotator", "admin")
+ROLES = ("annotator", "admin", "planner")  # planner: robot/plan clients, POST /api/plan only
 SOURCES = ("human", "procedural")
 ASSIGNMENT_STATES = ("leased", "submitted", "released")
 REVIEW_ACTIONS = ("exclude", "restore")

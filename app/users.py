@@ -8,7 +8,7 @@ import secrets
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from .models import PROCEDURAL_ANNOTATOR, Annotator, Study, Token, utcnow
+from .models import PROCEDURAL_ANNOTATOR, ROLES, Annotator, Study, Token, utcnow
 
 TOKEN_PREFIX = "lorel_"
 
@@ -43,8 +43,8 @@ def add_user(s: Session, name: str, role: str = "annotator", *, external_worker_
         raise UserError("user names may not contain ':' (reserved for crowd workers, platform:worker_id)")
     if name == PROCEDURAL_ANNOTATOR:
         raise UserError(f"'{PROCEDURAL_ANNOTATOR}' is reserved for procedural labels")
-    if role not in ("annotator", "admin"):
-        raise UserError(f"unknown role {role!r} (annotator or admin)")
+    if role not in ROLES:
+        raise UserError(f"unknown role {role!r} ({', '.join(ROLES)})")
     if s.scalar(select(Annotator.id).where(Annotator.name == name)) is not None:
         raise UserError(f"a user named {name!r} already exists")
     a = Annotator(name=name, role=role, external_worker_id=external_worker_id, platform=platform)

@@ -67,6 +67,25 @@ def test_old_revision_is_refused(sqlite_url, tmp_path):
         create_app(make_settings(sqlite_url, tmp_path))
 
 
+def test_planner_role_is_stored_and_enforced_by_the_schema(store):
+    """The planner role (robot clients) exists in the schema; an unknown role is refused by code and database."""
+    from sqlalchemy.exc import IntegrityError
+
+    from app.models import Annotator
+    from app.users import UserError
+
+    with store.writing() as s:
+        robot, token = add_user(s, "robot-1", "planner")
+        assert robot.role == "planner" and token
+    with pytest.raises(UserError, match="unknown role 'pilot'"):
+        with store.writing() as s:
+            add_user(s, "robot-2", "pilot")
+    with pytest.raises(IntegrityError):
+        with store.writing() as s:
+            s.add(Annotator(name="robot-3", role="pilot"))
+            s.flush()
+
+
 # --- ingest --------------------------------------------------------------------------------------------------
 
 def test_ingest_is_idempotent_reports_bad_files_and_loads_procedural_labels(store, small_episode_dir, tmp_path):
