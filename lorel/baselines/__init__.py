@@ -13,35 +13,42 @@ text_emb is (B, D), (1, D) or (D,). act() is batched, no_grad and eval mode, and
 deterministic: LCBC is one forward pass; LCRL returns the argmax of Q(s0, s, l, a)
 over 256 seeded uniform action samples plus one CEM-style refit on the top 10%.
 
-Train with ``lorel baselines train-lcbc|train-lcrl --snapshot PATH --out DIR --steps N``.
-A checkpoint folder holds model.safetensors, config.json (method, model class and
-shape, text encoder, snapshot path and content hash, hyperparameters, step,
-held-out metrics), train_state.pt (exact resume), metrics.csv and curve.png.
+Train with ``lorel baselines train-lcbc|train-lcrl --snapshot PATH --out RUN --steps N``.
+A run folder is lorel.core.checkpoint's: best/ (lowest validation loss) and last/ (with
+train_state.pt for exact resume), each with model.safetensors and config.json (method,
+model class and shape, text encoder, snapshot path and content hash, hyperparameters,
+step, split, held-out metrics); metrics.csv, learning_curve.png and summary.json beside them.
 """
 
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
-from .common import BaselineError, Policy, read_config
+from ..core.checkpoint import find_checkpoint, load_model, read_config
+from .common import BaselineError, Policy
 from .lcbc import LCBCConfig, LCBCPolicy, train_lcbc
 from .lcrl import LCRLConfig, LCRLPolicy, train_lcrl
+from .nets import MODEL_CLASSES
 
 POLICIES = {"lcbc": LCBCPolicy, "lcrl": LCRLPolicy}
 
 
-def load_policy(checkpoint_dir: str | os.PathLike, device: str = "cpu", text_encoder=None) -> Policy:
-    """The trained policy in a checkpoint folder; ``text_encoder`` may pass an already loaded one to share."""
-    from .common import load_model
+def _build(config: dict):
+    if config.get("model_class") not in MODEL_CLASSES:
+        raise BaselineError(f"unknown baseline model class {config.get('model_class')!r}")
+    return MODEL_CLASSES[config["model_class"]](**config["model"])
 
-    path = Path(checkpoint_dir)
-    cfg = read_config(path)
-    method = cfg.get("method")
+
+def load_policy(checkpoint_dir: str | os.PathLike, device: str = "cpu", text_encoder=None,
+                which: str = "best") -> Policy:
+    """The trained policy of a run folder (its ``which``: best/last) or a checkpoint folder; ``text_encoder``
+    may pass an already loaded one to share."""
+    folder = find_checkpoint(checkpoint_dir, which)
+    method = read_config(folder).get("method")
     if method not in POLICIES:
-        raise BaselineError(f"{path}/config.json: unknown baseline method {method!r} (expected lcbc or lcrl)")
-    model, cfg = load_model(path, device)
-    return POLICIES[method](model, cfg, path, device=device, text_encoder=text_encoder)
+        raise BaselineError(f"{folder}/config.json: unknown baseline method {method!r} (expected lcbc or lcrl)")
+    model, cfg, folder = load_model(folder, _build, family=method, device=device)
+    return POLICIES[method](model, cfg, folder, device=device, text_encoder=text_encoder)
 
 
 __all__ = ["BaselineError", "LCBCConfig", "LCBCPolicy", "LCRLConfig", "LCRLPolicy", "Policy", "load_policy",

@@ -1,33 +1,27 @@
-"""What LCBC and LCRL share: labelled transitions of a snapshot, checkpoints, the metrics log, the policy base.
+"""What LCBC and LCRL share: labelled transitions of a snapshot, the config, the trained-policy base.
 
-Training reads a snapshot's usable labels (episodes flagged "did nothing" /
-"can't tell" dropped by default), splits the labelled episodes 90/10 with a
-seed, and draws (label row, time step) pairs. Every instruction is encoded once
-by the frozen text encoder before training. Every random choice of step k
-comes from a generator seeded by (seed, k), so a resumed run takes exactly the
-batches the uninterrupted one would have.
+Training reads a snapshot's usable labels (lorel.core.labels: "do nothing" rows kept
+in simulation, flagged crowd rows dropped by default), takes the episodes of the
+shared train / validation / test split (lorel.core.split) and draws (label row,
+time step) pairs. Every instruction is encoded once by the frozen text encoder
+before training. The loop, checkpoints and resume are lorel.core.loop's.
 """
 
 from __future__ import annotations
 
-import csv
-import hashlib
-import json
-import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import ClassVar
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, safe_open, save_file
 
+from ..core.checkpoint import model_version
+from ..core.images import to_float_images
+from ..core.labels import FILTER_MODES, describe_filter, usable_rows
+from ..core.loop import RunConfig
+from ..core.split import EpisodeSplit, indices_digest
 from ..data.snapshot import Snapshot
-from .nets import MODEL_CLASSES, to_float_images
-
-FORMAT = "lorel-baseline/1"
-WEIGHTS, CONFIG, TRAIN_STATE = "model.safetensors", "config.json", "train_state.pt"
-METRICS, CURVE = "metrics.csv", "curve.png"
 
 
 class BaselineError(ValueError):
@@ -35,69 +29,36 @@ class BaselineError(ValueError):
 
 
 @dataclass
-class CommonConfig:
-    snapshot: str
-    out: str
+class CommonConfig(RunConfig):
     steps: int = 2000
     batch_size: int = 32
-    lr: float = 1e-4  # FACTS' 1e-5 is the reward's; far too slow for a few thousand CPU steps
+    lr: float = 1e-4  # Adam; the paper's reward used 1e-5, far too slow for a few thousand CPU steps
     weight_decay: float = 0.0
     grad_clip: float = 10.0
-    seed: int = 0
-    val_fraction: float = 0.1
-    split_seed: int = 0
-    drop_flagged: bool = True  # Snapshot.usable_labels(drop_flagged)
+    filter_do_nothing: str = "auto"  # drop flagged label rows: auto (crowd rows only), on, off
     val_samples: int = 1024  # held-out (label, step) pairs scored at each evaluation
     eval_every: int = 250
     log_every: int = 25
     ckpt_every: int = 250
-    max_minutes: float = 0.0  # stop (and save) after this wall time; 0 = no limit
-    text_encoder: str | None = None  # None = bundled all-MiniLM-L6-v2
+    device: str = "cpu"
+    text_encoder: str | None = None  # model name or folder; None = bundled all-MiniLM-L6-v2
     pooling: str = "mean"
-    # model shape (FACTS' encoder: latent 128, FC 512 x 4; head L, L, L)
+    # model shape (docs/protocol.md: latent 128, FC 512 x 4; head L, L, L)
     latent: int = 128
     fc_width: int = 512
     fc_layers: int = 4
     head_width: int = 128
     head_layers: int = 3
-    conv_width: float = 1.0  # channel multiplier of the conv stack (1 = FACTS)
-    device: str = "cpu"
-    threads: int = 0  # torch CPU threads; 0 = leave as is
-    progress: bool = True
+    conv_width: float = 1.0  # channel multiplier of the conv stack (1: the paper's; smaller trains faster)
 
-    # settings that may change when a run is resumed (everything else must match)
-    RESUMABLE_CHANGES = ("out", "steps", "max_minutes", "eval_every", "log_every", "ckpt_every", "device",
-                         "threads", "progress", "snapshot")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+    CHOICES: ClassVar[dict] = {"filter_do_nothing": FILTER_MODES, "pooling": ("mean", "cls", "last_token")}
 
     def check(self) -> None:
-        if self.steps < 0 or self.batch_size < 1 or self.lr <= 0:
-            raise BaselineError("steps must be >= 0, batch_size >= 1 and lr > 0")
-        for name in ("eval_every", "log_every", "ckpt_every"):
-            if getattr(self, name) < 1:
-                raise BaselineError(f"{name} must be >= 1")
-
-
-def split_episodes(episodes: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Seeded split of episode indices into (train, held-out); a pure function so evaluation can redo it."""
-    if not 0.0 <= val_fraction < 1.0:
-        raise BaselineError(f"val_fraction must be in [0, 1), got {val_fraction}")
-    episodes = np.unique(np.asarray(episodes, np.int64))
-    perm = np.random.default_rng(seed).permutation(len(episodes))
-    n_val = int(round(len(episodes) * val_fraction))
-    if val_fraction > 0 and len(episodes) >= 2:
-        n_val = max(1, n_val)
-    return np.sort(episodes[perm[n_val:]]), np.sort(episodes[perm[:n_val]])
-
-
-def digest(idx: np.ndarray) -> str:
-    return hashlib.sha256(np.asarray(idx, np.int64).tobytes()).hexdigest()[:16]
-
-
-def step_generator(seed: int, step: int, salt: int = 0) -> torch.Generator:
-    return torch.Generator().manual_seed((seed * 1_000_003 + step) * 1_009 + salt)
+        super().check()
+        if self.batch_size < 1 or self.lr <= 0:
+            raise BaselineError("batch_size must be >= 1 and lr > 0")
+        if self.filter_do_nothing not in FILTER_MODES:
+            raise BaselineError(f"filter_do_nothing must be one of {FILTER_MODES}, got {self.filter_do_nothing!r}")
 
 
 class LabelledTransitions:
@@ -108,13 +69,11 @@ class LabelledTransitions:
     the set of instruction indices labelling episode e (for choosing negatives).
     """
 
-    def __init__(self, snap: Snapshot, cfg: CommonConfig, encoder):
-        rows = snap.usable_labels(drop_flagged=cfg.drop_flagged)
+    def __init__(self, snap: Snapshot, cfg: CommonConfig, encoder, split: EpisodeSplit):
+        rows = usable_rows(snap.labels, cfg.filter_do_nothing)
         if not rows:
-            flagged = sum(r["did_nothing"] or r["cant_tell"] for r in snap.labels)
-            raise BaselineError(
-                f"{snap.path}: no usable labels to train on ({len(snap.labels)} label rows, {flagged} flagged "
-                f"did_nothing/cant_tell{' and dropped' if cfg.drop_flagged else ''}); label episodes first")
+            how = describe_filter(snap.labels, cfg.filter_do_nothing)
+            raise BaselineError(f"{snap.path}: no usable labels to train on ({how}); label episodes first")
         n, self.views, self.frames_per_episode, self.height, self.width, _ = snap.frames.shape
         if self.frames_per_episode < 2:
             raise BaselineError(f"{snap.path}: episodes have {self.frames_per_episode} frame(s); need at least 2")
@@ -134,11 +93,12 @@ class LabelledTransitions:
         self.ep_texts: dict[int, set[int]] = {}
         for e, t in zip(self.row_ep, self.row_text):
             self.ep_texts.setdefault(int(e), set()).add(int(t))
-        self.train_eps, self.val_eps = split_episodes(self.row_ep, cfg.val_fraction, cfg.split_seed)
-        train_set = set(self.train_eps.tolist())
-        in_train = np.array([e in train_set for e in self.row_ep])
-        self.train_rows = np.flatnonzero(in_train)
-        self.val_rows = np.flatnonzero(~in_train)
+        self.split = split
+        self.rows = {s: np.flatnonzero(np.isin(self.row_ep, split[s])) for s in ("train", "val", "test")}
+        self.train_rows, self.val_rows = self.rows["train"], self.rows["val"]
+        self.train_eps = np.unique(self.row_ep[self.train_rows])
+        if not len(self.train_rows):
+            raise BaselineError(f"{snap.path}: no usable label rows on the {len(split.train)} training episodes")
         self.text_emb = encoder.encode(self.texts).float()
 
     @property
@@ -154,19 +114,19 @@ class LabelledTransitions:
         """Float images, actions and text embeddings of label rows at steps t (text_idx overrides the label)."""
         eps = self.row_ep[rows]
         text_idx = self.row_text[rows] if text_idx is None else text_idx
-        out = {"s0": to_float_images(self.gather(eps, np.zeros_like(t))).to(device),
-               "s": to_float_images(self.gather(eps, t)).to(device),
+        out = {"s0": to_float_images(self.gather(eps, np.zeros_like(t)), device),
+               "s": to_float_images(self.gather(eps, t), device),
                "a": torch.from_numpy(np.ascontiguousarray(self.actions[eps, t])).float().to(device),
                "text": self.text_emb[torch.from_numpy(text_idx)].to(device)}
         if next_frame:
-            out["s1"] = to_float_images(self.gather(eps, t + 1)).to(device)
+            out["s1"] = to_float_images(self.gather(eps, t + 1), device)
         return out
 
     def describe(self) -> dict:
         return {"label_rows": int(len(self.row_ep)), "unique_instructions": len(self.texts),
-                "train_episodes": int(len(self.train_eps)), "val_episodes": int(len(self.val_eps)),
-                "train_rows": int(len(self.train_rows)), "val_rows": int(len(self.val_rows)),
-                "val_digest": digest(self.val_eps)}
+                "train_episodes": int(len(self.train_eps)), "train_rows": int(len(self.train_rows)),
+                "val_rows": int(len(self.val_rows)), "test_rows": int(len(self.rows["test"])),
+                "val_digest": indices_digest(self.split.val)}
 
 
 def pick_text_negatives(data: LabelledTransitions, rows: np.ndarray, g: torch.Generator,
@@ -187,160 +147,6 @@ def pick_text_negatives(data: LabelledTransitions, rows: np.ndarray, g: torch.Ge
                 out[i], ok[i] = t, True
                 break
     return out, ok
-
-
-# ---- checkpoints -----------------------------------------------------------------------------------------------
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def save_checkpoint(out: Path, model: torch.nn.Module, config: dict, train_state: dict | None) -> None:
-    """Weights, then train state, then config last: the step in the weights' metadata must match the config's,
-    so a crash mid-write is detected at load instead of mixing two steps."""
-    out.mkdir(parents=True, exist_ok=True)
-    step = int(config["step"])
-    if train_state is not None:
-        tmp = out / f".{TRAIN_STATE}.tmp-{os.getpid()}"
-        torch.save({**train_state, "step": step}, tmp)
-        os.replace(tmp, out / TRAIN_STATE)
-    tmp = out / f".{WEIGHTS}.tmp-{os.getpid()}"
-    weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(weights, str(tmp), metadata={"format": FORMAT, "step": str(step)})
-    os.replace(tmp, out / WEIGHTS)
-    full = {"format": FORMAT, "model_class": type(model).__name__, "model": model.hparams, **config}
-    _atomic_write_text(out / CONFIG, json.dumps(full, indent=2, default=str))
-
-
-def read_config(path: str | os.PathLike) -> dict:
-    path = Path(path)
-    cf = path / CONFIG
-    if not cf.is_file():
-        raise BaselineError(f"{path}: not a baseline checkpoint (no {CONFIG}); train one with "
-                            "`lorel baselines train-lcbc` or `train-lcrl`")
-    try:
-        cfg = json.loads(cf.read_text())
-    except ValueError as exc:
-        raise BaselineError(f"{cf}: unreadable ({exc})") from exc
-    if cfg.get("format") != FORMAT:
-        raise BaselineError(f"{cf}: format {cfg.get('format')!r} is not {FORMAT!r}")
-    if cfg.get("model_class") not in MODEL_CLASSES:
-        raise BaselineError(f"{cf}: unknown model class {cfg.get('model_class')!r}")
-    return cfg
-
-
-def load_model(path: str | os.PathLike, device="cpu") -> tuple[torch.nn.Module, dict]:
-    path = Path(path)
-    cfg = read_config(path)
-    wf = path / WEIGHTS
-    if not wf.is_file():
-        raise BaselineError(f"{path}: missing {WEIGHTS}")
-    try:
-        with safe_open(str(wf), "pt") as f:
-            meta = f.metadata() or {}
-        state = load_file(str(wf), device="cpu")
-    except Exception as exc:  # safetensors raises its own error types
-        raise BaselineError(f"{wf}: unreadable weights ({exc})") from exc
-    if meta.get("step") != str(cfg.get("step")):
-        raise BaselineError(f"{path}: weights are from step {meta.get('step')} but {CONFIG} says {cfg.get('step')} "
-                            "(incomplete checkpoint write?)")
-    model = MODEL_CLASSES[cfg["model_class"]](**cfg["model"])
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as exc:
-        raise BaselineError(f"{wf}: weights do not fit the model in {CONFIG} ({exc})") from exc
-    return model.to(device).eval(), cfg
-
-
-def load_train_state(path: Path) -> dict:
-    f = path / TRAIN_STATE
-    if not f.is_file():
-        raise BaselineError(f"{path}: no {TRAIN_STATE}, cannot resume exactly")
-    return torch.load(f, map_location="cpu", weights_only=True)
-
-
-def check_resumable(prev: dict, cfg: CommonConfig, method: str, snapshot_hash: str, out: Path) -> None:
-    if prev.get("method") != method:
-        raise BaselineError(f"{out}: holds a {prev.get('method')!r} checkpoint, not {method!r}")
-    if prev.get("snapshot_hash") != snapshot_hash:
-        raise BaselineError(f"{out}: checkpoint was trained on snapshot {str(prev.get('snapshot_hash'))[:12]}, "
-                            f"not {snapshot_hash[:12]} ({cfg.snapshot})")
-    old = prev.get("train", {})
-    for f in fields(cfg):
-        if f.name in cfg.RESUMABLE_CHANGES or f.name not in old:
-            continue
-        if old[f.name] != getattr(cfg, f.name):
-            raise BaselineError(f"{out}: cannot resume with {f.name}={getattr(cfg, f.name)!r}; the checkpoint used "
-                                f"{old[f.name]!r}")
-
-
-# ---- metrics log and learning curve ----------------------------------------------------------------------------
-
-class MetricsLog:
-    """Append-only CSV; on resume the rows after the checkpoint's step are dropped."""
-
-    def __init__(self, path: Path, fields_: Sequence[str]):
-        self.path, self.fields = path, list(fields_)
-
-    def truncate(self, step: int) -> None:
-        if not self.path.exists():
-            return
-        with open(self.path, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
-        tmp = self.path.with_name(f".{self.path.name}.tmp")
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, self.fields)
-            w.writeheader()
-            w.writerows({k: r.get(k, "") for k in self.fields} for r in rows)
-        os.replace(tmp, self.path)
-
-    def append(self, row: dict) -> None:
-        new = not self.path.exists()
-        with open(self.path, "a", newline="") as f:
-            w = csv.DictWriter(f, self.fields)
-            if new:
-                w.writeheader()
-            w.writerow({k: row.get(k, "") for k in self.fields})
-
-    def rows(self) -> list[dict]:
-        if not self.path.exists():
-            return []
-        with open(self.path, newline="") as f:
-            return list(csv.DictReader(f))
-
-
-def plot_curve(log: MetricsLog, out_png: Path, title: str, panels: Sequence[tuple[str, Sequence[str]]],
-               hlines: dict[str, float] | None = None, hline_panel: int = -1) -> None:
-    """One panel per (y label, columns); reference levels as dashed lines on panel ``hline_panel``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = log.rows()
-    if not rows:
-        return
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.6), squeeze=False)
-    for ax, (ylabel, cols) in zip(axes[0], panels):
-        for c in cols:
-            pts = [(int(r["step"]), float(r[c])) for r in rows if r.get(c)]
-            if pts:
-                ax.plot(*zip(*pts), "o-" if c.startswith("val") else "-", ms=3, lw=1, label=c)
-        ax.set_xlabel("step")
-        ax.set_ylabel(ylabel)
-    for (name, y), ls in zip((hlines or {}).items(), ("--", ":", "-.")):
-        axes[0][hline_panel].axhline(y, ls=ls, c="gray", lw=1, label=f"{name} ({y:.4g})")
-    for ax in axes[0]:
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    tmp = out_png.with_name(f".{out_png.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, out_png)
 
 
 # ---- the trained policy ----------------------------------------------------------------------------------------
@@ -366,7 +172,7 @@ class Policy:
 
     @property
     def version(self) -> str:
-        return f"{self.method}@step{self.config['step']}/snapshot:{str(self.config.get('snapshot_hash', ''))[:12]}"
+        return model_version(self.config)
 
     @property
     def text_encoder(self):
@@ -409,8 +215,7 @@ class Policy:
             raise BaselineError(f"text_emb must be ({b}, {self.text_dim}) or ({self.text_dim},), got {tuple(t.shape)}")
         t = t.expand(b, -1)
         dev = self.device
-        return (to_float_images(torch.from_numpy(np.ascontiguousarray(s0))).to(dev),
-                to_float_images(torch.from_numpy(np.ascontiguousarray(s))).to(dev), t.to(dev))
+        return to_float_images(s0, dev), to_float_images(s, dev), t.to(dev)
 
     def act(self, s0, s, text_emb) -> np.ndarray:
         raise NotImplementedError

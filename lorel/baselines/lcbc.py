@@ -34,9 +34,10 @@ def fixed_pairs(data: LabelledTransitions, rows: np.ndarray, limit: int, seed: i
 class LCBC:
     method = "lcbc"
     train_fields = ["train_mse"]
-    val_fields = ["val_mse"]
+    val_fields = ["mse"]
     panels = [("MSE to the data's actions", ["train_mse", "val_mse"]),
               ("held-out MSE and constant predictors", ["val_mse"])]
+    select, select_mode = "mse", "min"
 
     def __init__(self, cfg: LCBCConfig, data: LabelledTransitions, device: torch.device):
         self.cfg, self.data, self.device = cfg, data, device
@@ -45,14 +46,16 @@ class LCBC:
                            head_width=cfg.head_width, head_layers=cfg.head_layers,
                            conv_width=cfg.conv_width).to(device)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        self.val_rows, self.val_t = fixed_pairs(data, data.val_rows, cfg.val_samples, cfg.split_seed + 1)
+        self.eval_sets = {s: fixed_pairs(data, data.rows[s], cfg.val_samples, cfg.split_seed + 1)
+                          for s in ("val", "test")}
+        self.val_rows, self.val_t = self.eval_sets["val"]
 
-    def train_step(self, step: int, g: torch.Generator) -> dict:
-        d, cfg = self.data, self.cfg
+    def train_step(self, net, step: int, rng) -> dict:
+        d, cfg, g = self.data, self.cfg, rng.torch
         rows = d.train_rows[torch.randint(len(d.train_rows), (cfg.batch_size,), generator=g).numpy()]
         t = torch.randint(d.steps_per_episode, (cfg.batch_size,), generator=g).numpy()
         b = d.batch(rows, t, device=self.device)
-        loss = (self.model(b["s0"], b["s"], b["text"]) - b["a"]).pow(2).mean()
+        loss = (net(b["s0"], b["s"], b["text"]) - b["a"]).pow(2).mean()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
@@ -60,14 +63,17 @@ class LCBC:
         return {"train_mse": loss.item()}
 
     @torch.no_grad()
-    def validate(self) -> dict:
+    def validate(self, split: str = "val") -> dict:
+        rows, ts = self.eval_sets[split]
+        if not len(rows):
+            return {}
         self.model.eval()
         se, n = 0.0, 0
-        for i in range(0, len(self.val_rows), 256):
-            b = self.data.batch(self.val_rows[i:i + 256], self.val_t[i:i + 256], device=self.device)
+        for i in range(0, len(rows), 256):
+            b = self.data.batch(rows[i:i + 256], ts[i:i + 256], device=self.device)
             se += (self.model(b["s0"], b["s"], b["text"]) - b["a"]).pow(2).mean(1).sum().item()
             n += len(b["a"])
-        return {"val_mse": se / max(n, 1)}
+        return {"mse": se / max(n, 1)}
 
     def reference(self) -> dict:
         d = self.data
@@ -81,7 +87,7 @@ class LCBC:
                 "val_mse_mean_action": float(((val_a - mean) ** 2).mean())}
 
     @staticmethod
-    def hlines(reference: dict) -> dict:
+    def reference_lines(reference: dict) -> dict:
         return {k.replace("val_mse_", "predict "): v for k, v in reference.items() if k.startswith("val_mse_")}
 
     def extra_state(self) -> dict:
@@ -91,7 +97,7 @@ class LCBC:
         pass
 
 
-def train_lcbc(cfg: LCBCConfig, resume: bool = False, text_encoder=None, keep_model: bool = False) -> dict:
+def train_lcbc(cfg: LCBCConfig, resume: bool | None = None, text_encoder=None, keep_model: bool = False) -> dict:
     return train_loop(cfg, LCBC, resume, text_encoder, keep_model)
 
 

@@ -80,12 +80,12 @@ def td_targets(target_net, s0: torch.Tensor, s1: torch.Tensor, text: torch.Tenso
 class LCRL:
     method = "lcrl"
     train_fields = ["train_loss", "q_mean", "target_mean"]
-    val_fields = ["val_td_bce", "val_q_final_own", "val_q_final_neg", "val_final_acc", "val_v0_own", "val_v0_neg",
-                  "val_v0_acc"]
+    val_fields = ["td_bce", "q_final_own", "q_final_neg", "final_acc", "v0_own", "v0_neg", "v0_acc"]
     panels = [("TD loss (BCE to the target)", ["train_loss", "val_td_bce"]),
               ("Q = sigmoid(logit)", ["q_mean", "target_mean", "val_q_final_own", "val_q_final_neg",
                                       "val_v0_own", "val_v0_neg"]),
               ("held-out: own label ranked above another", ["val_final_acc", "val_v0_acc"])]
+    select, select_mode = "td_bce", "min"
 
     def __init__(self, cfg: LCRLConfig, data: LabelledTransitions, device: torch.device):
         self.cfg, self.data, self.device = cfg, data, device
@@ -100,19 +100,22 @@ class LCRL:
         for p in self.target.parameters():
             p.requires_grad_(False)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        # Fixed held-out sets: (row, t) pairs, half relabelled; and every held-out row's last transition.
-        g = torch.Generator().manual_seed(cfg.split_seed + 2)
-        last = data.steps_per_episode - 1
-        if len(data.val_rows):
-            vr, vt = fixed_pairs(data, data.val_rows, cfg.val_samples, cfg.split_seed + 1)
+        # Fixed held-out sets per split: (row, t) pairs, half relabelled; and every held-out row's last transition.
+        self.last = data.steps_per_episode - 1
+        self.eval_sets = {}
+        for split in ("val", "test"):
+            g = torch.Generator().manual_seed(cfg.split_seed + 2)
+            rows = data.rows[split]
+            if not len(rows):
+                continue
+            vr, vt = fixed_pairs(data, rows, cfg.val_samples, cfg.split_seed + 1)
             pool = np.arange(len(data.row_ep))  # negatives may take any instruction of the snapshot
             neg_text, ok = pick_text_negatives(data, vr, g, pool)
             neg = (torch.rand(len(vr), generator=g).numpy() < 0.5) & ok
-            self.val = dict(rows=vr, t=vt, text=np.where(neg, neg_text, data.row_text[vr]), neg=neg)
-            fr = data.val_rows[:cfg.val_samples]
+            fr = rows[:cfg.val_samples]
             fneg, fok = pick_text_negatives(data, fr, g, pool)
-            self.val_final = dict(rows=fr[fok], neg_text=fneg[fok])
-        self.last = last
+            self.eval_sets[split] = (dict(rows=vr, t=vt, text=np.where(neg, neg_text, data.row_text[vr]), neg=neg),
+                                     dict(rows=fr[fok], neg_text=fneg[fok]))
 
     def sample(self, g: torch.Generator) -> dict:
         """One training batch: (row, t) and the instruction (own, or a negative where neg)."""
@@ -126,7 +129,8 @@ class LCRL:
         neg &= ok
         return dict(rows=rows, t=t, text=np.where(neg, cand, d.row_text[rows]), neg=neg)
 
-    def td_loss(self, rows, t, text, neg, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def td_loss(self, rows, t, text, neg, g: torch.Generator, net=None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(BCE loss, Q values, targets) of a set of transitions; targets from the target network."""
         done = t == self.last
         reward = done & ~neg
@@ -134,12 +138,13 @@ class LCRL:
         as_t = lambda x: torch.from_numpy(x.astype(np.float32)).to(self.device)  # noqa: E731
         target, _ = td_targets(self.target, b["s0"], b["s1"], b["text"], as_t(reward), as_t(done), self.cfg.gamma,
                                self.cfg.target_samples, g)
-        logits = self.model(b["s0"], b["s"], b["text"], b["a"])
+        logits = (net or self.model)(b["s0"], b["s"], b["text"], b["a"])
         return F.binary_cross_entropy_with_logits(logits, target), torch.sigmoid(logits), target
 
-    def train_step(self, step: int, g: torch.Generator) -> dict:
+    def train_step(self, net, step: int, rng) -> dict:
+        g = rng.torch
         s = self.sample(g)
-        loss, q, target = self.td_loss(s["rows"], s["t"], s["text"], s["neg"], g)
+        loss, q, target = self.td_loss(s["rows"], s["t"], s["text"], s["neg"], g, net)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
@@ -161,16 +166,18 @@ class LCRL:
         return sampled_max(self.model, feats, acts)
 
     @torch.no_grad()
-    def validate(self) -> dict:
+    def validate(self, split: str = "val") -> dict:
+        if split not in self.eval_sets:
+            return {}
         self.model.eval()
         g = torch.Generator().manual_seed(self.cfg.split_seed + 3)
-        v, n, bce = self.val, len(self.val["rows"]), 0.0
+        v, f = self.eval_sets[split]
+        n, bce = len(v["rows"]), 0.0
         for i in range(0, n, 256):
             sl = slice(i, i + 256)
             loss, _, _ = self.td_loss(v["rows"][sl], v["t"][sl], v["text"][sl], v["neg"][sl], g)
             bce += loss.item() * len(v["rows"][sl])
-        out = {"val_td_bce": bce / max(n, 1)}
-        f = self.val_final
+        out = {"td_bce": bce / max(n, 1)}
         if len(f["rows"]):
             d, last = self.data, np.full(len(f["rows"]), self.last)
             own, other, v_own, v_neg = [], [], [], []
@@ -182,10 +189,10 @@ class LCRL:
                 v_own.append(self.start_values(r, d.row_text[r], torch.Generator().manual_seed(5)))
                 v_neg.append(self.start_values(r, nt, torch.Generator().manual_seed(5)))
             own, other, v_own, v_neg = (torch.cat(x) for x in (own, other, v_own, v_neg))
-            out.update(val_q_final_own=own.mean().item(), val_q_final_neg=other.mean().item(),
-                       val_final_acc=(own > other).float().mean().item(),
-                       val_v0_own=v_own.mean().item(), val_v0_neg=v_neg.mean().item(),
-                       val_v0_acc=(v_own > v_neg).float().mean().item())
+            out.update(q_final_own=own.mean().item(), q_final_neg=other.mean().item(),
+                       final_acc=(own > other).float().mean().item(),
+                       v0_own=v_own.mean().item(), v0_neg=v_neg.mean().item(),
+                       v0_acc=(v_own > v_neg).float().mean().item())
         return out
 
     def reference(self) -> dict:
@@ -194,7 +201,7 @@ class LCRL:
         return {"gamma": c.gamma, "value_at_start_if_reached_at_end": c.gamma ** self.last}
 
     @staticmethod
-    def hlines(reference: dict) -> dict:
+    def reference_lines(reference: dict) -> dict:
         return {}
 
     def extra_state(self) -> dict:
@@ -206,7 +213,7 @@ class LCRL:
         self.target.load_state_dict(state["target"])
 
 
-def train_lcrl(cfg: LCRLConfig, resume: bool = False, text_encoder=None, keep_model: bool = False) -> dict:
+def train_lcrl(cfg: LCRLConfig, resume: bool | None = None, text_encoder=None, keep_model: bool = False) -> dict:
     return train_loop(cfg, LCRL, resume, text_encoder, keep_model)
 
 

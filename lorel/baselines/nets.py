@@ -1,12 +1,7 @@
 """Networks of the learned baselines: the LOReL image encoder with a policy head or a Q head.
 
-The image encoder is the reward model's conv stack (FACTS.md) on s0||s stacked
-channel-wise, so the baselines differ from LOReL only in what they learn, not
-in what they see. As in lorel.reward.model, the stride-1 convolutions use
-"same" padding: FACTS' kernel 4 / padding 1 everywhere would shrink a 64x64
-input to nothing. It is a copy rather than an import because the reward model
-does not expose its encoder on its own, and a baseline checkpoint must not
-change when the reward code does.
+The image encoder is the reward model's (lorel.core.nets.ConvEncoder, docs/protocol.md) on s0||s
+stacked channel-wise, so the baselines differ from LOReL only in what they learn, not in what they see.
 """
 
 from __future__ import annotations
@@ -14,70 +9,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-CONV_SPEC = ((32, 4, 2), (32, 4, 1), (64, 4, 2), (64, 4, 2), (128, 4, 2), (128, 4, 1), (256, 4, 2), (256, 4, 1))
-
-
-def conv_out_size(size: int) -> int:
-    for _, k, s in CONV_SPEC:
-        size = size if s == 1 else (size + 2 - k) // s + 1
-    return size
-
-
-def to_float_images(x: torch.Tensor) -> torch.Tensor:
-    """uint8 (B, V, H, W, 3) -> float (B, V, 3, H, W) in [0, 1]."""
-    return x.movedim(-1, -3).float().div_(255.0)
-
-
-class ImageEncoder(nn.Module):
-    """(s0, s) float (B, V, 3, H, W) -> (B, latent); several views run as groups of one grouped conv.
-
-    ``conv_width`` scales every conv's channels (1 = FACTS' stack); tests use a narrow one for speed.
-    """
-
-    def __init__(self, views: int = 1, image_size: int = 64, latent: int = 128, fc_width: int = 512,
-                 fc_layers: int = 4, conv_width: float = 1.0):
-        super().__init__()
-        if conv_width <= 0:
-            raise ValueError(f"conv_width must be > 0, got {conv_width}")
-        side = conv_out_size(image_size)
-        if side < 1:
-            raise ValueError(f"image size {image_size} is too small for the conv stack")
-        layers, cin = [], 6
-        for c, k, s in CONV_SPEC:
-            c = max(1, int(round(c * conv_width)))
-            if s == 1:  # "same" for an even kernel: one pixel before, k-2 after
-                layers.append(nn.ZeroPad2d((1, k - 2, 1, k - 2)))
-            layers += [nn.Conv2d(cin * views, c * views, k, s, 0 if s == 1 else 1, groups=views),
-                       nn.ReLU(inplace=True)]
-            cin = c
-        self.conv = nn.Sequential(*layers, nn.Flatten())
-        fcs, width = [], cin * views * side * side
-        for _ in range(fc_layers):
-            fcs += [nn.Linear(width, fc_width), nn.ReLU(inplace=True)]
-            width = fc_width
-        self.fc = nn.Sequential(*fcs, nn.Linear(width, latent))
-        self.views = views
-        # He initialisation. With PyTorch's default (kaiming_uniform, a=sqrt(5): a third of He's variance) the
-        # difference between two images shrinks ~3x per layer through these 12 ReLU layers: on our frames the
-        # output varied by 3e-7 across images at init, below float32 resolution of its 0.08 norm, and training
-        # (Adam, 1e-4 and 1e-3) never revived it, so the policy saw only the text. He keeps it at ~0.02.
-        for m in self.modules():
-            if isinstance(m, (nn.Conv2d, nn.Linear)):
-                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
-                nn.init.zeros_(m.bias)
-
-    def forward(self, s0: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        b, v, _, h, w = s.shape
-        x = torch.cat([s0, s], dim=2).reshape(b, v * 6, h, w) - 0.5
-        return self.fc(self.conv(x))
-
-
-def _mlp(width_in: int, width: int, layers: int) -> tuple[nn.Sequential, int]:
-    mods = []
-    for _ in range(layers):
-        mods += [nn.Linear(width_in, width), nn.ReLU(inplace=True)]
-        width_in = width
-    return nn.Sequential(*mods), width_in
+from ..core.nets import ConvEncoder
+from ..core.nets import mlp as _mlp
 
 
 class BCNet(nn.Module):
@@ -90,7 +23,7 @@ class BCNet(nn.Module):
         self.hparams = dict(text_dim=text_dim, action_dim=action_dim, views=views, image_size=image_size,
                             latent=latent, fc_width=fc_width, fc_layers=fc_layers, head_width=head_width,
                             head_layers=head_layers, conv_width=conv_width)
-        self.encoder = ImageEncoder(views, image_size, latent, fc_width, fc_layers, conv_width)
+        self.encoder = ConvEncoder(views, image_size, latent, fc_width, fc_layers, conv_width)
         self.head, w = _mlp(latent + text_dim, head_width, head_layers)
         self.out = nn.Linear(w, action_dim)
 
@@ -118,7 +51,7 @@ class QNet(nn.Module):
                             latent=latent, fc_width=fc_width, fc_layers=fc_layers, head_width=head_width,
                             head_layers=head_layers, action_embed=action_embed, conv_width=conv_width)
         self.action_dim = action_dim
-        self.encoder = ImageEncoder(views, image_size, latent, fc_width, fc_layers, conv_width)
+        self.encoder = ConvEncoder(views, image_size, latent, fc_width, fc_layers, conv_width)
         self.action = nn.Sequential(nn.Linear(action_dim, action_embed), nn.ReLU(inplace=True))
         # First head layer on concat(image, text, action embedding), split so the
         # state part is computed once per state: W [z; e(a)] = W_z z + W_a e(a).

@@ -1,6 +1,11 @@
-"""Action-conditioned video prediction: one context frame + actions -> future frames."""
+"""Action-conditioned video prediction: one context frame + actions -> future frames.
 
-from .checkpoint import CheckpointError, LoadedDynamics, load_dynamics, save_checkpoint
+Train with ``lorel dynamics train --snapshot S --out RUN`` (TrainConfig in train.py); load with
+``load_dynamics(RUN)`` (best/ of a run folder, or a checkpoint folder). Checkpoints are lorel.core.checkpoint's.
+"""
+
+from ..core.checkpoint import CheckpointError, save_checkpoint
+from .checkpoint import LoadedDynamics, load_dynamics
 from .model import Context, DynamicsConfig, LatentRecurrentPredictor
 
 __all__ = ["CheckpointError", "Context", "DynamicsConfig", "LatentRecurrentPredictor", "LoadedDynamics",

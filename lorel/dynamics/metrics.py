@@ -6,7 +6,8 @@ import numpy as np
 import torch
 from kornia.metrics import ssim as _kornia_ssim
 
-from .data import EpisodeTensors, to_float_frames
+from ..core.images import to_float_images as to_float_frames
+from .data import EpisodeTensors
 
 
 def psnr(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -11,19 +10,24 @@ import torch
 
 from ..data.snapshot import Snapshot
 from .checkpoint import load_dynamics
-from .data import EpisodeTensors, split_indices, to_float_frames
+from ..core.atomic import atomic_path, atomic_write_text
+from ..core.images import to_float_images as to_float_frames
+from ..core.split import recorded_split
+from .data import EpisodeTensors
 from .metrics import evaluate_horizons, summary_line
 
 
 def held_out_indices(ckpt_cfg: dict, snap: Snapshot) -> tuple[np.ndarray, str]:
-    """The checkpoint's own validation episodes if it was trained on this snapshot, else all of them."""
-    if ckpt_cfg.get("snapshot_hash") == snap.content_hash:
-        sp = ckpt_cfg["split"]
-        _, val = split_indices(len(snap), sp["val_fraction"], sp["split_seed"])
-        if len(val) == 0:
-            raise ValueError(f"{snap.path}: the checkpoint was trained on every episode of this snapshot; "
-                             "give another snapshot for a held-out report")
-        return val, "validation split of the training snapshot"
+    """The checkpoint's test episodes if it was trained on this snapshot (its validation episodes for an older
+    checkpoint without a test split), else every episode."""
+    if ckpt_cfg["snapshot"].get("content_hash") == snap.content_hash:
+        split = recorded_split(ckpt_cfg["split"], len(snap))
+        if len(split.test):
+            return split.test, "test split of the training snapshot"
+        if len(split.val):
+            return split.val, "validation split of the training snapshot (the checkpoint has no test split)"
+        raise ValueError(f"{snap.path}: the checkpoint was trained on every episode of this snapshot; "
+                         "give another snapshot for a held-out report")
     return np.arange(len(snap)), "every episode of a snapshot the model was not trained on"
 
 
@@ -60,20 +64,19 @@ def save_strip(model, data: EpisodeTensors, out_png: Path, episodes: int = 4, st
             show(axes[2 * e, j + 1], tgt[e, j, 0], f"t={s}" if e == 0 else None)
             show(axes[2 * e + 1, j + 1], pred[e, j, 0])
     fig.tight_layout(pad=0.2)
-    tmp = out_png.with_name(f".{out_png.name}.tmp.png")
-    fig.savefig(tmp, dpi=80)
-    plt.close(fig)
     from PIL import Image
 
-    Image.open(tmp).convert("RGB").quantize(256).save(tmp, optimize=True)  # a third of the size, same look
-    os.replace(tmp, out_png)
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, dpi=80)
+        plt.close(fig)
+        Image.open(tmp).convert("RGB").quantize(256).save(tmp, optimize=True)  # a third of the size, same look
 
 
 def run_report(checkpoint: str, out: str, snapshot: str | None = None, max_episodes: int = 200,
                strip_episodes: int = 4, device: str = "cpu") -> dict:
     loaded = load_dynamics(checkpoint, device)
     cfg = loaded.config
-    snap = Snapshot(snapshot or cfg["snapshot"])
+    snap = Snapshot(snapshot or cfg["snapshot"]["path"])
     idx, which = held_out_indices(cfg, snap)
     idx = idx[:max_episodes]
     data = EpisodeTensors(snap, idx)
@@ -84,7 +87,7 @@ def run_report(checkpoint: str, out: str, snapshot: str | None = None, max_episo
              "copy_ssim": m["copy_ssim"][i]} for i, h in enumerate(m["horizon"])]
     report = {
         "checkpoint": str(loaded.path), "model_version": loaded.version, "snapshot": str(snap.path),
-        "snapshot_hash": snap.content_hash, "held_out": which, "episodes": m["episodes"],
+        "snapshot_hash": snap.content_hash, "step": cfg["step"], "held_out": which, "episodes": m["episodes"],
         "psnr_mean": float(np.mean(m["psnr"])), "copy_psnr_mean": float(np.mean(m["copy_psnr"])),
         "ssim_mean": float(np.mean(m["ssim"])), "copy_ssim_mean": float(np.mean(m["copy_ssim"])),
         "beats_copy_psnr_at_every_horizon": bool(all(r["psnr"] > r["copy_psnr"] for r in rows)),
@@ -97,9 +100,7 @@ def run_report(checkpoint: str, out: str, snapshot: str | None = None, max_episo
                  f"{report['ssim_mean']:.4f} | {report['copy_ssim_mean']:.4f} |")
     table = "\n".join(lines) + "\n"
     for name, text in (("report.json", json.dumps(report, indent=2)), ("table.md", table)):
-        tmp = out / f".{name}.tmp"
-        tmp.write_text(text)
-        os.replace(tmp, out / name)
+        atomic_write_text(out / name, text)
     save_strip(loaded.model, data, out / "strip.png", episodes=strip_episodes, device=device)
     report["table"] = table
     return report

@@ -15,17 +15,20 @@ Text encoder: ``lorel.text.TextEncoder`` / ``load_text_encoder(name_or_path=None
 (``.encode(list[str]) -> (N, D)``, ``.dim``, ``.name``; default all-MiniLM-L6-v2 from its wheel, offline only,
 cached in memory and on disk). A "-PM" checkpoint carries its own scratch encoder; ``scorer.encode`` uses it.
 
-Checkpoints (see checkpoint.py): ``model.safetensors`` + ``config.json`` (model class and shape, text encoder,
-snapshot content hash, hyperparameters, step, metrics, held-out episodes) and, in ``last/``,
-``train_state.pt`` for exact resume. A run folder keeps ``best/`` (best held-out accuracy) and ``last/``.
+Checkpoints (lorel.core.checkpoint, one format for every family): ``model.safetensors`` + ``config.json``
+(model class and shape, text encoder, snapshot content hash, settings, step, metrics, the episode split) and,
+in ``last/``, ``train_state.pt`` for exact resume. A run folder keeps ``best/`` (best validation balanced
+accuracy by default, ``--select``) and ``last/``; summary.json has best/'s figures on the test split.
 
 Training: ``lorel reward train --snapshot S --out RUN`` (TrainConfig in train.py; ablations
-``--no-flipped-negatives --no-different-negatives --no-noisy-positives --no-pretrained-lm
---no-filter-do-nothing``); several processes with ``torchrun --nproc_per_node N -m lorel.cli reward train ...``.
+``--no-flipped-negatives --no-different-negatives --no-noisy-positives --no-pretrained-lm``; "do nothing"
+rows: ``--filter-do-nothing auto|on|off``); several processes with
+``torchrun --nproc_per_node N -m lorel.cli reward train ...``.
 Report: ``lorel reward report --checkpoint RUN --out results/reward``.
 """
 
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from ..core.checkpoint import CheckpointError, save_checkpoint
+from .checkpoint import load_checkpoint
 from .model import RewardClassifier
 from .sampler import PairBatch, PairSampler, RewardData, RewardDataError, eval_pairs
 from .scorer import RewardScorer, load_reward

@@ -1,34 +1,21 @@
-"""Reward checkpoints: a folder with ``model.safetensors`` + ``config.json`` (+ ``train_state.pt``).
+"""Reward checkpoints: lorel.core.checkpoint's format (run folder with best/ and last/), the reward's model.
 
-config.json names the model class and its shape, the text encoder, the
-snapshot (path and content hash), the hyperparameters, step and metrics, and
-the held-out episodes, so a checkpoint is enough to rebuild and evaluate the
-model. train_state.pt (only in "last") holds what exact resume needs:
-optimizer state, every rank's RNG states, step, metric accumulators.
-
-A folder is written beside its destination and swapped in, so a reader
-never sees half a checkpoint.
+config.json also names the text encoder (kind, name, dim and fingerprint, or the
+scratch encoder's vocabulary), so a checkpoint is enough to rebuild and score.
+Older ``lorel-reward/1`` checkpoints load through the core's key map.
 """
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
 
+from ..core.checkpoint import (CheckpointError, find_checkpoint, load_model, load_train_state, read_config,
+                               save_checkpoint)
 from ..text import ScratchTextEncoder
 from .model import RewardClassifier
-
-FORMAT = "lorel-reward/1"
-WEIGHTS, CONFIG, TRAIN_STATE = "model.safetensors", "config.json", "train_state.pt"
-
-
-class CheckpointError(ValueError):
-    pass
 
 
 def build_model(config: dict) -> RewardClassifier:
@@ -41,77 +28,11 @@ def build_model(config: dict) -> RewardClassifier:
     return RewardClassifier(**config["model"], text_encoder=text)
 
 
-def save_checkpoint(folder: str | os.PathLike, model: RewardClassifier, config: dict,
-                    train_state: dict | None = None) -> Path:
-    folder = Path(folder)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = folder.with_name(f".{folder.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    try:
-        state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-        save_file(state, tmp / WEIGHTS, metadata={"format": FORMAT})
-        (tmp / CONFIG).write_text(json.dumps({"format": FORMAT, "model_class": type(model).__name__, **config},
-                                             indent=2, default=str))
-        if train_state is not None:
-            torch.save(train_state, tmp / TRAIN_STATE)
-        old = folder.with_name(f".{folder.name}.old-{os.getpid()}")
-        if folder.exists():
-            os.replace(folder, old)
-        os.replace(tmp, folder)
-        shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return folder
-
-
-def find_checkpoint(path: str | os.PathLike, which: str = "best") -> Path:
-    """A checkpoint folder itself, or a run folder holding best/ and last/."""
-    path = Path(path)
-    if (path / CONFIG).is_file():
-        return path
-    cand = path / which
-    if (cand / CONFIG).is_file():
-        return cand
-    # A crash between the two renames of save_checkpoint leaves only the previous copy.
-    olds = sorted(path.glob(f".{which}.old-*"))
-    if olds and (olds[-1] / CONFIG).is_file():
-        return olds[-1]
-    if not path.exists():
-        raise CheckpointError(f"{path}: no such checkpoint folder")
-    raise CheckpointError(f"{path}: not a reward checkpoint (no {CONFIG} here or in {which}/)")
-
-
-def read_config(folder: str | os.PathLike) -> dict:
-    f = Path(folder) / CONFIG
-    try:
-        cfg = json.loads(f.read_text())
-    except (OSError, ValueError) as exc:
-        raise CheckpointError(f"{f}: unreadable ({exc})") from exc
-    if cfg.get("format") != FORMAT:
-        raise CheckpointError(f"{f}: unknown format {cfg.get('format')!r}")
-    return cfg
-
-
 def load_checkpoint(path: str | os.PathLike, which: str = "best", device: str | torch.device = "cpu"
                     ) -> tuple[RewardClassifier, dict, Path]:
-    folder = find_checkpoint(path, which)
-    config = read_config(folder)
-    model = build_model(config)
-    try:
-        state = load_file(folder / WEIGHTS, device="cpu")
-    except (OSError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{folder / WEIGHTS}: unreadable weights ({exc})") from exc
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as exc:
-        raise CheckpointError(f"{folder / WEIGHTS}: weights do not fit the model in {CONFIG} ({exc})") from exc
-    return model.to(device), config, folder
+    """A run folder (its ``which``: best/last) or a checkpoint folder -> (model in eval mode, config, folder)."""
+    return load_model(path, build_model, which=which, family="reward", device=device)
 
 
-def load_train_state(folder: str | os.PathLike) -> dict:
-    f = Path(folder) / TRAIN_STATE
-    if not f.is_file():
-        raise CheckpointError(f"{folder}: no {TRAIN_STATE}; only a 'last' checkpoint can be resumed")
-    return torch.load(f, map_location="cpu", weights_only=True)
+__all__ = ["CheckpointError", "build_model", "find_checkpoint", "load_checkpoint", "load_train_state",
+           "read_config", "save_checkpoint"]

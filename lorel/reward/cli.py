@@ -1,54 +1,27 @@
 """`lorel reward train` and `lorel reward report`.
 
-The train flags are generated from TrainConfig's fields (CleanRL style), so a
+The train flags are generated from TrainConfig's fields (lorel.core.cli), so a
 new hyperparameter is one line in the dataclass.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import typing
-
-
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    from .train import TrainConfig
-
-    hints = typing.get_type_hints(TrainConfig)
-    skip = {"snapshot", "out", "progress"}
-    for f in dataclasses.fields(TrainConfig):
-        if f.name in skip:
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        t, default = hints[f.name], f.default
-        if t is bool:
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
-        elif f.name == "scale":
-            p.add_argument(flag, type=float, nargs=2, default=list(default), metavar=("MIN", "MAX"))
-        elif t in (int, float):
-            p.add_argument(flag, type=t, default=default)
-        else:  # str | None
-            p.add_argument(flag, default=default)
 
 
 def _train(args) -> int:
     from ..cli import CLIError, print_json
+    from ..core.cli import config_from_args
     from ..text import TextEncoderError
-    from .checkpoint import CheckpointError
     from .sampler import RewardDataError
     from .train import TrainConfig, train
 
-    kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
-          if hasattr(args, f.name) and f.name != "progress"}
-    kw["scale"] = tuple(kw["scale"])
-    if args.no_noisy_positives:
-        kw["alpha"] = 0.0
-    cfg = TrainConfig(**kw, progress=not args.quiet)
+    cfg = config_from_args(TrainConfig, args, **({"alpha": 0.0} if args.no_noisy_positives else {}))
     try:
         summary = train(cfg)
-    except (RewardDataError, TextEncoderError, CheckpointError, FileExistsError) as exc:
+    except (RewardDataError, TextEncoderError) as exc:
         raise CLIError(str(exc)) from exc
-    if summary.get("out") and (not summary.get("ddp") or _rank() == 0):
+    if _rank() == 0:
         print_json(summary)
     return 0
 
@@ -76,16 +49,16 @@ def _report(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from ..core.cli import add_config_args
+    from .train import TrainConfig
+
     p = sub.add_parser("reward", help="LOReL reward classifier: train, report")
     rs = p.add_subparsers(dest="reward_command", required=True)
 
     t = rs.add_parser("train", help="train R(s0, s, l) on a dataset snapshot (torchrun for several processes)",
                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    t.add_argument("--snapshot", required=True, help="dataset snapshot folder")
-    t.add_argument("--out", default="runs/reward", help="run folder (best/, last/, metrics.csv, learning_curve.png)")
-    _add_config_args(t)
+    add_config_args(t, TrainConfig)
     t.add_argument("--no-noisy-positives", action="store_true", help="ablation: alpha = 0 whatever --alpha says")
-    t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
 
     r = rs.add_parser("report", help="reward quality on held-out and fresh episodes, ranking grids",

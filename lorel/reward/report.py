@@ -21,8 +21,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..core.atomic import atomic_write_text, save_figure
+from ..core.split import recorded_split
 from ..envs import TASKS
-from .sampler import KIND_NAMES, RewardData, eval_pairs, gather_frames
+from .sampler import KIND_NAMES, RewardData, eval_pairs, gather_frames, open_snapshot
 from .scorer import RewardScorer, load_reward
 from .train import binary_metrics
 
@@ -98,10 +100,7 @@ def ranking_grid(path: Path, instruction: str, s0: np.ndarray, sT: np.ndarray, s
         axes[r, 0].text(-0.08, 0.5, name, transform=axes[r, 0].transAxes, rotation=90, va="center", fontsize=9)
     fig.suptitle(f"'{instruction}': held-out transitions (s0 | sT) ranked by R", fontsize=10)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.png")
-    fig.savefig(tmp, dpi=75)
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path, dpi=75)
 
 
 def _plot_roc(path: Path, curves: dict) -> None:
@@ -119,10 +118,7 @@ def _plot_roc(path: Path, curves: dict) -> None:
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path)
 
 
 def _fresh_episodes(n: int, seed: int, cameras, image_size: int, steps: int, progress: bool):
@@ -153,20 +149,22 @@ def reward_report(checkpoint: str | os.PathLike, out: str | os.PathLike, *, snap
     out.mkdir(parents=True, exist_ok=True)
     scorer = load_reward(checkpoint, device=device)
     cfg = scorer.config
-    hp = cfg["hyperparameters"]
+    hp = cfg["train"]
     snap_path = snapshot or cfg["snapshot"]["path"]
-    data = RewardData(snap_path, filter_do_nothing=hp["filter_do_nothing"],
-                      test_episodes=cfg["split"]["test_episodes"])
-    if data.snapshot.content_hash != cfg["snapshot"]["content_hash"]:
-        raise ValueError(f"{snap_path}: content hash {data.snapshot.content_hash[:12]} differs from the snapshot the "
+    snap = open_snapshot(snap_path)
+    if snap.content_hash != cfg["snapshot"]["content_hash"]:
+        raise ValueError(f"{snap_path}: content hash {snap.content_hash[:12]} differs from the snapshot the "
                          f"checkpoint was trained on ({cfg['snapshot']['content_hash'][:12]})")
+    data = RewardData(snap, filter_do_nothing=hp["filter_do_nothing"], split=recorded_split(cfg["split"], len(snap)))
     emb = scorer.encode(data.instructions)
     report: dict = {"checkpoint": str(checkpoint), "step": cfg["step"], "snapshot": str(data.snapshot.path),
                     "content_hash": data.snapshot.content_hash, "text_encoder": cfg["text_encoder"]["name"],
                     "hyperparameters": hp, "data": data.summary()}
 
-    # 1. Held-out pairs.
-    ev = eval_pairs(data, "test", seed=hp["split_seed"] + 2)
+    # 1. Held-out pairs: the test split (an older checkpoint without one: its validation split, said so).
+    held = "test" if len(data.split_rows["test"]) else "val"
+    report["held_out_split"] = held
+    ev = eval_pairs(data, held, seed=hp["split_seed"] + (3 if held == "test" else 2))
     scores = _score_pairs(scorer, data.frames, ev, emb)
     m = binary_metrics(torch.logit(torch.from_numpy(scores).clamp(1e-6, 1 - 1e-6)), torch.from_numpy(ev.label),
                        torch.from_numpy(ev.kind))
@@ -181,7 +179,7 @@ def reward_report(checkpoint: str | os.PathLike, out: str | os.PathLike, *, snap
     curves = {"held-out pairs": (*roc_curve(scores, ev.label), auc)}
 
     # 2. Rankings of every held-out transition for the six evaluation instructions.
-    test_eps = data.test_episodes
+    test_eps = data.split[held]
     last = data.num_frames - 1
     s0 = np.asarray(data.frames[test_eps, :, 0])
     sT = np.asarray(data.frames[test_eps, :, last])
@@ -217,7 +215,8 @@ def reward_report(checkpoint: str | os.PathLike, out: str | os.PathLike, *, snap
     if fresh_episodes > 0:
         f0, fT, st0, stT, labels = _fresh_episodes(fresh_episodes, fresh_seed, data.snapshot.cameras,
                                                    data.image_size, data.num_frames - 1, progress)
-        own = [i for i, l in enumerate(labels) if not (hp["filter_do_nothing"] and l == "do nothing")]
+        drop = hp["filter_do_nothing"] in (True, "on")  # procedural labels: only "on" drops "do nothing"
+        own = [i for i, l in enumerate(labels) if not (drop and l == "do nothing")]
         fresh = {"episodes": fresh_episodes, "seeds": [fresh_seed, fresh_seed + fresh_episodes - 1],
                  "labelled": len(own)}
         if own:
@@ -261,7 +260,5 @@ def reward_report(checkpoint: str | os.PathLike, out: str | os.PathLike, *, snap
             curves["fresh episodes x 6 tasks"] = (*roc_curve(all_s, all_y), roc_auc(all_s, all_y))
         report["fresh"] = fresh
     _plot_roc(out / "roc.png", curves)
-    tmp = out / f".report.json.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(report, indent=2))
-    os.replace(tmp, out / "report.json")
+    atomic_write_text(out / "report.json", json.dumps(report, indent=2))
     return report

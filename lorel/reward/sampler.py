@@ -3,7 +3,7 @@
 A batch is a set of (episode, first frame, second frame, instruction, label)
 index arrays; frames are gathered from the snapshot's memory map afterwards,
 so nothing but the batch is ever in RAM and the sampler itself is cheap to
-test. Kinds (FACTS.md):
+test. Kinds (docs/protocol.md, "Sampler"):
 
 * positive: (s_i, s_j, l) of an episode labelled l, i <= alpha*(T-1),
   j >= (1-alpha)*(T-1) (alpha < 0.5, so always i < j);
@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.labels import describe_filter, usable_rows
+from ..core.split import EpisodeSplit, SplitError, split_episodes
 from ..data.snapshot import Snapshot, SnapshotError
 
 POSITIVE, DIFFERENT, FLIPPED = 0, 1, 2
@@ -70,10 +72,12 @@ def open_snapshot(path: str | os.PathLike) -> Snapshot:
 
 
 class RewardData:
-    """The usable label rows of a snapshot, split 90/10 by episode with a seed, checked for training."""
+    """The usable label rows of a snapshot (lorel.core.labels), on the shared train / validation / test split of
+    its episodes (lorel.core.split), checked for training."""
 
-    def __init__(self, snapshot: Snapshot | str | os.PathLike, *, filter_do_nothing: bool = True,
-                 test_fraction: float = 0.1, split_seed: int = 0, test_episodes: list[int] | None = None):
+    def __init__(self, snapshot: Snapshot | str | os.PathLike, *, filter_do_nothing: str | bool = "auto",
+                 split: EpisodeSplit | None = None, val_fraction: float = 0.1, test_fraction: float = 0.1,
+                 split_seed: int = 0):
         self.snapshot = snapshot if isinstance(snapshot, Snapshot) else open_snapshot(snapshot)
         snap = self.snapshot
         self.frames = snap.frames
@@ -84,11 +88,12 @@ class RewardData:
             raise RewardDataError(f"{where}: episodes have {self.num_frames} frame(s); pairs need at least 2")
         if snap.frames.shape[3] != snap.frames.shape[4]:
             raise RewardDataError(f"{where}: frames are {snap.frames.shape[3]}x{snap.frames.shape[4]}, need square")
-        rows = snap.usable_labels(drop_flagged=filter_do_nothing)
+        if isinstance(filter_do_nothing, bool):  # the older switch: True dropped every flagged row
+            filter_do_nothing = "on" if filter_do_nothing else "off"
+        self.filter_do_nothing = filter_do_nothing
+        rows = usable_rows(snap.labels, filter_do_nothing)
         if not rows:
-            raise RewardDataError(
-                f"{where}: no usable positives: all {len(snap.labels)} label rows are flagged "
-                f"'did nothing'/'can't tell' or empty" + (" (filtering is on)" if filter_do_nothing else ""))
+            raise RewardDataError(f"{where}: no usable positives ({describe_filter(snap.labels, filter_do_nothing)})")
         bad = sorted({r["episode_index"] for r in rows if not 0 <= r["episode_index"] < n_ep})
         if bad:
             raise RewardDataError(f"{where}: labels refer to episodes {bad[:5]} but frames.npy holds {n_ep} "
@@ -101,14 +106,14 @@ class RewardData:
         self.row_episode = np.array([r["episode_index"] for r in rows], np.int64)
         self.row_instruction = np.array([ids[r["instruction"]] for r in rows], np.int64)
         self._check_frames(np.unique(self.row_episode))
-        # Split by episode over the whole snapshot, so every ablation sees the same held-out episodes.
-        if test_episodes is None:
-            perm = np.random.default_rng(split_seed).permutation(n_ep)
-            n_test = max(1, int(round(test_fraction * n_ep))) if test_fraction > 0 else 0
-            test_episodes = perm[:n_test]
-        self.test_episodes = np.sort(np.asarray(test_episodes, np.int64))
-        is_test = np.isin(self.row_episode, self.test_episodes)
-        self.split_rows = {"train": np.flatnonzero(~is_test), "test": np.flatnonzero(is_test)}
+        if split is None:
+            try:
+                split = split_episodes(n_ep, val_fraction, test_fraction, split_seed)
+            except SplitError as exc:
+                raise RewardDataError(f"{where}: {exc}") from exc
+        self.split = split
+        self.val_episodes, self.test_episodes = split.val, split.test
+        self.split_rows = {s: np.flatnonzero(np.isin(self.row_episode, split[s])) for s in ("train", "val", "test")}
         if len(self.split_rows["train"]) == 0:
             raise RewardDataError(f"{where}: no usable label rows left for training after the split")
         # (episode, instruction) membership, for "does this episode carry l?" in one vectorised lookup.
@@ -133,12 +138,12 @@ class RewardData:
         return [self.instructions[i] for i in self.row_instruction[self.row_episode == episode]]
 
     def summary(self) -> dict:
-        tr, te = self.split_rows["train"], self.split_rows["test"]
-        return {"label_rows": int(len(self.row_episode)), "instructions": len(self.instructions),
-                "train_rows": int(len(tr)), "test_rows": int(len(te)),
-                "train_episodes": int(len(np.unique(self.row_episode[tr]))),
-                "test_episodes_labelled": int(len(np.unique(self.row_episode[te]))),
-                "test_episode_count": int(len(self.test_episodes))}
+        out = {"label_rows": int(len(self.row_episode)), "instructions": len(self.instructions),
+               "filter_do_nothing": self.filter_do_nothing}
+        for name, rows in self.split_rows.items():
+            out[f"{name}_rows"] = int(len(rows))
+            out[f"{name}_episodes_labelled"] = int(len(np.unique(self.row_episode[rows])))
+        return out
 
 
 class PairSampler:
@@ -183,37 +188,39 @@ class PairSampler:
     def batch_size(self) -> int:
         return 3 * self.n_pos
 
-    def _windows(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        i = self.rng.integers(self.first_range[0], self.first_range[1] + 1, n)
-        j = self.rng.integers(self.second_range[0], self.second_range[1] + 1, n)
+    def _windows(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        i = rng.integers(self.first_range[0], self.first_range[1] + 1, n)
+        j = rng.integers(self.second_range[0], self.second_range[1] + 1, n)
         return i, j
 
-    def _other_episodes(self, instruction: np.ndarray) -> np.ndarray:
+    def _other_episodes(self, instruction: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """For each instruction, a pool episode that does not carry it (vectorised rejection sampling)."""
-        out = self.pool[self.rng.integers(0, len(self.pool), len(instruction))]
+        out = self.pool[rng.integers(0, len(self.pool), len(instruction))]
         bad = self.data.has_instruction(out, instruction)
         for _ in range(1000):
             if not bad.any():
                 return out
             idx = np.flatnonzero(bad)
-            out[idx] = self.pool[self.rng.integers(0, len(self.pool), len(idx))]
+            out[idx] = self.pool[rng.integers(0, len(self.pool), len(idx))]
             bad[idx] = self.data.has_instruction(out[idx], instruction[idx])
         raise RewardDataError("could not find different-instruction negatives (instruction on nearly every episode)")
 
-    def sample(self) -> PairBatch:
+    def sample(self, rng: np.random.Generator | None = None) -> PairBatch:
+        """One batch, drawn from ``rng`` (the training loop's per-step stream) or the sampler's own stream."""
         d, n = self.data, self.n_pos
+        rng = self.rng if rng is None else rng
         parts = []
-        rows = self.rows[self.rng.integers(0, len(self.rows), n)]
-        i, j = self._windows(n)
+        rows = self.rows[rng.integers(0, len(self.rows), n)]
+        i, j = self._windows(n, rng)
         parts.append((d.row_episode[rows], i, j, d.row_instruction[rows], 1.0, POSITIVE))
         quota = [2 * n // len(self.kinds)] * len(self.kinds)
         quota[0] += 2 * n - sum(quota)
         for kind, m in zip(self.kinds, quota):
-            rows = self.rows[self.rng.integers(0, len(self.rows), m)]
-            i, j = self._windows(m)
+            rows = self.rows[rng.integers(0, len(self.rows), m)]
+            i, j = self._windows(m, rng)
             instr = d.row_instruction[rows]
             if kind == DIFFERENT:
-                parts.append((self._other_episodes(instr), i, j, instr, 0.0, DIFFERENT))
+                parts.append((self._other_episodes(instr, rng), i, j, instr, 0.0, DIFFERENT))
             else:
                 parts.append((d.row_episode[rows], j, i, instr, 0.0, FLIPPED))
         return _concat(parts)

@@ -8,6 +8,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from ..core.images import to_float_images
 from ..text import TextEncoder
 from .checkpoint import load_checkpoint
 from .model import RewardClassifier
@@ -24,7 +25,7 @@ def to_model_images(x, views: int, size: int, device, name: str = "images") -> t
             t = t.unsqueeze(1)
         if t.dim() != 5 or t.shape[-1] != 3:
             raise ValueError(f"{name}: uint8 images must be (B, V, H, W, 3), got {tuple(t.shape)}")
-        t = t.to(device).permute(0, 1, 4, 2, 3).float().div_(255.0)
+        t = to_float_images(t, device)
     elif t.is_floating_point():
         if t.dim() == 4:
             t = t.unsqueeze(1)

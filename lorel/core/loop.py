@@ -1,0 +1,379 @@
+"""The one training loop every model family plugs into (reward, dynamics, LCBC, LCRL).
+
+A family is a small object (see ``Family``): its model and optimiser, ``train_step``,
+``validate``, what goes into config.json, any extra state to resume (LCRL's target
+network), the columns and panels of its learning curve and the validation metric
+that picks ``best/``. This loop owns everything else, once:
+
+* the episode split (lorel.core.split), the snapshot and the device;
+* DistributedDataParallel under ``torchrun`` (gloo on CPU, NCCL on GPUs): each rank
+  draws its own batches, gradients are all-reduced, rank 0 validates and writes,
+  and the replicas are checked equal at the end;
+* random streams: before step k the global torch RNG (dropout, augmentation) is
+  seeded from (seed, k, rank) and the step gets its own torch and numpy
+  generators from the same seed, so a resumed run takes exactly the batches of
+  an uninterrupted one and no RNG state needs saving;
+* a time limit (``max_minutes``) and a step limit (``stop_after``) for this
+  invocation; ``resume`` continues ``last/`` exactly;
+* checkpoints (lorel.core.checkpoint), metrics.csv and learning_curve.png
+  (lorel.core.metrics), a tqdm bar, and at the end the test-split figures of the
+  ``best/`` checkpoint in summary.json.
+
+Autocast and channels-last would go into ``_Runner.step`` and the model set-up, once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, ClassVar, Protocol
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from ..data.snapshot import Snapshot
+from .atomic import atomic_write_text
+from .checkpoint import (CheckpointError, find_checkpoint, has_checkpoint, load_train_state, read_config,
+                         read_weights, save_checkpoint)
+from .dist import DistInfo, any_rank, dist_info, init_distributed, pick_device, replica_check, step_seed
+from .metrics import CURVE, METRICS, MetricsLog, plot_learning_curve
+from .split import EpisodeSplit, split_episodes
+
+
+class TrainingError(ValueError):
+    """A training run that cannot start or go on (the message names the file or setting)."""
+
+
+@dataclass
+class RunConfig:
+    """What every training run has. Families subclass it and may change the defaults."""
+
+    snapshot: str = ""  # dataset snapshot folder
+    out: str = ""  # run folder: best/, last/, metrics.csv, learning_curve.png, summary.json
+    steps: int = 1000
+    seed: int = 0
+    val_fraction: float = 0.1  # validation episodes (choose best/)
+    test_fraction: float = 0.1  # test episodes (reported only)
+    split_seed: int = 0
+    eval_every: int = 250
+    log_every: int = 0  # 0 = at every evaluation
+    ckpt_every: int = 0  # 0 = at every evaluation
+    max_minutes: float = 0.0  # stop (and save) after this wall time in this invocation; 0 = no limit
+    stop_after: int = 0  # stop (and save) after this many steps in this invocation; 0 = run to `steps`
+    device: str = "auto"
+    threads: int = 0  # torch CPU threads; 0 = leave as is
+    resume: bool = False  # continue the run in `out` exactly
+    progress: bool = True
+
+    # settings a resumed run may change; every other one must equal the checkpoint's
+    RESUMABLE: ClassVar[tuple[str, ...]] = ("snapshot", "out", "steps", "eval_every", "log_every", "ckpt_every",
+                                            "max_minutes", "stop_after", "device", "threads", "resume", "progress")
+
+    def check(self) -> None:
+        if not self.snapshot:
+            raise TrainingError("no snapshot given (--snapshot)")
+        if not self.out:
+            raise TrainingError("no run folder given (--out)")
+        if self.steps < 0:
+            raise TrainingError(f"steps must be >= 0, got {self.steps}")
+        for name in ("eval_every", "log_every", "ckpt_every", "stop_after", "threads"):
+            if getattr(self, name) < 0:
+                raise TrainingError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.eval_every < 1:
+            raise TrainingError("eval_every must be >= 1")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class StepRNG:
+    """The random streams of one step on one rank (the global torch RNG is seeded from the same seed)."""
+
+    seed: int
+    torch: torch.Generator
+    numpy: np.random.Generator
+
+
+@dataclass
+class RunContext:
+    """What a family is built from."""
+
+    cfg: Any
+    snapshot: Snapshot
+    split: EpisodeSplit
+    device: torch.device
+    info: DistInfo
+    out: Path
+
+
+class Family(Protocol):
+    name: str  # checkpoint "family": reward, dynamics, lcbc, lcrl
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    train_fields: list[str]  # what train_step returns (averaged over a log interval)
+    val_fields: list[str]  # what validate returns (written with a val_ prefix; test_ at the end)
+    panels: list[tuple[str, list[str]]]  # learning-curve panels: (y label, columns)
+    select: str  # the validation metric (without val_) that picks best/
+    select_mode: str  # "max" or "min"
+    examples_per_step: int  # samples of one step over all ranks
+
+    def train_step(self, net: torch.nn.Module, step: int, rng: StepRNG) -> dict[str, float]: ...
+    def validate(self, split: str) -> dict[str, float]: ...
+    def checkpoint_config(self) -> dict: ...
+    def extra_state(self) -> dict: ...
+    def load_extra_state(self, state: dict) -> None: ...
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.6g}"
+
+
+def _better(new: float, old: float | None, mode: str) -> bool:
+    if not math.isfinite(new):
+        return False
+    return old is None or (new > old if mode == "max" else new < old)
+
+
+def check_resumable(prev: dict, cfg: RunConfig, family: str, snapshot_hash: str, where: Path) -> None:
+    """A run continues only what it started: same family, snapshot and settings (but cfg.RESUMABLE)."""
+    if prev.get("family") != family:
+        raise CheckpointError(f"{where}: holds a {prev.get('family')!r} run, not {family!r}")
+    old_hash = str(prev.get("snapshot", {}).get("content_hash", ""))
+    if old_hash != snapshot_hash:
+        raise CheckpointError(f"{where}: was trained on snapshot {old_hash[:12]}, not {snapshot_hash[:12]} "
+                              f"({cfg.snapshot})")
+    old = prev.get("train", {})
+    for f in dataclasses.fields(cfg):
+        if f.name in cfg.RESUMABLE or f.name not in old:
+            continue
+        new = getattr(cfg, f.name)
+        new = list(new) if isinstance(new, tuple) else new
+        if old[f.name] != new:
+            raise CheckpointError(f"{where}: cannot resume with {f.name}={getattr(cfg, f.name)!r}; the run used "
+                                  f"{old[f.name]!r}")
+
+
+def run_training(cfg: RunConfig, make_family: Callable[[RunContext], Family], *,
+                 keep_model: bool = False) -> dict:
+    """Train the family ``make_family`` builds, as ``cfg`` says; returns the run's summary (also summary.json).
+
+    keep_model: the trained module (last weights, eval mode) under "model", for callers that go on using it.
+    """
+    cfg.check()
+    threads_before = torch.get_num_threads()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    info = dist_info()
+    device = pick_device(cfg.device, info.local_rank)
+    created = init_distributed(info, device)
+    try:
+        return _Runner(cfg, make_family, info, device).run(keep_model)
+    finally:
+        if created and dist.is_initialized():
+            dist.destroy_process_group()
+        torch.set_num_threads(threads_before)  # a library call must not leave the process single-threaded
+
+
+class _Runner:
+    def __init__(self, cfg: RunConfig, make_family, info: DistInfo, device: torch.device):
+        self.cfg, self.info, self.device = cfg, info, device
+        self.out = Path(cfg.out)
+        self.snap = Snapshot(cfg.snapshot)
+        self.split = split_episodes(len(self.snap), cfg.val_fraction, cfg.test_fraction, cfg.split_seed)
+        torch.manual_seed(cfg.seed)  # the same initial weights on every rank
+        self.fam = make_family(RunContext(cfg, self.snap, self.split, device, info, self.out))
+        self.log = MetricsLog(self.out / METRICS, ["step", "examples", "elapsed_s", *self.fam.train_fields,
+                                                   *(f"val_{k}" for k in self.fam.val_fields)])
+        self.step, self.elapsed0 = 0, 0.0
+        self.running: dict[str, list[float]] = {}
+        self.best: dict = {"step": None, "value": None, "metric": f"val_{self.fam.select}"}
+        self.last_val: dict = {}
+        self._prepare()
+        self.net = self.fam.model
+        if info.distributed:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            self.net = DDP(self.fam.model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    # -- run folder and resume ---------------------------------------------------------------------------------
+    def _prepare(self) -> None:
+        cfg, out = self.cfg, self.out
+        if has_checkpoint(out, "last"):
+            if not cfg.resume:
+                raise CheckpointError(f"{out}: already holds a run; pass --resume to continue it or choose "
+                                      "another --out")
+            self._resume(find_checkpoint(out, "last"))
+        elif cfg.resume and (out / "config.json").is_file():
+            raise CheckpointError(f"{out}: a checkpoint of an older layout (no last/); it cannot be resumed, "
+                                  "start a new run in another folder")
+        if self.info.is_main:
+            out.mkdir(parents=True, exist_ok=True)
+        if self.info.distributed:
+            dist.barrier()
+
+    def _resume(self, folder: Path) -> None:
+        prev = read_config(folder)
+        check_resumable(prev, self.cfg, self.fam.name, self.snap.content_hash, folder)
+        if prev.get("world_size", 1) != self.info.world:
+            raise CheckpointError(f"{folder}: saved with {prev.get('world_size', 1)} process(es), resuming with "
+                                  f"{self.info.world}: the batches would differ")
+        st = load_train_state(folder)
+        self.fam.model.load_state_dict(read_weights(folder, prev))
+        self.fam.opt.load_state_dict(st["optimizer"])
+        self.fam.load_extra_state(st.get("extra", {}))
+        self.step, self.elapsed0 = int(st["step"]), float(st.get("elapsed_s", 0.0))
+        self.running = {k: list(v) for k, v in st.get("running", {}).items()}
+        self.best = dict(st.get("best", self.best))
+        self.last_val = dict(prev.get("val") or {})
+        if self.info.is_main:
+            self.log.load(self.step)
+
+    # -- checkpoints ---------------------------------------------------------------------------------------------
+    def _config(self) -> dict:
+        snap = self.snap
+        return {"family": self.fam.name, **self.fam.checkpoint_config(),
+                "snapshot": {"path": str(snap.path), "content_hash": snap.content_hash}, "cameras": snap.cameras,
+                "episodes": len(snap), "split": self.split.describe(), "train": self.cfg.to_dict(),
+                "step": self.step, "examples": self.step * self.fam.examples_per_step,
+                "elapsed_s": round(self._elapsed(), 1), "world_size": self.info.world, "device": self.device.type,
+                "val": self.last_val, "best": self.best}
+
+    def _save(self, best: bool) -> None:
+        if not self.info.is_main:
+            return
+        config = self._config()
+        if best:
+            save_checkpoint(self.out / "best", self.fam.model, config)
+        state = {"optimizer": self.fam.opt.state_dict(), "extra": self.fam.extra_state(), "running": self.running,
+                 "elapsed_s": self._elapsed(), "best": self.best}
+        save_checkpoint(self.out / "last", self.fam.model, config, train_state=state)
+        self._plot()
+
+    def _plot(self) -> None:
+        fam = self.fam
+        plot_learning_curve(self.log, self.out / CURVE, f"{fam.name} on snapshot {self.snap.content_hash[:10]}, "
+                            f"step {self.step}", fam.panels, hlines=getattr(fam, "hlines", lambda: {})(),
+                            best_step=self.best.get("step"), log_y=getattr(fam, "log_panels", ()))
+
+    # -- the loop --------------------------------------------------------------------------------------------------
+    def _elapsed(self) -> float:
+        return self.elapsed0 + time.monotonic() - self._t0
+
+    def _evaluate(self) -> bool:
+        """Validation on rank 0; True if it beat the best so far."""
+        fam = self.fam
+        val = {k: float(v) for k, v in fam.validate("val").items()}
+        fam.model.train()
+        self.last_val = val
+        value = val.get(fam.select, float("nan"))
+        if _better(value, self.best.get("value"), fam.select_mode):
+            self.best = {"step": self.step, "value": value, "metric": f"val_{fam.select}", "val": val}
+            return True
+        return False
+
+    def _row(self, evaluate: bool) -> bool:
+        row = {"step": self.step, "examples": self.step * self.fam.examples_per_step,
+               "elapsed_s": round(self._elapsed(), 1)}
+        row.update({k: _fmt(float(np.mean(v))) for k, v in self.running.items() if v})
+        self.running = {}
+        improved = False
+        if evaluate:
+            improved = self._evaluate()
+            row.update({f"val_{k}": _fmt(v) for k, v in self.last_val.items()})
+            extra = getattr(self.fam, "extra_eval", None)
+            if extra:
+                row.update({k: _fmt(float(v)) for k, v in extra().items()})
+                self.fam.model.train()
+        self.log.append(row)
+        return improved
+
+    def run(self, keep_model: bool) -> dict:
+        cfg, fam, info = self.cfg, self.fam, self.info
+        self._t0 = time.monotonic()
+        started, start = time.monotonic(), self.step
+        every = cfg.eval_every
+        log_every, ckpt_every = cfg.log_every or every, cfg.ckpt_every or every
+        bar = tqdm(total=cfg.steps, initial=self.step, desc=fam.name, unit="step",
+                   disable=not (cfg.progress and info.is_main))
+        stopped = "steps"
+        fam.model.train()
+        try:
+            while self.step < cfg.steps:
+                seed = step_seed(cfg.seed, self.step, info.rank)
+                torch.manual_seed(seed)
+                rng = StepRNG(seed, torch.Generator().manual_seed(seed), np.random.default_rng(seed))
+                metrics = fam.train_step(self.net, self.step, rng)
+                for k, v in metrics.items():
+                    if not math.isfinite(v):
+                        raise TrainingError(f"{fam.name}: {k} became {v} at step {self.step}; lower --lr")
+                    self.running.setdefault(k, []).append(float(v))
+                self.step += 1
+                bar.update(1)
+                if metrics:
+                    k0 = next(iter(metrics))
+                    bar.set_postfix({k0: f"{metrics[k0]:.4g}"}, refresh=False)
+                timed_out = cfg.max_minutes > 0 and time.monotonic() - started > cfg.max_minutes * 60
+                stop = any_rank(timed_out or (cfg.stop_after > 0 and self.step - start >= cfg.stop_after),
+                                info, self.device)
+                done = self.step >= cfg.steps or stop
+                improved = False
+                if info.is_main and (self.step % log_every == 0 or self.step % every == 0 or done):
+                    improved = self._row(self.step % every == 0 or done)
+                if self.step % ckpt_every == 0 or done or improved:
+                    self._save(best=improved)
+                if info.distributed and (self.step % ckpt_every == 0 or self.step % every == 0 or done):
+                    dist.barrier()
+                if stop and self.step < cfg.steps:
+                    stopped = "time" if timed_out else "stop_after"
+                    break
+        except KeyboardInterrupt:
+            if not info.distributed and self.step > start:  # keep the work: --resume continues from here
+                bar.close()
+                print(f"interrupted at step {self.step}; saving {self.out / 'last'}")
+                self._save(best=False)
+            raise
+        finally:
+            bar.close()
+        if info.is_main and not has_checkpoint(self.out, "last"):
+            self._row(evaluate=bool(len(self.split.val)))  # steps=0: an untrained checkpoint, a sanity baseline
+            self._save(best=True)
+        summary = {"out": str(self.out), "family": fam.name, "step": self.step, "steps": cfg.steps,
+                   "stopped": stopped, "stopped_early": stopped != "steps",
+                   "elapsed_s": round(self._elapsed(), 1), "world_size": info.world, "device": self.device.type,
+                   "val": self.last_val, "best": self.best}
+        if info.distributed:
+            summary["ddp"] = replica_check(fam.model)
+        if info.is_main:
+            summary.update(self._test_figures())
+            summary.update(getattr(fam, "summary", lambda: {})())
+            atomic_write_text(self.out / "summary.json", _json(summary))
+        if keep_model:
+            summary["model"] = fam.model.eval()
+        return summary
+
+    def _test_figures(self) -> dict:
+        """The best/ checkpoint on the test split: the held-out figures to report (not used for selection)."""
+        if not len(self.split.test) or not has_checkpoint(self.out, "best"):
+            return {}
+        fam = self.fam
+        folder = find_checkpoint(self.out, "best")
+        current = {k: v.detach().clone() for k, v in fam.model.state_dict().items()}
+        fam.model.load_state_dict(read_weights(folder, read_config(folder)))
+        try:
+            test = {k: float(v) for k, v in fam.validate("test").items()}
+        finally:
+            fam.model.load_state_dict(current)
+            fam.model.train()
+        return {"test": test, "test_step": self.best.get("step")}
+
+
+def _json(obj) -> str:
+    import json
+
+    return json.dumps(obj, indent=2, default=lambda o: float(o) if isinstance(o, (np.floating, float)) else str(o))
