@@ -20,7 +20,7 @@ from ..core.checkpoint import model_version
 from ..core.images import to_float_images
 from ..core.labels import FILTER_MODES, describe_filter, usable_rows
 from ..core.loop import RunConfig
-from ..core.split import EpisodeSplit, indices_digest
+from ..core.split import EpisodeSplit, indices_digest, split_episodes
 from ..data.snapshot import Snapshot
 
 
@@ -69,7 +69,9 @@ class LabelledTransitions:
     the set of instruction indices labelling episode e (for choosing negatives).
     """
 
-    def __init__(self, snap: Snapshot, cfg: CommonConfig, encoder, split: EpisodeSplit):
+    def __init__(self, snap: Snapshot, cfg: CommonConfig, encoder, split: EpisodeSplit | None = None):
+        if split is None:  # the training loop passes its split; this is the same one
+            split = split_episodes(len(snap), cfg.val_fraction, cfg.test_fraction, cfg.split_seed)
         rows = usable_rows(snap.labels, cfg.filter_do_nothing)
         if not rows:
             how = describe_filter(snap.labels, cfg.filter_do_nothing)

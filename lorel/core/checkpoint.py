@@ -155,7 +155,7 @@ def read_weights(folder: str | os.PathLike, config: dict) -> dict[str, torch.Ten
         raise CheckpointError(f"{wf}: unreadable weights ({exc})") from exc
     if "step" in meta and meta["step"] != str(config["step"]):
         raise CheckpointError(f"{folder}: weights are from step {meta['step']} but {CONFIG} says {config['step']} "
-                              "(files of two checkpoints mixed?)")
+                              "(incomplete checkpoint write, or files of two checkpoints mixed?)")
     keymap = LEGACY[config["migrated_from"]][1] if config.get("migrated_from") else ()
     if keymap:
         state = {_map_key(k, keymap): v for k, v in state.items()}

@@ -11,7 +11,9 @@ import torch
 from safetensors.torch import load_file
 
 from lorel.baselines import BaselineError, LCBCConfig, LCRLConfig, load_policy, train_lcbc, train_lcrl
-from lorel.baselines.common import LabelledTransitions, step_generator
+from lorel.baselines.common import LabelledTransitions
+from lorel.core.checkpoint import CheckpointError
+from lorel.core.split import split_episodes
 from lorel.baselines.lcrl import LCRL, td_targets
 from lorel.data.episode import Episode, read_episode, write_episode
 from lorel.data.snapshot import EpisodeRef, LabelRow, Snapshot, write_snapshot
@@ -27,7 +29,7 @@ CUE_FROM = 10
 @pytest.fixture(scope="module")
 def conditioned_snapshot_path(sim_episode_dir, tmp_path_factory) -> Path:
     """The 48 fixture episodes relabelled A/B alternately, actions +-ACTION_A (+ noise), and a cue patch;
-    two extra 'do nothing' rows that training must skip."""
+    two extra crowd 'do nothing' rows (flagged by an annotator) that training must skip."""
     rng = np.random.default_rng(0)
     ep_dir = tmp_path_factory.mktemp("cond-episodes")
     refs, labels = [], []
@@ -45,7 +47,7 @@ def conditioned_snapshot_path(sim_episode_dir, tmp_path_factory) -> Path:
         refs.append(EpisodeRef(src.stem, str(path)))
         labels.append(LabelRow(src.stem, INSTR_A if sign > 0 else INSTR_B))
         if i < 2:
-            labels.append(LabelRow(src.stem, "do nothing", did_nothing=True))
+            labels.append(LabelRow(src.stem, "do nothing", source="human", did_nothing=True))
     return write_snapshot(tmp_path_factory.mktemp("cond") / "snapshot", refs, labels, source="test", progress=False)
 
 
@@ -75,14 +77,15 @@ def test_lcbc_learns_instruction_dependent_actions(conditioned_snapshot_path, te
     res = train_lcbc(LCBCConfig(str(conditioned_snapshot_path), str(out), steps=60, lr=1e-3, **_small(LCBCConfig),
                                 **{**FAST, "eval_every": 30, "ckpt_every": 60, "log_every": 10, "batch_size": 32}),
                      text_encoder=text_encoder)
-    assert res["data"]["label_rows"] == 48  # the two "do nothing" rows are not trained on
+    assert res["data"]["label_rows"] == 48  # the two flagged crowd rows are not trained on
     rows = _rows(out / "metrics.csv")
     first, last = float(rows[0]["train_mse"]), float(rows[-1]["train_mse"])
     assert last < 0.5 * first, (first, last)
     # held out: far below what a constant action can do
-    assert res["val"]["val_mse"] < 0.5 * res["reference"]["val_mse_mean_action"], res
-    assert (out / "curve.png").stat().st_size > 0
-    (output_dir / "baselines-lcbc-test-curve.png").write_bytes((out / "curve.png").read_bytes())
+    assert res["val"]["mse"] < 0.5 * res["reference"]["val_mse_mean_action"], res
+    assert res["test"]["mse"] < 0.5 * res["reference"]["val_mse_mean_action"], res  # and on the test split
+    assert (out / "learning_curve.png").stat().st_size > 0
+    (output_dir / "baselines-lcbc-test-curve.png").write_bytes((out / "learning_curve.png").read_bytes())
 
     pol = load_policy(out, text_encoder=text_encoder)
     s0, s = _frames(conditioned_snapshot_path, [0, 0], 3)  # early frame: no cue yet, only language differs
@@ -119,8 +122,8 @@ def test_lcrl_learns_which_instruction_was_completed(conditioned_snapshot_path, 
     assert after < 0.6 * before, (before, after)
     assert (q[: len(rows)] > q[len(rows):]).float().mean() > 0.9
     # held out: the own instruction's Q above the other's at the last transition
-    assert res["val"]["val_final_acc"] >= 0.75, res["val"]
-    assert res["val"]["val_q_final_own"] > res["val"]["val_q_final_neg"]
+    assert res["val"]["final_acc"] >= 0.75, res["val"]
+    assert res["val"]["q_final_own"] > res["val"]["q_final_neg"]
     assert {"train_loss", "val_td_bce", "val_v0_acc"} <= set(_rows(tmp_path / "lcrl" / "metrics.csv")[0])
 
 
@@ -139,11 +142,11 @@ def test_checkpoint_round_trip_and_exact_resume(method, sim_snapshot_path, text_
                     text_encoder=text_encoder)
     assert resumed["step"] == 8
 
-    a = load_file(tmp_path / "full" / "model.safetensors")
-    b = load_file(tmp_path / "part" / "model.safetensors")
+    a = load_file(tmp_path / "full" / "last" / "model.safetensors")
+    b = load_file(tmp_path / "part" / "last" / "model.safetensors")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)  # bit-identical after resume
-    sa = torch.load(tmp_path / "full" / "train_state.pt", weights_only=True)
-    sb = torch.load(tmp_path / "part" / "train_state.pt", weights_only=True)
+    sa = torch.load(tmp_path / "full" / "last" / "train_state.pt", weights_only=True)
+    sb = torch.load(tmp_path / "part" / "last" / "train_state.pt", weights_only=True)
     if method == "lcrl":
         assert all(torch.equal(sa["extra"]["target"][k], sb["extra"]["target"][k]) for k in sa["extra"]["target"])
     strip = lambda rows: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in rows]  # noqa: E731
@@ -151,9 +154,11 @@ def test_checkpoint_round_trip_and_exact_resume(method, sim_snapshot_path, text_
     assert full["val"] == pytest.approx(resumed["val"])
 
     # round trip: the reloaded policy acts exactly as the model that was trained in memory
-    pol = load_policy(tmp_path / "full", text_encoder=text_encoder)
+    pol = load_policy(tmp_path / "full", text_encoder=text_encoder, which="last")
     assert pol.method == method and pol.config["step"] == 8
-    assert pol.config["snapshot_hash"] == Snapshot(sim_snapshot_path).content_hash
+    assert pol.config["snapshot"]["content_hash"] == Snapshot(sim_snapshot_path).content_hash
+    best = load_policy(tmp_path / "full", text_encoder=text_encoder)  # best/: the lower validation loss of 4 and 8
+    assert best.config["step"] == full["best"]["step"] in (4, 8)
     mem = type(pol)(full["model"], pol.config, pol.path, text_encoder=text_encoder)
     s0, s = _frames(sim_snapshot_path, [0, 5, 9], 7)
     emb = pol.encode(["open drawer", "turn faucet left", "move black mug right"])
@@ -166,25 +171,28 @@ def test_checkpoint_round_trip_and_exact_resume(method, sim_snapshot_path, text_
                               pol.act(s0, s, emb))
 
     # an existing checkpoint is never overwritten silently, and resume refuses changed settings
-    with pytest.raises(BaselineError, match="checkpoint exists"):
+    with pytest.raises(CheckpointError, match="already holds a run"):
         train(Cfg(str(sim_snapshot_path), str(tmp_path / "full"), steps=8, **small, **FAST), text_encoder=text_encoder)
-    with pytest.raises(BaselineError, match="batch_size"):
+    with pytest.raises(CheckpointError, match="batch_size"):
         train(Cfg(str(sim_snapshot_path), str(tmp_path / "full"), steps=9, **small, **{**FAST, "batch_size": 8}),
               resume=True, text_encoder=text_encoder)
 
 
 def test_broken_checkpoints_are_reported(sim_snapshot_path, text_encoder, tmp_path):
-    with pytest.raises(BaselineError, match="not a baseline checkpoint"):
+    with pytest.raises(CheckpointError, match="not a checkpoint"):
         load_policy(tmp_path)
     out = tmp_path / "ck"
     train_lcbc(LCBCConfig(str(sim_snapshot_path), str(out), steps=2, **_small(LCBCConfig), **FAST),
                text_encoder=text_encoder)
-    cfg = (out / "config.json").read_text()
-    (out / "config.json").write_text(cfg.replace('"step": 2', '"step": 3'))
-    with pytest.raises(BaselineError, match="incomplete checkpoint write"):
+    cfg = (out / "best" / "config.json").read_text()
+    (out / "best" / "config.json").write_text(cfg.replace('"step": 2', '"step": 3'))
+    with pytest.raises(CheckpointError, match="incomplete checkpoint write"):
         load_policy(out)
-    (out / "config.json").write_text(cfg.replace('"method": "lcbc"', '"method": "gail"'))
+    (out / "best" / "config.json").write_text(cfg.replace('"method": "lcbc"', '"method": "gail"'))
     with pytest.raises(BaselineError, match="unknown baseline method"):
+        load_policy(out)
+    (out / "best" / "config.json").write_text(cfg.replace('"lorel-checkpoint/2"', '"lorel-checkpoint/9"'))
+    with pytest.raises(CheckpointError, match=r"best/config.json: unknown checkpoint format 'lorel-checkpoint/9'"):
         load_policy(out)
 
 
@@ -314,18 +322,23 @@ def test_lcrl_relabelling_and_rewards(sim_snapshot_path, text_encoder):
 
 def test_split_and_flagged_labels(sim_snapshot_path, text_encoder):
     snap = Snapshot(sim_snapshot_path)
+    flagged = [r for r in snap.labels if r["did_nothing"]]
+    assert flagged and all(r["source"] == "procedural" for r in flagged)  # simulated "do nothing" episodes
+    # in simulation "do nothing" episodes are kept by default (auto), as the original does
     data = LabelledTransitions(snap, LCBCConfig(str(sim_snapshot_path), "unused"), text_encoder)
-    usable = snap.usable_labels()
-    assert len(usable) < len(snap.labels)  # the fixture has do-nothing rows
-    assert len(data.row_ep) == len(usable)
-    assert "do nothing" not in data.texts
-    assert not set(data.train_eps) & set(data.val_eps)
-    n = len(set(data.row_ep))
-    assert len(data.val_eps) == max(1, round(0.1 * n))
-    kept = LabelledTransitions(snap, LCBCConfig(str(sim_snapshot_path), "unused", drop_flagged=False), text_encoder)
-    assert "do nothing" in kept.texts and len(kept.row_ep) == len(snap.labels)
+    assert "do nothing" in data.texts and len(data.row_ep) == len(snap.labels)
+    dropped = LabelledTransitions(snap, LCBCConfig(str(sim_snapshot_path), "unused", filter_do_nothing="on"),
+                                  text_encoder)
+    assert "do nothing" not in dropped.texts and len(dropped.row_ep) == len(snap.labels) - len(flagged)
+    # the split is the shared one over all episodes: disjoint, 10 % validation and 10 % test
+    split = split_episodes(len(snap), 0.1, 0.1, 0)
+    assert np.array_equal(data.split.val, split.val) and np.array_equal(data.split.test, split.test)
+    assert len(split.val) == len(split.test) == 5 and len(split.train) == 38
+    ep = {k: set(data.row_ep[data.rows[k]]) for k in ("train", "val", "test")}
+    assert not ep["train"] & ep["val"] and not ep["train"] & ep["test"] and not ep["val"] & ep["test"]
+    assert ep["val"] == set(split.val)
     other = LabelledTransitions(snap, LCBCConfig(str(sim_snapshot_path), "unused", split_seed=1), text_encoder)
-    assert not np.array_equal(other.val_eps, data.val_eps)
+    assert not np.array_equal(other.split.val, data.split.val)
     assert torch.equal(data.text_emb, text_encoder.encode(data.texts))
 
 
@@ -336,8 +349,8 @@ def test_no_usable_labels_is_an_error(no_usable_snapshot_path, text_encoder, tmp
     assert not (tmp_path / "x").exists()
     # keeping the flagged rows, LCRL still needs two different instructions for its negatives
     with pytest.raises(BaselineError, match="at least two different instructions"):
-        train_lcrl(LCRLConfig(str(no_usable_snapshot_path), str(tmp_path / "y"), steps=1, drop_flagged=False,
-                              val_fraction=0.0, **FAST), text_encoder=text_encoder)
+        train_lcrl(LCRLConfig(str(no_usable_snapshot_path), str(tmp_path / "y"), steps=1, filter_do_nothing="off",
+                              val_fraction=0.0, test_fraction=0.0, **FAST), text_encoder=text_encoder)
 
 
 def test_cli(sim_snapshot_path, no_usable_snapshot_path, tmp_path, capsys):
@@ -348,15 +361,15 @@ def test_cli(sim_snapshot_path, no_usable_snapshot_path, tmp_path, capsys):
     def args(steps, *extra):
         return ["baselines", "train-lcrl", "--snapshot", str(sim_snapshot_path), "--out", str(out), "--steps",
                 str(steps), "--log-every", "1", "--eval-every", "2", "--val-samples", "16", "--gamma", "0.8",
-                "--no-progress", "--no-refine", "--conv-width", "0.25", *extra]
+                "--no-progress", "--no-act-refine", "--conv-width", "0.25", *extra]
 
     assert main(args(2)) == 0
-    cfg = load_policy(out).config
+    cfg = load_policy(out, which="last").config
     assert cfg["train"]["gamma"] == 0.8 and cfg["train"]["act_refine"] is False and cfg["step"] == 2
     assert main(args(2)) == 2
-    assert "checkpoint exists" in capsys.readouterr().err
+    assert "already holds a run" in capsys.readouterr().err
     assert main(args(4, "--resume")) == 0
-    assert load_policy(out).config["step"] == 4
+    assert load_policy(out, which="last").config["step"] == 4
     assert main(["baselines", "train-lcbc", "--snapshot", str(no_usable_snapshot_path), "--out",
                  str(tmp_path / "z"), "--steps", "1", "--no-progress"]) == 2
     assert "no usable labels" in capsys.readouterr().err
@@ -379,7 +392,8 @@ def test_time_limit_stops_and_saves_each_session(sim_snapshot_path, text_encoder
 def test_image_encoder_output_depends_on_the_image(sim_snapshot_path):
     """Guards the initialisation: a deep ReLU stack with too small weights outputs the same vector for every
     image (it did with PyTorch's default init), and the policies then ignore what they see."""
-    from lorel.baselines.nets import BCNet, QNet, to_float_images
+    from lorel.baselines.nets import BCNet, QNet
+    from lorel.core.images import to_float_images
 
     fr = torch.from_numpy(np.array(Snapshot(sim_snapshot_path).frames[:32]))
     s0, s = to_float_images(fr[:, :, 0]), to_float_images(fr[:, :, -1])

@@ -24,7 +24,7 @@ def test_torchrun_two_processes(sim_snapshot_path, tmp_path):
     start = proc.stdout.index("{")
     result = json.loads(proc.stdout[start:proc.stdout.index("\n}", start) + 2])
     assert result["world_size"] == 2 and result["step"] == 6
-    assert result["replicas_in_sync"] is True
-    cfg = json.loads((out / "config.json").read_text())
+    assert result["ddp"]["params_in_sync"] is True and result["ddp"]["backend"] == "gloo"
+    cfg = json.loads((out / "last" / "config.json").read_text())
     assert cfg["world_size"] == 2 and cfg["step"] == 6
     assert load_dynamics(out).config["train"]["batch_size"] == 8

@@ -14,13 +14,13 @@ from safetensors.torch import load_file
 from lorel.cli import main
 from lorel.data.snapshot import Snapshot, snapshot_from_folder
 from lorel.dynamics import CheckpointError, load_dynamics
-from lorel.dynamics.data import split_indices
+from lorel.core.split import split_episodes
 from lorel.dynamics.report import run_report
 from lorel.dynamics.train import train
 
 
 def _log(path):
-    with open(path / "log.csv", newline="") as f:
+    with open(path / "metrics.csv", newline="") as f:
         return list(csv.DictReader(f))
 
 
@@ -28,16 +28,26 @@ def test_training_learns_and_writes_a_complete_checkpoint(tiny_dynamics, sim_sna
     rows = _log(tiny_dynamics)
     assert [int(r["step"]) for r in rows] == [10, 20, 30, 40]
     assert float(rows[-1]["train_mse"]) < float(rows[0]["train_mse"])
-    for name in ("model.safetensors", "config.json", "train_state.pt", "curve.png", "log.csv"):
+    for name in ("last/model.safetensors", "last/config.json", "last/train_state.pt", "best/model.safetensors",
+                 "best/config.json", "learning_curve.png", "metrics.csv", "summary.json"):
         assert (tiny_dynamics / name).is_file(), name
-    cfg = json.loads((tiny_dynamics / "config.json").read_text())
+    assert not (tiny_dynamics / "best" / "train_state.pt").exists()
+    cfg = json.loads((tiny_dynamics / "last" / "config.json").read_text())
+    assert cfg["format"] == "lorel-checkpoint/2" and cfg["family"] == "dynamics"
     assert cfg["model_class"] == "LatentRecurrentPredictor"
-    assert cfg["snapshot_hash"] == Snapshot(sim_snapshot_path).content_hash
+    snap_hash = Snapshot(sim_snapshot_path).content_hash
+    assert cfg["snapshot"]["content_hash"] == snap_hash
     assert cfg["step"] == 40 and cfg["world_size"] == 1
     assert cfg["train"]["batch_size"] == 8 and cfg["model"]["hidden"] == 64
+    # best/ is the step with the lowest validation MSE of the two evaluations
+    val = {int(r["step"]): float(r["val_mse"]) for r in rows if r["val_mse"]}
+    best = json.loads((tiny_dynamics / "best" / "config.json").read_text())
+    assert best["step"] == min(val, key=val.get) and best["best"]["metric"] == "val_mse"
     loaded = load_dynamics(tiny_dynamics)
-    assert not loaded.model.training
-    assert "step40" in loaded.version and cfg["snapshot_hash"][:12] in loaded.version
+    assert not loaded.model.training and loaded.config["step"] == best["step"]
+    assert f"step{best['step']}" in loaded.version and snap_hash[:12] in loaded.version
+    summary = json.loads((tiny_dynamics / "summary.json").read_text())
+    assert summary["test_step"] == best["step"] and summary["test"]["mse"] > 0
 
 
 def test_resumed_run_is_bit_identical_to_an_uninterrupted_one(tiny_dynamics, tiny_train_config, sim_snapshot_path,
@@ -49,8 +59,8 @@ def test_resumed_run_is_bit_identical_to_an_uninterrupted_one(tiny_dynamics, tin
         train(tiny_train_config(sim_snapshot_path, out))
     second = train(tiny_train_config(sim_snapshot_path, out), resume=True)
     assert second["step"] == 40 and not second["stopped_early"]
-    a = load_file(str(tiny_dynamics / "model.safetensors"))
-    b = load_file(str(out / "model.safetensors"))
+    a = load_file(str(tiny_dynamics / "last" / "model.safetensors"))
+    b = load_file(str(out / "last" / "model.safetensors"))
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
@@ -74,11 +84,11 @@ def test_resume_refuses_another_snapshot(tiny_dynamics, tiny_train_config, sim_e
 def test_half_written_checkpoint_is_detected(tiny_dynamics, tmp_path):
     bad = tmp_path / "bad"
     shutil.copytree(tiny_dynamics, bad)
-    cfg = json.loads((bad / "config.json").read_text())
+    cfg = json.loads((bad / "last" / "config.json").read_text())
     cfg["step"] = 999
-    (bad / "config.json").write_text(json.dumps(cfg))
+    (bad / "last" / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match="incomplete"):
-        load_dynamics(bad)
+        load_dynamics(bad, which="last")
     with pytest.raises(CheckpointError, match="lorel dynamics train"):
         load_dynamics(tmp_path)
 
@@ -88,11 +98,11 @@ def test_report_scores_held_out_episodes_against_copying(tiny_dynamics, sim_snap
     assert len(rep["per_horizon"]) == 20
     for name in ("report.json", "table.md", "strip.png"):
         assert (tmp_path / "rep" / name).stat().st_size > 0
-    # the copy baseline recomputed directly from the snapshot's held-out episodes
+    # the copy baseline recomputed directly from the snapshot's test episodes (48 x 0.1, rounded)
     snap = Snapshot(sim_snapshot_path)
-    _, val = split_indices(len(snap), 0.25, 0)
-    assert rep["episodes"] == len(val) == 12
-    fr = np.asarray(snap.frames[val], np.float64) / 255.0  # (N, V, T, H, W, 3)
+    test = split_episodes(len(snap), 0.25, 0.1, 0).test
+    assert rep["episodes"] == len(test) == 5 and rep["held_out"].startswith("test split")
+    fr = np.asarray(snap.frames[test], np.float64) / 255.0  # (N, V, T, H, W, 3)
     mse = ((fr[:, :, 1:] - fr[:, :, :1]) ** 2).mean(axis=(3, 4, 5))  # (N, V, T)
     copy_psnr = (-10 * np.log10(mse)).mean(axis=(0, 1))
     assert np.allclose([r["copy_psnr"] for r in rep["per_horizon"]], copy_psnr, atol=1e-3)
