@@ -349,6 +349,8 @@ class _Runner:
                    "val": self.last_val, "best": self.best}
         if info.distributed:
             summary["ddp"] = replica_check(fam.model)
+        if "left_prior" in (self.best.get("val") or {}):  # a classifier says whether best/ beat the class prior
+            summary["left_prior"] = bool(self.best["val"]["left_prior"])
         if info.is_main:
             summary.update(self._test_figures())
             summary.update(getattr(fam, "summary", lambda: {})())

@@ -222,10 +222,7 @@ def train(cfg: TrainConfig, resume: bool | None = None) -> dict:
     the best/ checkpoint's classifier separates the classes on validation (see ``binary_metrics``)."""
     if resume is not None:
         cfg.resume = resume
-    summary = run_training(cfg, RewardFamily)
-    best_val = (summary.get("best") or {}).get("val") or {}
-    summary["left_prior"] = bool(best_val.get("left_prior", 0.0))
-    return summary
+    return run_training(cfg, RewardFamily)
 
 
 class Trainer:

@@ -27,20 +27,19 @@ def test_ddp_two_cpu_processes(sim_snapshot_path, text_cache_dir, tmp_path):
               "--test-fraction", "0.25", "--quiet"]
     p = _torchrun([*common, "--steps", "2"], tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
-    ddp = json.loads((run / "ddp.json").read_text())
+    ddp = json.loads((run / "summary.json").read_text())["ddp"]
     assert ddp["world_size"] == 2 and ddp["backend"] == "gloo"
-    # Each rank drew different batches; identical weights mean the gradients were all-reduced.
-    assert ddp["params_in_sync"], ddp["digests"]
-    st = load_train_state(run / "last")
-    assert st["world_size"] == 2 and len(st["rng"]) == 2
-    assert st["rng"][0]["sampler"] != st["rng"][1]["sampler"]
-    assert st["samples"] == 2 * 12 * 2  # steps x batch x processes
+    # Each rank drew different batches (seeds by rank); identical weights mean the gradients were all-reduced.
+    assert ddp["params_in_sync"], ddp["signature"]
+    cfg = json.loads((run / "last" / "config.json").read_text())
+    assert cfg["world_size"] == 2 and cfg["examples"] == 2 * 12 * 2  # steps x batch x processes
+    assert load_train_state(run / "last")["step"] == 2
     first = load_file(run / "last" / "model.safetensors")
 
     p = _torchrun([*common, "--steps", "4", "--resume"], tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     assert load_train_state(run / "last")["step"] == 4
-    assert json.loads((run / "ddp.json").read_text())["params_in_sync"]
+    assert json.loads((run / "summary.json").read_text())["ddp"]["params_in_sync"]
     after = load_file(run / "last" / "model.safetensors")
     assert any(not after[k].equal(first[k]) for k in first)
     scorer = load_reward(run, cache_dir=text_cache_dir)

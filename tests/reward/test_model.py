@@ -34,12 +34,12 @@ def test_multi_camera_groups_keep_views_apart():
     """Grouped conv: changing view 1 leaves view 0's conv features untouched, and vice versa."""
     torch.manual_seed(0)
     m = RewardClassifier(8, views=4).eval()
-    assert m.conv[0].groups == 4 and m.conv[0].in_channels == 24
+    assert m.encoder.conv[0].groups == 4 and m.encoder.conv[0].in_channels == 24
     s0, s = torch.rand(2, 4, 3, 64, 64), torch.rand(2, 4, 3, 64, 64)
 
     def conv_feats(a, b):
         x = torch.cat([a, b], 2).reshape(2, 24, 64, 64) - 0.5
-        return m.conv[:-1](x)  # before flatten: (B, 4*256, 2, 2), groups of 256 channels per view
+        return m.encoder.conv[:-1](x)  # before flatten: (B, 4*256, 2, 2), groups of 256 channels per view
 
     f = conv_feats(s0, s)
     s2 = s.clone()

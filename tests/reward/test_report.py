@@ -37,7 +37,8 @@ def test_report_files_and_fields(tiny_run, tmp_path, text_cache_dir, monkeypatch
     with open(out / "heldout_scores.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == ho["pairs"]
-    test_eps = set(json.loads((tiny_run / "split.json").read_text())["test_episodes"])
+    test_eps = set(json.loads((tiny_run / "best" / "config.json").read_text())["split"]["test_episodes"])
+    assert rep["held_out_split"] == "test" and len(test_eps) == 12
     assert {int(r["episode"]) for r in rows} <= test_eps
     with open(out / "rankings.csv", newline="") as f:
         ranks = list(csv.DictReader(f))
@@ -56,4 +57,4 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "lorel: error:" in err and "nope" in err and "manifest.json" in err
     assert main(["reward", "report", "--checkpoint", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
-    assert "not a reward checkpoint" in capsys.readouterr().err
+    assert "not a checkpoint" in capsys.readouterr().err

@@ -74,12 +74,15 @@ def test_ablation_switches(data, sim_snapshot_path):
     assert np.bincount(b.kind, minlength=3).tolist() == [8, 0, 16]
     with pytest.raises(ValueError, match="at least one kind of negative"):
         PairSampler(data, "train", flipped_negatives=False, different_negatives=False)
-    # "do nothing" filtering: the fixture's snapshot keeps flagged rows; the switch decides.
-    assert "do nothing" not in data.instructions
-    unfiltered = RewardData(sim_snapshot_path, filter_do_nothing=False, test_fraction=0.25)
-    assert "do nothing" in unfiltered.instructions
-    assert len(unfiltered.row_episode) > len(data.row_episode)
-    assert np.array_equal(unfiltered.test_episodes, data.test_episodes)  # same split for every ablation
+    # "do nothing" rows: simulated (procedural) ones are kept by default, as the original keeps them; "on" drops
+    # every flagged row. The split is the same either way.
+    assert "do nothing" in data.instructions and data.filter_do_nothing == "auto"
+    filtered = RewardData(sim_snapshot_path, filter_do_nothing="on", test_fraction=0.25)
+    assert "do nothing" not in filtered.instructions
+    assert len(filtered.row_episode) < len(data.row_episode)
+    assert np.array_equal(filtered.test_episodes, data.test_episodes)  # same split for every ablation
+    assert np.array_equal(filtered.val_episodes, data.val_episodes)
+    assert RewardData(sim_snapshot_path, filter_do_nothing=True, test_fraction=0.25).filter_do_nothing == "on"
 
 
 def test_sampler_is_reproducible_and_resumable(data):
@@ -90,13 +93,22 @@ def test_sampler_is_reproducible_and_resumable(data):
     assert all(np.array_equal(getattr(x, f), getattr(y, f)) for f in ("episode", "t_first", "instruction", "kind"))
     z = PairSampler(data, "train", seed=8).sample()
     assert not np.array_equal(x.episode, z.episode)
+    # the training loop's per-step stream: the same generator seed gives the same batch, whatever the sampler
+    u, v = a.sample(np.random.default_rng(3)), PairSampler(data, "train", seed=99).sample(np.random.default_rng(3))
+    assert all(np.array_equal(getattr(u, f), getattr(v, f)) for f in ("episode", "t_first", "instruction", "kind"))
 
 
 def test_split_by_episode(sim_snapshot_path, data):
     tr = set(data.row_episode[data.split_rows["train"]].tolist())
+    va = set(data.row_episode[data.split_rows["val"]].tolist())
     te = set(data.row_episode[data.split_rows["test"]].tolist())
-    assert tr and te and not tr & te
-    assert len(data.test_episodes) == 12  # 25% of 48
+    assert tr and va and te and not tr & te and not tr & va and not va & te
+    assert len(data.test_episodes) == 12 and len(data.val_episodes) == 5  # 25% and 10% of 48
+    # the split is lorel.core.split's, so the dynamics model and the baselines hold out the same episodes
+    from lorel.core.split import split_episodes
+
+    shared = split_episodes(48, 0.1, 0.25, 0)
+    assert np.array_equal(shared.test, data.test_episodes) and np.array_equal(shared.val, data.val_episodes)
     again = RewardData(sim_snapshot_path, test_fraction=0.25)
     other = RewardData(sim_snapshot_path, test_fraction=0.25, split_seed=1)
     assert np.array_equal(again.test_episodes, data.test_episodes)
@@ -132,9 +144,14 @@ def _small_snapshot(tmp_path, sim_episode_dir, labels_for):
 
 
 def test_no_usable_positives(tmp_path, sim_episode_dir):
-    snap = _small_snapshot(tmp_path, sim_episode_dir, lambda i: ("do nothing", "procedural", "procedural", True))
-    with pytest.raises(RewardDataError, match="no usable positives"):
+    # every row a crowd annotator's "did nothing" flag: dropped by default, so nothing is left
+    snap = _small_snapshot(tmp_path, sim_episode_dir, lambda i: ("do nothing", "ann", "human", True))
+    with pytest.raises(RewardDataError, match="no usable positives.*6 flagged.*0 usable"):
         RewardData(snap)
+    # simulated "do nothing" rows are kept, but one instruction cannot teach what language means
+    sim = _small_snapshot(tmp_path / "sim", sim_episode_dir, lambda i: ("do nothing", "procedural", "procedural", True))
+    with pytest.raises(RewardDataError, match="only one instruction.*'do nothing'"):
+        RewardData(sim)
 
 
 def test_one_instruction_only(tmp_path, sim_episode_dir):

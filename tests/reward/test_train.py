@@ -14,8 +14,9 @@ from lorel.data.episode import Episode, read_episode, write_episode
 from lorel.data.snapshot import EpisodeRef, LabelRow, write_snapshot
 from lorel.reward import load_checkpoint, load_reward, save_checkpoint
 from lorel.reward.checkpoint import CheckpointError, find_checkpoint, load_train_state
+from lorel.core.split import recorded_split
 from lorel.reward.sampler import RewardData, eval_pairs, gather_frames
-from lorel.reward.train import METRIC_FIELDS, train
+from lorel.reward.train import RewardFamily, train
 from lorel.text import ScratchTextEncoder
 
 
@@ -26,28 +27,36 @@ def _rows(run):
 
 def test_run_folder(tiny_run, sim_snapshot_path):
     for name in ("best/model.safetensors", "best/config.json", "last/model.safetensors", "last/config.json",
-                 "last/train_state.pt", "metrics.csv", "learning_curve.png", "split.json", "summary.json"):
+                 "last/train_state.pt", "metrics.csv", "learning_curve.png", "summary.json"):
         assert (tiny_run / name).is_file(), name
     assert not (tiny_run / "best" / "train_state.pt").exists()
     rows = _rows(tiny_run)
     assert [int(r["step"]) for r in rows] == [2, 4]
-    assert list(rows[0].keys()) == METRIC_FIELDS
-    assert int(rows[-1]["samples"]) == 4 * 12
+    assert list(rows[0].keys()) == ["step", "examples", "elapsed_s", *RewardFamily.train_fields,
+                                    *(f"val_{k}" for k in RewardFamily.val_fields)]
+    assert int(rows[-1]["examples"]) == 4 * 12
     cfg = json.loads((tiny_run / "last" / "config.json").read_text())
-    assert cfg["model_class"] == "RewardClassifier" and cfg["format"] == "lorel-reward/1"
+    assert cfg["model_class"] == "RewardClassifier" and cfg["format"] == "lorel-checkpoint/2"
+    assert cfg["family"] == "reward"
     assert cfg["text_encoder"]["name"] == "sentence-transformers/all-MiniLM-L6-v2"
     assert cfg["text_encoder"]["dim"] == 384
     snap = json.loads((sim_snapshot_path / "manifest.json").read_text())
     assert cfg["snapshot"]["content_hash"] == snap["content_hash"]
-    assert cfg["hyperparameters"]["lr"] == 1e-3 and cfg["step"] == 4
-    assert set(cfg["metrics"]) >= {"test_acc", "test_precision", "test_recall", "train_acc"}
+    assert cfg["train"]["lr"] == 1e-3 and cfg["step"] == 4
+    assert set(cfg["val"]) >= {"acc", "bal_acc", "precision", "recall", "left_prior"}
+    # best/ is chosen on validation balanced accuracy (the first step that reached the maximum)
     best = json.loads((tiny_run / "best" / "config.json").read_text())
-    best_acc = max(float(r["test_acc"]) for r in rows)
-    assert best["metrics"]["test_acc"] == pytest.approx(best_acc)
-    first_best = next(int(r["step"]) for r in rows if float(r["test_acc"]) == best_acc)
+    best_bal = max(float(r["val_bal_acc"]) for r in rows)
+    assert best["best"]["metric"] == "val_bal_acc" and best["val"]["bal_acc"] == pytest.approx(best_bal)
+    first_best = next(int(r["step"]) for r in rows if float(r["val_bal_acc"]) == best_bal)
     assert best["step"] == first_best
-    split = json.loads((tiny_run / "split.json").read_text())
-    assert split["test_episodes"] == cfg["split"]["test_episodes"] and len(split["test_episodes"]) == 12
+    # validation and test episodes are disjoint; the summary reports best/ on the test split
+    sp = cfg["split"]
+    assert len(sp["test_episodes"]) == 12 and len(sp["val_episodes"]) == 5
+    assert not set(sp["test_episodes"]) & set(sp["val_episodes"])
+    summary = json.loads((tiny_run / "summary.json").read_text())
+    assert summary["test_step"] == best["step"] and set(summary["test"]) >= {"acc", "bal_acc"}
+    assert isinstance(summary["left_prior"], bool)
 
 
 def test_checkpoint_round_trip(tiny_run, tmp_path, text_cache_dir):
@@ -59,10 +68,10 @@ def test_checkpoint_round_trip(tiny_run, tmp_path, text_cache_dir):
     save_checkpoint(tmp_path / "copy", model, cfg)
     again, cfg2, _ = load_checkpoint(tmp_path / "copy")
     assert all(torch.equal(again.state_dict()[k], v) for k, v in model.state_dict().items())
-    assert cfg2["hyperparameters"] == cfg["hyperparameters"]
+    assert cfg2["train"] == cfg["train"]
     # The scorer built from the checkpoint agrees with the model on snapshot pairs.
     scorer = load_reward(tmp_path / "copy", cache_dir=text_cache_dir)
-    data = RewardData(cfg["snapshot"]["path"], test_episodes=cfg["split"]["test_episodes"])
+    data = RewardData(cfg["snapshot"]["path"], split=recorded_split(cfg["split"], 48))
     ev = eval_pairs(data, "test")
     s0, s = gather_frames(data.frames, ev)
     emb = scorer.encode([data.instructions[i] for i in ev.instruction])
@@ -72,7 +81,7 @@ def test_checkpoint_round_trip(tiny_run, tmp_path, text_cache_dir):
         ref = torch.sigmoid(model(torch.from_numpy(s0).permute(0, 1, 4, 2, 3).float() / 255,
                                   torch.from_numpy(s).permute(0, 1, 4, 2, 3).float() / 255, emb))
     assert torch.allclose(r, ref, atol=1e-6)
-    with pytest.raises(CheckpointError, match="not a reward checkpoint"):
+    with pytest.raises(CheckpointError, match="not a checkpoint"):
         load_reward(tmp_path)
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         load_reward(tmp_path / "nothing")
@@ -84,7 +93,7 @@ def test_resume_is_exact(sim_snapshot_path, text_cache_dir, tmp_path, tiny_confi
     split = tmp_path / "split"
     train(tiny_config(sim_snapshot_path, split, text_cache_dir, steps=3, eval_every=3))
     assert load_train_state(split / "last")["step"] == 3
-    with pytest.raises(FileExistsError, match="--resume"):
+    with pytest.raises(CheckpointError, match="--resume"):
         train(tiny_config(sim_snapshot_path, split, text_cache_dir, steps=6, eval_every=3))
     train(tiny_config(sim_snapshot_path, split, text_cache_dir, steps=6, eval_every=3, resume=True))
     a = load_file(straight / "last" / "model.safetensors")
@@ -102,11 +111,11 @@ def test_resume_is_exact(sim_snapshot_path, text_cache_dir, tmp_path, tiny_confi
 def test_ablations_and_scratch_text_encoder(sim_snapshot_path, text_cache_dir, tmp_path, tiny_config):
     run = tmp_path / "pm"
     train(tiny_config(sim_snapshot_path, run, text_cache_dir, steps=2, eval_every=2, pretrained_lm=False,
-                      flipped_negatives=False, filter_do_nothing=False, alpha=0.2, augment=False))
+                      flipped_negatives=False, filter_do_nothing="off", alpha=0.2, augment=False))
     cfg = json.loads((run / "best" / "config.json").read_text())
     assert cfg["text_encoder"]["kind"] == "scratch" and "do" in cfg["text_encoder"]["vocab"]
-    hp = cfg["hyperparameters"]
-    assert (hp["pretrained_lm"], hp["flipped_negatives"], hp["filter_do_nothing"]) == (False, False, False)
+    hp = cfg["train"]
+    assert (hp["pretrained_lm"], hp["flipped_negatives"], hp["filter_do_nothing"]) == (False, False, "off")
     scorer = load_reward(run)
     assert scorer.text_encoder is None  # no pretrained model involved
     emb = scorer.encode(["open drawer", "do nothing", "spin the nozzle"])
@@ -140,7 +149,7 @@ def test_multi_camera_training(sim_episode_dir, text_cache_dir, tmp_path, tiny_c
     run = tmp_path / "run"
     train(tiny_config(snap, run, text_cache_dir, steps=2, eval_every=2, test_fraction=0.3))
     scorer = load_reward(run, cache_dir=text_cache_dir)
-    assert scorer.views == 2 and scorer.model.conv[0].groups == 2
+    assert scorer.views == 2 and scorer.model.encoder.conv[0].groups == 2
     x = np.zeros((4, 2, 64, 64, 3), np.uint8)
     assert scorer.score(x, x, scorer.encode(["open drawer"])[0]).shape == (4,)
     assert json.loads((run / "best" / "config.json").read_text())["cameras"] == [cam, "mirror"]
