@@ -1,0 +1,271 @@
+"""The shared core: checkpoint format and its older layouts, atomic writes, split, label filter, generated CLIs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from lorel.core.atomic import atomic_dir, atomic_path, atomic_write_text, recover_dir
+from lorel.core.checkpoint import (CheckpointError, load_model, load_train_state, model_version, read_config,
+                                   save_checkpoint)
+from lorel.core.cli import add_config_args, config_from_args, field_comments
+from lorel.core.images import to_float_images
+from lorel.core.labels import keep_row, usable_rows
+from lorel.core.nets import ConvEncoder
+from lorel.core.split import SplitError, recorded_split, split_episodes
+from lorel.reward.model import RewardClassifier
+
+
+def _reward_model(seed=0):
+    torch.manual_seed(seed)
+    return RewardClassifier(text_dim=8, latent=16, fc_width=32, fc_layers=1)
+
+
+def _build(cfg):
+    return RewardClassifier(**cfg["model"])
+
+
+# ---- checkpoints ---------------------------------------------------------------------------------------------
+
+def test_save_and_load_round_trip(tmp_path):
+    m = _reward_model()
+    save_checkpoint(tmp_path / "best", m, {"family": "reward", "step": 7, "snapshot": {"content_hash": "ab" * 32}})
+    model, cfg, folder = load_model(tmp_path, _build, family="reward")
+    assert folder == tmp_path / "best" and cfg["format"] == "lorel-checkpoint/2" and cfg["step"] == 7
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in m.state_dict().items())
+    assert not model.training
+    assert model_version(cfg) == "RewardClassifier@step7/snapshot:" + "ab" * 6
+    with pytest.raises(CheckpointError, match="a 'reward' checkpoint, not dynamics"):
+        load_model(tmp_path, _build, family="dynamics")
+    with pytest.raises(CheckpointError, match="no train_state.pt"):
+        load_train_state(tmp_path / "best")
+    with pytest.raises(CheckpointError, match="unknown family"):
+        save_checkpoint(tmp_path / "x", m, {"family": "gail", "step": 1})
+
+
+def test_swap_replaces_a_folder_whole_and_a_failed_write_leaves_the_old_one(tmp_path):
+    m = _reward_model()
+    save_checkpoint(tmp_path / "last", m, {"family": "reward", "step": 1}, train_state={"optimizer": {}})
+    save_checkpoint(tmp_path / "last", m, {"family": "reward", "step": 2})  # no train state this time
+    assert read_config(tmp_path / "last")["step"] == 2 and not (tmp_path / "last" / "train_state.pt").exists()
+
+    class Boom(Exception):
+        pass
+
+    with pytest.raises(Boom):
+        with atomic_dir(tmp_path / "last") as tmp:
+            (tmp / "config.json").write_text("{}")
+            raise Boom
+    assert read_config(tmp_path / "last")["step"] == 2  # untouched
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last"]  # no temporary left behind
+    # a crash between the two renames leaves only .last.old-PID: found by recover_dir
+    os.replace(tmp_path / "last", tmp_path / ".last.old-99")
+    assert recover_dir(tmp_path / "last") == tmp_path / ".last.old-99"
+    assert load_model(tmp_path, _build, which="last")[1]["step"] == 2
+
+
+def _legacy_reward(folder, model, step=5):
+    """A checkpoint as lorel-reward/1 wrote it: conv.* and image_fc.* keys, no step in the weights."""
+    folder.mkdir(parents=True)
+    renames = (("encoder.conv.", "conv."), ("encoder.fc.", "image_fc."))
+    state = {}
+    for k, v in model.state_dict().items():
+        for new, old in renames:
+            if k.startswith(new):
+                k = old + k[len(new):]
+        state[k] = v.contiguous()
+    save_file(state, folder / "model.safetensors", metadata={"format": "lorel-reward/1"})
+    (folder / "config.json").write_text(json.dumps({
+        "format": "lorel-reward/1", "model_class": "RewardClassifier", "model": model.hparams, "step": step,
+        "text_encoder": {"kind": "pretrained", "name": "x", "dim": 8},
+        "snapshot": {"path": "/s", "content_hash": "cd" * 32}, "hyperparameters": {"lr": 1e-3, "split_seed": 0},
+        "split": {"seed": 0, "test_episodes": [3, 1]}}))
+    torch.save({"optimizer": {}, "step": step}, folder / "train_state.pt")
+
+
+def test_an_older_reward_checkpoint_is_migrated_by_its_key_map(tmp_path):
+    m = _reward_model(seed=3)
+    _legacy_reward(tmp_path / "run" / "best", m)
+    model, cfg, _ = load_model(tmp_path / "run", _build, family="reward")
+    assert cfg["migrated_from"] == "lorel-reward/1" and cfg["family"] == "reward" and cfg["train"]["lr"] == 1e-3
+    # v1's single held-out set chose its checkpoints: it is the validation split now, and there is no test split
+    sp = recorded_split(cfg["split"], 10)
+    assert sp.val.tolist() == [1, 3] and sp.test.tolist() == [] and len(sp.train) == 8
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in m.state_dict().items())
+    x = torch.rand(2, 1, 3, 64, 64)
+    with torch.no_grad():
+        assert torch.equal(model(x, x, torch.ones(2, 8)), m.eval()(x, x, torch.ones(2, 8)))
+    with pytest.raises(CheckpointError, match=r"train_state.pt: written by lorel-reward/1.*start a new run"):
+        load_train_state(tmp_path / "run" / "best")
+
+
+def test_older_flat_dynamics_and_baseline_folders_load(tmp_path):
+    from lorel.baselines import load_policy
+    from lorel.baselines.nets import BCNet
+    from lorel.dynamics import DynamicsConfig, LatentRecurrentPredictor, load_dynamics
+
+    torch.manual_seed(0)
+    dyn = LatentRecurrentPredictor(DynamicsConfig(enc_channels=[8, 16, 16, 32], dec_channels=[32, 16, 8, 8],
+                                                  hidden=64, action_embed=16))
+    d = tmp_path / "dyn"
+    d.mkdir()
+    save_file({k: v.contiguous() for k, v in dyn.state_dict().items()}, d / "model.safetensors",
+              metadata={"format": "lorel-dynamics/1", "step": "40"})
+    (d / "config.json").write_text(json.dumps({"format": "lorel-dynamics/1", "model_class": "LatentRecurrentPredictor",
+                                               "model": dyn.cfg.to_dict(), "step": 40, "snapshot": "/s",
+                                               "snapshot_hash": "ef" * 32,
+                                               "split": {"val_fraction": 0.25, "split_seed": 0}}))
+    loaded = load_dynamics(d)
+    assert loaded.version == "LatentRecurrentPredictor@step40/snapshot:" + "ef" * 6
+    assert loaded.config["snapshot"] == {"path": "/s", "content_hash": "ef" * 32}
+    # the older split kept only seed and fraction: redone, it is the same validation set the old code drew
+    assert recorded_split(loaded.config["split"], 48).val.tolist() == split_episodes(48, 0.25, 0.0, 0).val.tolist()
+
+    bc = BCNet(text_dim=8, conv_width=0.25)
+    b = tmp_path / "lcbc"
+    b.mkdir()
+    save_file({k: v.contiguous() for k, v in bc.state_dict().items()}, b / "model.safetensors",
+              metadata={"format": "lorel-baseline/1", "step": "3"})
+    (b / "config.json").write_text(json.dumps({"format": "lorel-baseline/1", "model_class": "BCNet",
+                                               "model": bc.hparams, "step": 3, "method": "lcbc",
+                                               "snapshot_hash": "01" * 32, "text_encoder": {}}))
+    pol = load_policy(b)
+    assert pol.version == "lcbc@step3/snapshot:" + "01" * 6
+    assert all(torch.equal(pol.model.state_dict()[k], v) for k, v in bc.state_dict().items())
+
+
+def test_unknown_or_broken_checkpoints_are_refused_naming_the_file(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "config.json").write_text(json.dumps({"format": "lorel-reward/0", "step": 1}))
+    with pytest.raises(CheckpointError, match=r"a/config.json: unknown checkpoint format 'lorel-reward/0'"):
+        read_config(tmp_path / "a")
+    (tmp_path / "a" / "config.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match=r"a/config.json: unreadable"):
+        read_config(tmp_path / "a")
+    m = _reward_model()
+    save_checkpoint(tmp_path / "b", m, {"family": "reward", "step": 1})
+    (tmp_path / "b" / "model.safetensors").write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match=r"b/model.safetensors: unreadable weights"):
+        load_model(tmp_path / "b", _build)
+    save_checkpoint(tmp_path / "c", m, {"family": "reward", "step": 1})
+    cfg = json.loads((tmp_path / "c" / "config.json").read_text())
+    cfg["model"]["latent"] = 32
+    (tmp_path / "c" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="weights do not fit the model"):
+        load_model(tmp_path / "c", _build)
+
+
+# ---- atomic files, images, split, labels -------------------------------------------------------------------
+
+def test_atomic_path_keeps_the_old_file_on_error(tmp_path):
+    f = tmp_path / "x.json"
+    atomic_write_text(f, "old")
+    with pytest.raises(RuntimeError):
+        with atomic_path(f) as tmp:
+            assert tmp.suffix == ".json" and tmp.parent == tmp_path
+            tmp.write_text("half")
+            raise RuntimeError
+    assert f.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["x.json"]
+
+
+def test_image_conversion():
+    x = np.arange(2 * 4 * 4 * 3, dtype=np.uint8).reshape(2, 4, 4, 3)
+    t = to_float_images(x)
+    assert t.shape == (2, 3, 4, 4) and t.dtype == torch.float32
+    assert torch.allclose(t[1, 2, 3, 0], torch.tensor(x[1, 3, 0, 2] / 255.0, dtype=torch.float32))
+    assert torch.equal(to_float_images(torch.from_numpy(x)), t)
+
+
+def test_split_is_a_pure_function_of_its_arguments():
+    a = split_episodes(100, 0.1, 0.2, seed=4)
+    assert len(a.val) == 10 and len(a.test) == 20 and len(a.train) == 70
+    assert sorted(np.concatenate([a.train, a.val, a.test]).tolist()) == list(range(100))
+    b = split_episodes(100, 0.1, 0.2, seed=4)
+    assert np.array_equal(a.test, b.test) and np.array_equal(a.val, b.val)
+    # the validation set does not depend on the test fraction (the same first places of one permutation)
+    assert np.array_equal(split_episodes(100, 0.1, 0.0, seed=4).val, a.val)
+    assert not np.array_equal(split_episodes(100, 0.1, 0.2, seed=5).val, a.val)
+    assert len(split_episodes(3, 0.01, 0.01).val) == 1  # a fraction > 0 holds out at least one
+    with pytest.raises(SplitError, match="leave none for training"):
+        split_episodes(2, 0.5, 0.5)
+    with pytest.raises(SplitError, match="val_fraction"):
+        split_episodes(10, 1.0, 0.0)
+
+
+def test_do_nothing_rule():
+    sim = {"instruction": "do nothing", "did_nothing": True, "cant_tell": False, "source": "procedural"}
+    crowd = {**sim, "source": "human"}
+    unsure = {"instruction": "open drawer", "did_nothing": False, "cant_tell": True, "source": "human"}
+    plain = {"instruction": "open drawer", "did_nothing": False, "cant_tell": False, "source": "human"}
+    empty = {**plain, "instruction": "  "}
+    rows = [sim, crowd, unsure, plain, empty]
+    assert usable_rows(rows, "auto") == [sim, plain]
+    assert usable_rows(rows, "on") == [plain]
+    assert usable_rows(rows, "off") == [sim, crowd, unsure, plain]
+    with pytest.raises(ValueError, match="auto, on, off"):
+        keep_row(sim, "yes")
+
+
+def test_conv_encoder_widths_and_views():
+    enc = ConvEncoder(views=2, image_size=64, latent=16, fc_width=32, fc_layers=2, conv_width=0.5)
+    assert enc.conv[0].groups == 2 and enc.conv[0].out_channels == 2 * 16
+    x = torch.rand(3, 2, 3, 64, 64)
+    assert enc(x, x).shape == (3, 16)
+    with pytest.raises(ValueError, match="too small"):
+        ConvEncoder(image_size=8)
+
+
+# ---- generated CLIs ---------------------------------------------------------------------------------------------
+
+@dataclass
+class _Cfg:
+    snapshot: str = ""
+    out: str = ""
+    steps: int = 10  # how many steps
+    lr: float = 1e-3
+    name: str | None = None  # optional name
+    flag: bool = True
+    scale: tuple[float, float] = (0.9, 1.1)
+    model: dict = field(default_factory=dict)  # JSON overrides
+    progress: bool = True
+
+
+def test_cli_is_generated_from_the_dataclass():
+    p = argparse.ArgumentParser()
+    add_config_args(p, _Cfg)
+    args = p.parse_args(["--snapshot", "s", "--out", "o", "--steps", "3", "--no-flag", "--scale", "1", "2",
+                         "--model", '{"hidden": 8}', "--quiet"])
+    cfg = config_from_args(_Cfg, args)
+    assert cfg == _Cfg("s", "o", 3, 1e-3, None, False, (1.0, 2.0), {"hidden": 8}, False)
+    assert config_from_args(_Cfg, p.parse_args(["--snapshot", "s", "--out", "o"])) == _Cfg("s", "o")
+    assert field_comments(_Cfg)["steps"] == "how many steps"
+    with pytest.raises(SystemExit):
+        p.parse_args(["--out", "o"])  # --snapshot is required
+    with pytest.raises(SystemExit):
+        p.parse_args(["--snapshot", "s", "--out", "o", "--model", "{bad"])
+
+
+def test_every_training_cli_has_a_flag_per_field_with_the_dataclass_default():
+    import dataclasses
+
+    from lorel.baselines.lcbc import LCBCConfig
+    from lorel.baselines.lcrl import LCRLConfig
+    from lorel.cli import build_parser
+    from lorel.dynamics.train import TrainConfig as DynConfig
+    from lorel.reward.train import TrainConfig as RewardConfig
+
+    parser = build_parser()
+    for cmd, cls in ((["reward", "train"], RewardConfig), (["dynamics", "train"], DynConfig),
+                     (["baselines", "train-lcbc"], LCBCConfig), (["baselines", "train-lcrl"], LCRLConfig)):
+        args = parser.parse_args([*cmd, "--snapshot", "s", "--out", "o"])
+        cfg = config_from_args(cls, args)
+        default = cls(snapshot="s", out="o")
+        for f in dataclasses.fields(cls):
+            assert getattr(cfg, f.name) == getattr(default, f.name), (cmd, f.name)
