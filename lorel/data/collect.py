@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ..core.atomic import atomic_path
 from .episode import Episode, EpisodeFileError, EpisodeReader, write_episode
 from .labels import DO_NOTHING, procedural_label
 
@@ -121,13 +122,11 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
 
 
 def write_labels_csv(path: Path, labels: dict[int, str]) -> None:
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as f:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["episode_id", "file", "instruction"])
         for s in sorted(labels):
             w.writerow([f"ep_{s:08d}", episode_name(s), labels[s]])
-    os.replace(tmp, path)
 
 
 def summarize(labels: dict[int, str], skipped: int = 0) -> dict:

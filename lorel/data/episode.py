@@ -28,6 +28,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ..core.atomic import atomic_path
+
 FORMAT = "lorel-episode/1"
 METADATA_NAME = "lorel.episode"
 STATE_TOPIC = "/state"
@@ -121,8 +123,7 @@ def write_episode(path: str | os.PathLike, episode: Episode, fps: float = 80.0) 
                 steps=str(len(episode.actions)), fps=str(fps))
     dt = int(round(_NS / fps))
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             w = Writer(fh, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
             w.start(profile="", library="lorel")
@@ -154,10 +155,6 @@ def write_episode(path: str | os.PathLike, episode: Episode, fps: float = 80.0) 
             fh.flush()
             os.fsync(fh.fileno())
         digest = file_sha256(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return digest
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ..core.atomic import atomic_path
 from .episode import Episode, write_episode
 from .snapshot import Snapshot
 
@@ -102,8 +103,7 @@ def export_hdf5(snapshot_path, out_dir, *, group: str = SIM_GROUP, camera_index:
     n, _, t_frames = snap.frames.shape[:3]
     t_act = snap.actions.shape[1]
     t = frames or min(t_frames, max(t_act, 1))
-    tmp = out_dir / ".data.hdf5.tmp"
-    with h5py.File(tmp, "w") as f:
+    with atomic_path(out_dir / "data.hdf5") as tmp, h5py.File(tmp, "w") as f:
         g = f.create_group(group)
         ims = g.create_dataset("ims", (n, t) + snap.frames.shape[3:], np.float32, chunks=(1, t) + snap.frames.shape[3:])
         for i in range(n):
@@ -112,7 +112,6 @@ def export_hdf5(snapshot_path, out_dir, *, group: str = SIM_GROUP, camera_index:
         acts[:, : min(t, t_act)] = snap.actions[:, : min(t, t_act)]
         g.create_dataset("actions", data=acts)
         g.create_dataset("state", data=np.asarray(snap.states[:, :t], np.float32))
-    os.replace(tmp, out_dir / "data.hdf5")
     by_ep: dict[int, list[str]] = {}
     for r in snap.labels:
         by_ep.setdefault(r["episode_index"], []).append(r["instruction"])

@@ -22,7 +22,6 @@ import datetime as dt
 import hashlib
 import json
 import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -30,6 +29,7 @@ from typing import Iterable, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from ..core.atomic import atomic_dir
 from .episode import EpisodeFileError, EpisodeReader, file_sha256
 from .labels import DO_NOTHING
 
@@ -79,6 +79,8 @@ def write_snapshot(
     out = Path(out)
     if (out / "manifest.json").exists():
         raise SnapshotError(f"{out}: a snapshot already exists there (snapshots are immutable)")
+    if out.is_dir() and any(out.iterdir()):
+        raise SnapshotError(f"{out}: the folder is not empty; a snapshot needs a new or empty folder")
     if not episodes:
         raise SnapshotError("no episodes to snapshot")
     labels = list(labels)
@@ -92,11 +94,7 @@ def write_snapshot(
     h, w = first.frames[cams[0]].shape[1:3]
     adim, sdim = first.actions.shape[1], first.states.shape[1]
 
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    try:
+    with atomic_dir(out) as tmp:
         frames = np.lib.format.open_memmap(tmp / "frames.npy", "w+", np.uint8, (len(episodes), len(cams), nf, h, w, 3))
         actions = np.lib.format.open_memmap(tmp / "actions.npy", "w+", np.float32, (len(episodes), ns, adim))
         states = np.lib.format.open_memmap(tmp / "states.npy", "w+", np.float32, (len(episodes), nf, sdim))
@@ -147,13 +145,6 @@ def write_snapshot(
         }
         with open(tmp / "manifest.json", "w") as f:
             json.dump(manifest, f, indent=2)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        if out.exists():
-            out.rmdir()  # only an empty folder may be replaced
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 

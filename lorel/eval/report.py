@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.atomic import atomic_write_text
 from ..envs import TASKS
 
 TASK_ORDER = list(TASKS)
@@ -146,8 +147,4 @@ def per_task_chart(table: dict, order: list[str], path: str | Path, title: str) 
 
 
 def write_json(obj, path: str | Path) -> None:
-    path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(obj, indent=2))

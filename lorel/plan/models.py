@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..core.images import to_float_images
+
 
 @dataclass
 class Observation:
@@ -52,7 +54,7 @@ def images_to_tensor(images: np.ndarray | Tensor, device="cpu") -> Tensor:
         t = t.unsqueeze(0)
     if t.dim() != 5 or t.shape[-1] != 3 or t.dtype != torch.uint8:
         raise ValueError(f"images must be uint8 (V, H, W, 3), got {tuple(t.shape)} {t.dtype}")
-    return t.to(device).permute(0, 1, 4, 2, 3).float().div_(255.0)
+    return to_float_images(t, device)
 
 
 class LearnedDynamics:

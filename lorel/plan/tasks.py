@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ..core.atomic import atomic_write_text
 from ..envs import TASKS, LorelTabletopEnv
 from .cem import CEMConfig
 from .costs import Cost, LorelRewardCost, OracleCost
@@ -75,8 +76,7 @@ def save_task_figures(result: dict, out: str | os.PathLike) -> None:
     out.mkdir(parents=True, exist_ok=True)
     frames = result.get("frames", {})
     slim = {k: v for k, v in result.items() if k != "frames"}
-    (out / ".result.json.tmp").write_text(json.dumps(slim, indent=2))
-    os.replace(out / ".result.json.tmp", out / "result.json")
+    atomic_write_text(out / "result.json", json.dumps(slim, indent=2))
     lines = [f"model {result['model']}, cost {result['cost']}"
              + (f" ({result['reward']})" if result.get("reward") else "")
              + f", CEM M={result['config']['samples']} H={result['config']['horizon']} "

@@ -1,6 +1,6 @@
 """Image augmentation for reward training (kornia, on the batch tensor).
 
-FACTS.md: colour jitter 0.02 (brightness, contrast, saturation, hue) and a
+docs/protocol.md ("Training"): colour jitter 0.02 (brightness, contrast, saturation, hue) and a
 random affine (translate 0.1, scale 0.9-1.1; the original code also rotates
 up to 20 degrees, off here by default and selectable). s0 and s of one sample
 get the *same* random parameters: the classifier compares the two frames, and
