@@ -31,18 +31,13 @@ def _train_lcrl(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ..core.cli import add_config_args
+    from ..core.cli import add_train_parser
     from .lcbc import LCBCConfig
     from .lcrl import LCRLConfig
 
     p = sub.add_parser("baselines", help="learned baselines: LCBC and LCRL")
     bsub = p.add_subparsers(dest="baselines_command", required=True)
-    fmt = argparse.ArgumentDefaultsHelpFormatter
-    t = bsub.add_parser("train-lcbc", formatter_class=fmt,
-                        help="language-conditioned behaviour cloning (MSE to the data's actions)")
-    add_config_args(t, LCBCConfig)
-    t.set_defaults(func=_train_lcbc)
-    t = bsub.add_parser("train-lcrl", formatter_class=fmt,
-                        help="offline language-conditioned Q-learning (terminal reward 1 for the label)")
-    add_config_args(t, LCRLConfig)
-    t.set_defaults(func=_train_lcrl)
+    add_train_parser(bsub, "train-lcbc", LCBCConfig, _train_lcbc,
+                     "language-conditioned behaviour cloning (MSE to the data's actions)")
+    add_train_parser(bsub, "train-lcrl", LCRLConfig, _train_lcrl,
+                     "offline language-conditioned Q-learning (terminal reward 1 for the label)")

@@ -83,3 +83,11 @@ def config_from_args(cls, args: argparse.Namespace, **overrides):
             kw[f.name] = tuple(v) if typing.get_origin(hints[f.name]) is tuple else v
     kw.update(overrides)
     return cls(**kw)
+
+
+def add_train_parser(sub: argparse._SubParsersAction, name: str, cls, func, help: str) -> argparse.ArgumentParser:
+    """A training subcommand: flags from ``cls``, defaults shown in --help; returns it for extra flags."""
+    t = sub.add_parser(name, help=help, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_config_args(t, cls)
+    t.set_defaults(func=func)
+    return t

@@ -35,16 +35,13 @@ def _report(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ..core.cli import add_config_args
+    from ..core.cli import add_train_parser
     from .train import TrainConfig
 
     p = sub.add_parser("dynamics", help="action-conditioned video prediction model")
     dsub = p.add_subparsers(dest="dynamics_command", required=True)
-
-    t = dsub.add_parser("train", help="train on the training episodes of a snapshot (resumable; torchrun for DDP)",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    add_config_args(t, TrainConfig)
-    t.set_defaults(func=_train)
+    add_train_parser(dsub, "train", TrainConfig, _train,
+                     "train on the training episodes of a snapshot (resumable; torchrun for DDP)")
 
     r = dsub.add_parser("report", help="held-out PSNR/SSIM per horizon vs copy-the-first-frame, and a frame strip")
     r.add_argument("--checkpoint", required=True)

@@ -49,17 +49,14 @@ def _report(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ..core.cli import add_config_args
+    from ..core.cli import add_train_parser
     from .train import TrainConfig
 
     p = sub.add_parser("reward", help="LOReL reward classifier: train, report")
     rs = p.add_subparsers(dest="reward_command", required=True)
-
-    t = rs.add_parser("train", help="train R(s0, s, l) on a dataset snapshot (torchrun for several processes)",
-                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    add_config_args(t, TrainConfig)
+    t = add_train_parser(rs, "train", TrainConfig, _train,
+                         "train R(s0, s, l) on a dataset snapshot (torchrun for several processes)")
     t.add_argument("--no-noisy-positives", action="store_true", help="ablation: alpha = 0 whatever --alpha says")
-    t.set_defaults(func=_train)
 
     r = rs.add_parser("report", help="reward quality on held-out and fresh episodes, ranking grids",
                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
