@@ -20,13 +20,13 @@ class RewardClassifier(nn.Module):
 
     def __init__(self, text_dim: int, views: int = 1, image_size: int = 64, latent: int = 128,
                  fc_width: int = 512, fc_layers: int = 4, dropout: float = 0.2,
-                 text_encoder: ScratchTextEncoder | None = None):
+                 text_encoder: ScratchTextEncoder | None = None, conv_width: float = 1.0):
         super().__init__()
         self.hparams = dict(text_dim=text_dim, views=views, image_size=image_size, latent=latent,
-                            fc_width=fc_width, fc_layers=fc_layers, dropout=dropout)
+                            fc_width=fc_width, fc_layers=fc_layers, dropout=dropout, conv_width=conv_width)
         self.views = views
         self.image_size = image_size
-        self.encoder = ConvEncoder(views, image_size, latent, fc_width, fc_layers, init=False)
+        self.encoder = ConvEncoder(views, image_size, latent, fc_width, fc_layers, conv_width, init=False)
         head, width = mlp(latent + text_dim, latent, 3, dropout)
         self.head = nn.Sequential(*head, nn.Linear(width, 1))
         self._init_weights()

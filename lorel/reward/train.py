@@ -61,6 +61,7 @@ class TrainConfig(RunConfig):
     text_noise: float = 0.1
     latent: int = 128
     dropout: float = 0.2
+    conv_width: float = 1.0  # channel multiplier of the conv stack (1: the paper's; smaller trains faster)
     select: str = "bal_acc"  # validation metric that picks best/: bal_acc, acc or loss
     eval_every: int = 100
     eval_rows: int = 400  # label rows per split in the fixed evaluation sets (x3 pairs)
@@ -151,7 +152,8 @@ class RewardFamily:
                                                            dim=cfg.scratch_text_dim)
             text_dim, self.text_desc = scratch.dim, scratch.describe()
         self.model = RewardClassifier(text_dim, views=self.data.views, image_size=self.data.image_size,
-                                      latent=cfg.latent, dropout=cfg.dropout, text_encoder=scratch).to(self.device)
+                                      latent=cfg.latent, dropout=cfg.dropout, text_encoder=scratch,
+                                      conv_width=cfg.conv_width).to(self.device)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.augment = PairAugment(cfg.jitter, cfg.translate, tuple(cfg.scale), cfg.rotate) if cfg.augment else None
         self.best_val: dict = {}
