@@ -36,7 +36,7 @@ from .model import RewardClassifier
 from .sampler import DIFFERENT, FLIPPED, POSITIVE, PairBatch, PairSampler, RewardData, RewardDataError, eval_pairs, \
     gather_frames
 
-SELECT = {"bal_acc": "max", "acc": "max", "loss": "min"}
+SELECT = {"bal_acc": "max", "acc": "max", "auc": "max", "loss": "min"}
 
 
 @dataclass
@@ -62,7 +62,7 @@ class TrainConfig(RunConfig):
     latent: int = 128
     dropout: float = 0.2
     conv_width: float = 1.0  # channel multiplier of the conv stack (1: the paper's; smaller trains faster)
-    select: str = "bal_acc"  # validation metric that picks best/: bal_acc, acc or loss
+    select: str = "bal_acc"  # validation metric that picks best/: bal_acc, acc, auc or loss
     eval_every: int = 100
     eval_rows: int = 400  # label rows per split in the fixed evaluation sets (x3 pairs)
     text_cache: bool = True  # False re-encodes each batch's text (the original's way; for the benchmark)
@@ -76,11 +76,32 @@ class TrainConfig(RunConfig):
 METRIC_KINDS = ((POSITIVE, "positive"), (DIFFERENT, "different"), (FLIPPED, "flipped"))
 
 
-def binary_metrics(logits: torch.Tensor, labels: torch.Tensor, kinds: torch.Tensor | None = None) -> dict:
-    """Loss, accuracy, balanced accuracy, precision, recall (and accuracy per pair kind) at logit 0.
+def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Mann-Whitney AUC with average ranks for ties; NaN when one class is absent."""
+    scores, labels = np.asarray(scores, np.float64), np.asarray(labels).astype(bool)
+    n_pos, n_neg = labels.sum(), (~labels).sum()
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    order = np.argsort(scores, kind="mergesort")
+    ranks = np.empty(len(scores))
+    s = scores[order]
+    i = 0
+    while i < len(s):  # average rank over each run of equal scores
+        j = i
+        while j + 1 < len(s) and s[j + 1] == s[i]:
+            j += 1
+        ranks[order[i:j + 1]] = (i + j) / 2 + 1
+        i = j + 1
+    return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
-    ``left_prior`` is 1 when the classifier separates the classes: balanced accuracy at least two standard
-    errors above the 0.5 of any constant predictor, and logits that are not constant.
+
+def binary_metrics(logits: torch.Tensor, labels: torch.Tensor, kinds: torch.Tensor | None = None) -> dict:
+    """Loss, accuracy, balanced accuracy, precision, recall (and accuracy per pair kind) at logit 0, and AUC.
+
+    ``left_prior`` is 1 when the classifier separates the classes: its AUC at least two standard errors above
+    the 0.5 of a classifier that does not (the Mann-Whitney null: var = (n+ + n- + 1) / (12 n+ n-)) and logits
+    that are not constant. Threshold-free on purpose: a classifier that ranks positives above negatives but
+    has not yet pushed them over 0.5 has left the prior, though its balanced accuracy at 0.5 is still 0.5.
     """
     pred = logits > 0
     y = labels > 0.5
@@ -88,13 +109,13 @@ def binary_metrics(logits: torch.Tensor, labels: torch.Tensor, kinds: torch.Tens
     n_pos, n_neg = int(y.sum().item()), int((~y).sum().item())
     tpr = tp / max(1, n_pos)
     tnr = (~pred & ~y).sum().item() / max(1, n_neg)
-    bal = 0.5 * (tpr + tnr)
-    se = 0.5 * math.sqrt(0.25 / max(1, n_pos) + 0.25 / max(1, n_neg))
+    auc = roc_auc(logits.detach().cpu().numpy(), y.cpu().numpy())
+    se = math.sqrt((n_pos + n_neg + 1) / (12 * max(1, n_pos) * max(1, n_neg)))
     std = logits.float().std().item() if len(logits) > 1 else 0.0
     out = {"loss": F.binary_cross_entropy_with_logits(logits, labels.float()).item(),
-           "acc": (pred == y).float().mean().item(), "bal_acc": bal,
+           "acc": (pred == y).float().mean().item(), "bal_acc": 0.5 * (tpr + tnr), "auc": auc,
            "precision": tp / max(1, pred.sum().item()), "recall": tpr, "logit_std": std,
-           "left_prior": float(bal >= 0.5 + 2 * se and std > 1e-3)}
+           "left_prior": float(auc >= 0.5 + 2 * se and std > 1e-3)}
     if kinds is not None:
         for k, name in METRIC_KINDS:
             m = kinds == k
@@ -110,10 +131,10 @@ def images_to_tensor(x: np.ndarray, device) -> torch.Tensor:
 class RewardFamily:
     name = "reward"
     train_fields = ["batch_loss", "batch_acc", "train_loss", "train_acc", "train_bal_acc"]
-    val_fields = ["loss", "acc", "bal_acc", "precision", "recall", "acc_positive", "acc_different", "acc_flipped",
-                  "logit_std", "left_prior"]
+    val_fields = ["loss", "acc", "bal_acc", "auc", "precision", "recall", "acc_positive", "acc_different",
+                  "acc_flipped", "logit_std", "left_prior"]
     panels = [("BCE loss", ["batch_loss", "train_loss", "val_loss"]),
-              ("accuracy", ["batch_acc", "train_acc", "val_acc", "train_bal_acc", "val_bal_acc"]),
+              ("accuracy, AUC", ["batch_acc", "train_acc", "val_acc", "train_bal_acc", "val_bal_acc", "val_auc"]),
               ("validation detail", ["val_precision", "val_recall", "val_acc_different", "val_acc_flipped"])]
 
     def __init__(self, ctx: RunContext):

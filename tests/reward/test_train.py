@@ -16,7 +16,7 @@ from lorel.reward import load_checkpoint, load_reward, save_checkpoint
 from lorel.reward.checkpoint import CheckpointError, find_checkpoint, load_train_state
 from lorel.core.split import recorded_split
 from lorel.reward.sampler import RewardData, eval_pairs, gather_frames
-from lorel.reward.train import RewardFamily, train
+from lorel.reward.train import RewardFamily, binary_metrics, train
 from lorel.text import ScratchTextEncoder
 
 
@@ -162,3 +162,17 @@ def test_find_checkpoint_survives_an_interrupted_swap(tiny_run, tmp_path):
     run.mkdir()
     shutil.copytree(tiny_run / "last", run / ".last.old-123")  # the crash left only the previous copy
     assert find_checkpoint(run, "last") == run / ".last.old-123"
+
+
+def test_left_prior_says_whether_a_classifier_separates_the_classes():
+    y = torch.tensor([1.0] * 40 + [0.0] * 80)
+    stuck = binary_metrics(torch.full((120,), -0.69), y)  # the class prior, whatever the input
+    assert stuck["left_prior"] == 0.0 and stuck["bal_acc"] == 0.5 and stuck["acc"] == pytest.approx(2 / 3)
+    g = torch.Generator().manual_seed(0)
+    noise = binary_metrics(torch.randn(120, generator=g) * 0.1 - 0.7, y)  # varies, but not with the label
+    assert noise["left_prior"] == 0.0
+    # ranks every positive above every negative but has not crossed 0.5 yet: left the prior, bal_acc still 0.5
+    ranked = binary_metrics(torch.cat([torch.full((40,), -0.3), torch.full((80,), -1.0)]), y)
+    assert ranked["auc"] == 1.0 and ranked["bal_acc"] == 0.5 and ranked["left_prior"] == 1.0
+    weak = binary_metrics(torch.cat([torch.randn(40, generator=g) + 0.8, torch.randn(80, generator=g)]), y)
+    assert weak["left_prior"] == 1.0 and 0.6 < weak["auc"] < 0.9
