@@ -40,9 +40,11 @@ case "$SCALE" in
     EPISODES=2000
     REWARD_ARGS="--steps 1500 --eval-every 150 --lr 1e-3 --max-minutes 40"
     ABL_ARGS="--steps 500 --eval-every 100 --lr 1e-3 --max-minutes 10"
-    # Without flipped negatives the classifier sits at the class prior for longer (374 steps were not
-    # enough in the first small run), so this ablation gets more steps.
-    NOFLIP_ARGS="--steps 1200 --eval-every 150 --lr 1e-3 --max-minutes 20"
+    # Without flipped negatives neither the images nor the text alone tell positives from negatives; at
+    # lr 1e-3 the image latent then collapses and the head's units die, and the run sits at the class
+    # prior (1,200 steps in the first small run). lr 3e-4 keeps the image path and leaves the prior
+    # (docs/protocol.md, "Training"); the summary's left_prior says whether it did.
+    NOFLIP_ARGS="--steps 1200 --eval-every 150 --lr 3e-4 --max-minutes 20"
     DYN_ARGS="--steps 1200 --eval-every 300 --ckpt-every 300 --max-minutes 40"
     BL_ARGS="--steps 500 --lr 1e-4 --eval-every 100 --ckpt-every 100 --max-minutes 8"
     EVAL_ARGS="--trials 6 --seeds 2 --sim-trials-factor 0.5 --gen-trials 3"
