@@ -1,4 +1,5 @@
-"""The `lorel` command. Each stage registers its own subcommands (see COMMAND_MODULES)."""
+"""The `lorel` command. Each stage registers its own subcommands (see COMMAND_MODULES); other
+packages (the annotation service in app/) add theirs through the "lorel.commands" entry points."""
 
 from __future__ import annotations
 
@@ -7,9 +8,9 @@ import importlib
 import json
 import os
 import sys
+from importlib.metadata import entry_points
 
-# Modules that add subcommands: each has `register(subparsers)`; a stage whose
-# module is not written yet simply has no commands.
+# The library's own stages: each module has `register(subparsers)`.
 COMMAND_MODULES = [
     "lorel.data.cli",
     "lorel.reward.cli",
@@ -17,25 +18,56 @@ COMMAND_MODULES = [
     "lorel.plan.cli",
     "lorel.baselines.cli",
     "lorel.eval.cli",
-    "app.cli",
 ]
+# Entry points of this group name a command and the `register(subparsers)` that adds it (one function may
+# add several commands; it is called once). lorel never imports those packages by name.
+ENTRY_POINT_GROUP = "lorel.commands"
 
 
 class CLIError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
+def _load_problem(ep, exc: BaseException) -> str:
+    module = ep.value.split(":", 1)[0]
+    dist = f" (declared by {ep.dist.name} {ep.dist.version})" if getattr(ep, "dist", None) else ""
+    where = f"entry point {ep.name} = {ep.value}{dist}"
+    if isinstance(exc, ModuleNotFoundError) and exc.name and module.startswith(exc.name):
+        return (f"`lorel {ep.name}` comes from the package {module.split('.')[0]!r}, which is not installed "
+                f"({where}); install it, e.g. `pip install -e .` in the repository")
+    return (f"`lorel {ep.name}` is unavailable: its package failed to load ({where}): "
+            f"{type(exc).__name__}: {exc}; reinstall it (`pip install -e .`) or fix the error")
+
+
+def _unavailable(sub, name: str, problem: str) -> None:
+    """A stand-in command that says why the real one is missing, instead of argparse's 'invalid choice'."""
+    p = sub.add_parser(name, help=f"(unavailable: {problem.split(':')[0]})", add_help=False)
+
+    def fail(args):
+        raise CLIError(problem)
+
+    p.set_defaults(func=fail, stand_in=True)
+
+
+def register_entry_points(sub) -> None:
+    by_target: dict[str, list] = {}
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        by_target.setdefault(ep.value, []).append(ep)
+    for eps in by_target.values():
+        try:
+            eps[0].load()(sub)
+        except Exception as exc:  # noqa: BLE001 - any failure of a plug-in is reported, never fatal to lorel
+            for ep in eps:
+                if ep.name not in sub.choices:
+                    _unavailable(sub, ep.name, _load_problem(ep, exc))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lorel", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     for name in COMMAND_MODULES:
-        try:
-            mod = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:
-                continue
-            raise
-        mod.register(sub)
+        importlib.import_module(name).register(sub)
+    register_entry_points(sub)
     return p
 
 
@@ -45,7 +77,10 @@ def print_json(obj) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra and not getattr(args, "stand_in", False):  # a stand-in takes whatever the real command would
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         rc = args.func(args)
     except CLIError as exc:

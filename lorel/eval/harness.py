@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..envs import TASKS
+from ..plan.cem import PRESETS, CEMConfig
 from . import report
-from .runner import MethodSpec, TrialSpec, run_trials
+from .runner import run_trials, with_fingerprints
+from .specs import MethodSpec, PlannerSpec, PolicySpec, RandomSpec, TrialSpec
 
 REPHRASINGS_FILE = Path(__file__).with_name("rephrasings.json")
-CATEGORIES = ["original", "unseen_verb", "unseen_noun", "unseen_verb_noun", "human"]
+# "project_written": free rephrasings written by this project's authors (the paper's fifth category
+# was written by people it recruited; ours were not).
+CATEGORIES = ["original", "unseen_verb", "unseen_noun", "unseen_verb_noun", "project_written"]
 MAIN_ORDER = ["lorel", "lorel_sim", "oracle", "lcbc", "lcrl", "pixel", "lpips", "random"]
 
 
@@ -42,7 +45,7 @@ class EvalConfig:
     workers: int = 2
     experiments: tuple[str, ...] = ("main", "generalisation", "ablations")
     methods: tuple[str, ...] | None = None  # restrict the main experiment
-    cem: dict = field(default_factory=dict)
+    cem: dict = field(default_factory=dict)  # planner options over the sim preset (CEMConfig fields)
     replan_every: int | None = None
     sim_trials_factor: float = 1.0  # fewer trials for the slow true-simulator methods if < 1
     generalisation_trials: int | None = None  # per task, category and seed (default: trials)
@@ -52,29 +55,37 @@ def _exists(p) -> bool:
     return bool(p) and Path(p).exists()
 
 
+def cem_config(cfg: EvalConfig) -> CEMConfig:
+    """The planner settings of every planning method: the sim preset with the run's options."""
+    try:
+        return PRESETS["sim"].with_options(**cfg.cem, **({"replan_every": cfg.replan_every}
+                                                         if cfg.replan_every else {}))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"planner options {cfg.cem} (replan every {cfg.replan_every}): {exc}") from exc
+
+
 def main_methods(ck: Checkpoints, cfg: EvalConfig) -> tuple[dict[str, MethodSpec], dict[str, str]]:
     """Method specs for the main table, and the methods that cannot run here with the reason."""
-    plan = lambda model, cost, **kw: dict(model=model, cost=cost, cem=cfg.cem, replan_every=cfg.replan_every, **kw)  # noqa: E731
+    cem = cem_config(cfg)
     specs, skipped = {}, {}
-    specs["random"] = MethodSpec("random", "random")
-    specs["oracle"] = MethodSpec("oracle", "planner", plan("simulator", "oracle"))
+    specs["random"] = RandomSpec()
+    specs["oracle"] = PlannerSpec("oracle", "simulator", "oracle", cem=cem)
     if _exists(ck.reward):
-        specs["lorel_sim"] = MethodSpec("lorel_sim", "planner", plan("simulator", "lorel", reward=ck.reward))
+        specs["lorel_sim"] = PlannerSpec("lorel_sim", "simulator", "lorel", reward=ck.reward, cem=cem)
     else:
         skipped["lorel_sim"] = "no reward checkpoint"
     if _exists(ck.reward) and _exists(ck.dynamics):
-        specs["lorel"] = MethodSpec("lorel", "planner", plan("learned", "lorel", reward=ck.reward,
-                                                             dynamics=ck.dynamics))
+        specs["lorel"] = PlannerSpec("lorel", "learned", "lorel", reward=ck.reward, dynamics=ck.dynamics, cem=cem)
     else:
         skipped["lorel"] = "needs reward and dynamics checkpoints"
     if _exists(ck.dynamics):
-        specs["pixel"] = MethodSpec("pixel", "planner", plan("learned", "pixel", dynamics=ck.dynamics))
+        specs["pixel"] = PlannerSpec("pixel", "learned", "pixel", dynamics=ck.dynamics, cem=cem)
         try:
-            from .goal_image import load_lpips
+            from ..plan.goal_image import load_lpips
 
             load_lpips(ck.lpips_weights)
-            specs["lpips"] = MethodSpec("lpips", "planner", plan("learned", "lpips", dynamics=ck.dynamics,
-                                                                 lpips_weights=ck.lpips_weights))
+            specs["lpips"] = PlannerSpec("lpips", "learned", "lpips", dynamics=ck.dynamics,
+                                         lpips_weights=ck.lpips_weights, cem=cem)
         except FileNotFoundError as exc:
             skipped["lpips"] = str(exc)
     else:
@@ -82,7 +93,7 @@ def main_methods(ck: Checkpoints, cfg: EvalConfig) -> tuple[dict[str, MethodSpec
     for name in ("lcbc", "lcrl"):
         p = getattr(ck, name)
         if _exists(p):
-            specs[name] = MethodSpec(name, "policy", {"checkpoint": p})
+            specs[name] = PolicySpec(name, p)
         else:
             skipped[name] = f"no {name} checkpoint"
     if cfg.methods:
@@ -112,16 +123,15 @@ def plan_experiments(cfg: EvalConfig) -> tuple[dict[str, list[TrialSpec]], dict[
         specs, skipped = main_methods(ck, cfg)
         rows = []
         for name, spec in specs.items():
-            slow = spec.kind == "planner" and spec.options.get("model") == "simulator"
+            slow = isinstance(spec, PlannerSpec) and spec.slow
             rows += _trials("main", spec, cfg, original, factor=cfg.sim_trials_factor if slow else 1.0)
         experiments["main"] = rows
-    plan = dict(cem=cfg.cem, replan_every=cfg.replan_every)
+    cem = cem_config(cfg)
     if "generalisation" in cfg.experiments:
         rows = []
         for name, reward in (("lorel", ck.reward), ("lorel_pm", ck.reward_pm)):
             if _exists(reward) and _exists(ck.dynamics):
-                spec = MethodSpec(name, "planner", dict(model="learned", cost="lorel", reward=reward,
-                                                        dynamics=ck.dynamics, **plan))
+                spec = PlannerSpec(name, "learned", "lorel", reward=reward, dynamics=ck.dynamics, cem=cem)
                 factor = (cfg.generalisation_trials or cfg.trials) / cfg.trials
                 rows += _trials("generalisation", spec, cfg, reph, categories=CATEGORIES, factor=factor)
             else:
@@ -132,8 +142,7 @@ def plan_experiments(cfg: EvalConfig) -> tuple[dict[str, list[TrialSpec]], dict[
         for name, reward in (("lorel", ck.reward), ("lorel_no_flipped_negatives", ck.reward_no_flipped),
                              ("lorel_no_diff_instr_negatives", ck.reward_no_diff)):
             if _exists(reward) and _exists(ck.dynamics):
-                spec = MethodSpec(name, "planner", dict(model="learned", cost="lorel", reward=reward,
-                                                        dynamics=ck.dynamics, **plan))
+                spec = PlannerSpec(name, "learned", "lorel", reward=reward, dynamics=ck.dynamics, cem=cem)
                 rows += _trials("ablations", spec, cfg, original)
             else:
                 skipped[f"ablations/{name}"] = "needs its reward checkpoint and the dynamics checkpoint"
@@ -145,8 +154,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     experiments, skipped = plan_experiments(cfg)
+    experiments = {k: with_fingerprints(v) for k, v in experiments.items()}
     all_specs = [s for rows in experiments.values() for s in rows]
-    # The same (method, task, seed, trial, instruction) in two experiments is run once.
+    # The same (method and its models, task, seed, trial, instruction) in two experiments is run once.
     unique = {}
     for s in all_specs:
         unique.setdefault(_identity(s), s)
@@ -163,7 +173,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
 
 
 def _identity(s: TrialSpec):
-    return (s.method.name, s.task, s.seed, s.trial, s.instruction)
+    return (s.method.name, s.fingerprint, s.task, s.seed, s.trial, s.instruction)
 
 
 def write_experiment(name: str, rows: list[dict], out: Path, skipped: dict) -> dict:
@@ -198,10 +208,3 @@ def write_experiment(name: str, rows: list[dict], out: Path, skipped: dict) -> d
     text = f"## {name}\n\n{md}\n" + ("\n" + "\n".join(notes) + "\n" if notes else "")
     (out / f"{name}.md").write_text(text)
     return {"table": table, "markdown": text}
-
-
-def env_checkpoints() -> Checkpoints:
-    """Defaults from LOREL_*_CHECKPOINT variables."""
-    g = os.environ.get
-    return Checkpoints(reward=g("LOREL_REWARD_CHECKPOINT"), dynamics=g("LOREL_DYNAMICS_CHECKPOINT"),
-                       lpips_weights=g("LOREL_LPIPS_WEIGHTS"))

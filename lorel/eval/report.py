@@ -15,7 +15,7 @@ TASK_SHORT = {"close_drawer": "close drawer", "open_drawer": "open drawer", "tur
               "turn_faucet_right": "faucet right", "move_black_mug_right": "black mug right",
               "move_white_mug_down": "white mug down"}
 
-# FACTS.md, "Reported results" (percent). Per-task rows as read off the paper's figure by a later paper.
+# The paper's reported results (percent). Per-task rows as read off the paper's figure by a later paper.
 PAPER_AVERAGE = {"lorel": 56, "lcbc": 29, "lcrl": 13, "random": 20}
 PAPER_PER_TASK = {
     "random": [52, 14, 24, 15, 12, 5],
@@ -24,7 +24,8 @@ PAPER_PER_TASK = {
 }
 PAPER_GENERALISATION = {  # category -> (LOReL, LOReL without pretrained LM)
     "original": (56, 40), "unseen_verb": (51, 33), "unseen_noun": (51, 39),
-    "unseen_verb_noun": (47, 17), "human": (46, 21),
+    # the paper's row here is its human-written rephrasings; ours were written by the project
+    "unseen_verb_noun": (47, 17), "project_written": (46, 21),
 }
 PAPER_ABLATIONS = {"lorel": 56, "lorel_no_diff_instr_negatives": 27, "lorel_no_flipped_negatives": 55}
 

@@ -12,41 +12,19 @@ import json
 import multiprocessing as mp
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from ..envs import TASKS
+from .methods import build_method
+from .specs import MethodSpec, TrialSpec, method_fingerprint
 
 # Evaluation start states come from their own seed stream, disjoint from the
 # collection seeds (which seed np.random.default_rng(episode_seed) directly).
 EVAL_STREAM = 0x10BE1
-
-
-@dataclass(frozen=True)
-class MethodSpec:
-    """A method by name plus the options its factory takes (picklable, sent to workers)."""
-
-    name: str
-    kind: str
-    options: dict = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class TrialSpec:
-    experiment: str
-    method: MethodSpec
-    task: str
-    seed: int
-    trial: int
-    instruction: str
-    category: str = "original"
-
-    @property
-    def key(self) -> str:
-        return f"{self.experiment}|{self.method.name}|{self.task}|{self.category}|{self.instruction}|{self.seed}|{self.trial}"
 
 
 def trial_rng(task: str, seed: int, trial: int) -> np.random.Generator:
@@ -69,12 +47,9 @@ def _worker_init(cameras):
 
 
 def _method(spec: MethodSpec):
-    from .methods import build_method
-
-    key = (spec.name, spec.kind, json.dumps(spec.options, sort_keys=True))
-    m = _WORKER["methods"].get(key)
+    m = _WORKER["methods"].get(spec)
     if m is None:
-        m = _WORKER["methods"][key] = build_method(spec)
+        m = _WORKER["methods"][spec] = build_method(spec)
     return m
 
 
@@ -99,7 +74,8 @@ def run_trial(spec: TrialSpec, env=None, method=None) -> dict:
             success_step = t + 1
             break
     return {
-        "key": spec.key, "experiment": spec.experiment, "method": spec.method.name, "task": spec.task,
+        "key": spec.key, "fingerprint": spec.fingerprint, "experiment": spec.experiment,
+        "method": spec.method.name, "task": spec.task,
         "seed": spec.seed, "trial": spec.trial, "instruction": spec.instruction, "category": spec.category,
         "success": success_step is not None, "success_step": success_step,
         "best_progress": float(best_progress), "wall_s": time.perf_counter() - t0,
@@ -127,11 +103,53 @@ def load_done(path: Path) -> dict[str, dict]:
     return done
 
 
+class StaleTrialsError(ValueError):
+    """trials.jsonl holds trials of the same names made with other models or settings."""
+
+
+def with_fingerprints(specs: list[TrialSpec]) -> list[TrialSpec]:
+    """Each trial with its method's fingerprint (hashing each method's model files once)."""
+    cache: dict = {}
+    out = []
+    for s in specs:
+        if not s.fingerprint:
+            fp = cache.get(s.method)
+            if fp is None:
+                fp = cache[s.method] = method_fingerprint(s.method)
+            s = replace(s, fingerprint=fp)
+        out.append(s)
+    return out
+
+
+def check_stale(specs: list[TrialSpec], done: dict[str, dict], path: Path) -> None:
+    """Refuse to resume over rows whose trial is wanted again but whose fingerprint differs: they were
+    made with a retrained model (or other settings) and must not be counted as this run's."""
+    by_base: dict[str, list[dict]] = {}
+    for row in done.values():
+        base = row["key"].rsplit("|", 1)[0] if row.get("fingerprint") else row["key"]
+        by_base.setdefault(base, []).append(row)
+    stale: dict[str, set] = {}
+    for s in specs:
+        for row in by_base.get(s.base_key, ()):
+            if row.get("fingerprint") != s.fingerprint:
+                stale.setdefault(s.method.name, set()).add(row.get("fingerprint") or "none")
+    if stale:
+        n = sum(1 for s in specs for row in by_base.get(s.base_key, ()) if row.get("fingerprint") != s.fingerprint)
+        what = "; ".join(f"{m}: file has fingerprint(s) {sorted(fps)}, this run "
+                         f"{next(s.fingerprint for s in specs if s.method.name == m)}" for m, fps in sorted(stale.items()))
+        raise StaleTrialsError(
+            f"{path}: {n} trial row(s) were made with other models or settings than this run's ({what}); "
+            "a retrained checkpoint or changed planner options makes old rows stale. Use a new --out folder, "
+            "or move the file away to start over")
+
+
 def run_trials(specs: list[TrialSpec], out_jsonl: str | os.PathLike, workers: int = 2,
                cameras=("lorel_front",), progress: bool = True) -> list[dict]:
     out_jsonl = Path(out_jsonl)
     out_jsonl.parent.mkdir(parents=True, exist_ok=True)
+    specs = with_fingerprints(specs)
     done = load_done(out_jsonl)
+    check_stale(specs, done, out_jsonl)
     todo = [s for s in specs if s.key not in done]
     # Group by method so each worker keeps few models in memory at once.
     todo.sort(key=lambda s: (s.method.name, s.task, s.seed, s.trial))

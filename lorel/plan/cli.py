@@ -21,24 +21,18 @@ def _config(args):
 
 def _reward(path, device):
     from ..cli import CLIError
+    from .factory import load_reward_for_planning
 
     try:
-        from ..reward import load_reward
+        return load_reward_for_planning(path, device=device)
     except ImportError as exc:
         raise CLIError(f"the reward model code is not available ({exc})") from exc
-    scorer = load_reward(path, device=device)
-    cfg = scorer.config
-    snap = cfg.get("snapshot") or {}
-    h = str(snap.get("content_hash", ""))[:12] if isinstance(snap, dict) else ""
-    return scorer, f"{cfg.get('model_class', 'reward')}@step{cfg.get('step', '?')}" + (f"/snapshot:{h}" if h else "")
 
 
 def _model(spec: str, device: str):
-    from .models import LearnedDynamics, SimulatorModel
+    from .factory import build_model
 
-    if spec == "sim":
-        return SimulatorModel()
-    return LearnedDynamics.from_checkpoint(spec, device)
+    return build_model("simulator") if spec == "sim" else build_model("learned", spec, device)
 
 
 def _tasks(args) -> int:
@@ -51,14 +45,14 @@ def _tasks(args) -> int:
         raise CLIError(str(exc)) from exc
     if args.cost == "oracle" and args.model != "sim":
         raise CLIError("the oracle cost reads simulator states: use --model sim")
-    scorer, version = (None, "")
+    reward = None
     if args.cost == "reward":
         if not args.reward:
             raise CLIError("--cost reward needs --reward CHECKPOINT (train one with `lorel reward train`)")
-        scorer, version = _reward(args.reward, args.device)
+        reward = _reward(args.reward, args.device)
     model = _model(args.model, args.device)
     try:
-        res = evaluate_tasks(model, cfg, args.cost, scorer, version, tasks=args.tasks, trials=args.trials,
+        res = evaluate_tasks(model, cfg, args.cost, reward, tasks=args.tasks, trials=args.trials,
                              seed=args.seed, progress=not args.no_progress)
     finally:
         if hasattr(model, "close"):
@@ -76,8 +70,8 @@ def _image(args) -> int:
     from PIL import Image
 
     from ..cli import CLIError, print_json
-    from .costs import LorelRewardCost
-    from .models import LearnedDynamics, Observation
+    from .factory import build_cost
+    from .models import Observation
     from .planner import Planner
 
     def read(paths):
@@ -90,15 +84,15 @@ def _image(args) -> int:
         return np.stack(ims)
 
     cfg = _config(args)
-    dyn = LearnedDynamics.from_checkpoint(args.dynamics, args.device)
-    scorer, version = _reward(args.reward, args.device)
+    dyn = _model(args.dynamics, args.device)
+    reward = _reward(args.reward, args.device)
     cur = read(args.image)
     first = read(args.initial) if args.initial else cur
     for name, x in (("--image", cur), ("--initial", first)):
         if x.shape[0] != dyn.views or x.shape[1:3] != (dyn.image_size, dyn.image_size):
             raise CLIError(f"{name}: {x.shape[0]} image(s) of {x.shape[2]}x{x.shape[1]}; the model needs "
                            f"{dyn.views} of {dyn.image_size}x{dyn.image_size}")
-    planner = Planner(dyn, LorelRewardCost(scorer, args.instruction, version), cfg)
+    planner = Planner(dyn, build_cost("lorel", instruction=args.instruction, reward=reward), cfg)
     res = planner.plan(Observation(cur), Observation(first), seed=args.seed)
     if args.out:
         out = Path(args.out)

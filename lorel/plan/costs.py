@@ -1,7 +1,9 @@
 """What the planner maximises. A cost is a small class: say what it needs from a rollout
 (frames, states) and turn (s0, rollout) into one score per candidate, higher is better.
 
-New costs (goal-image Pixel/LPIPS, ...) subclass ``Cost`` and implement ``bind``.
+New costs subclass ``Cost`` and implement ``bind`` (the goal-image Pixel and LPIPS costs are in
+goal_image.py). A cost only reads the models it is given: whatever layout a shared model should
+have is set once where it is loaded (factory.py), not by each cost.
 """
 
 from __future__ import annotations
@@ -31,13 +33,10 @@ class LorelRewardCost(Cost):
 
     name = "lorel_reward"
 
-    def __init__(self, scorer, instruction: str, reward_version: str = "", channels_last: bool = True):
+    def __init__(self, scorer, instruction: str, reward_version: str = ""):
         if not instruction or not instruction.strip():
             raise ValueError("instruction must not be empty")
         self.scorer = scorer
-        if channels_last and getattr(scorer, "device", torch.device("cpu")).type == "cpu":
-            # same numbers, about twice as fast for the classifier's convs on CPU (oneDNN); idempotent
-            scorer.model.to(memory_format=torch.channels_last)
         self.instruction = instruction.strip()
         self.text_emb = scorer.encode([self.instruction])[0]
         self._version = reward_version or "reward"

@@ -61,11 +61,13 @@ class LearnedDynamics:
 
     name = "learned"
 
-    def __init__(self, loaded, device="cpu", chunk: int = 256):
+    def __init__(self, loaded, device="cpu", chunk: int = 256, content_hash: str = ""):
         self.loaded = loaded
         self.model = loaded.model.to(device).eval()
         self.device = torch.device(device)
-        self.version = loaded.version
+        self.content_hash = content_hash
+        # the step and snapshot say where the model came from; the hash tells two retrainings apart
+        self.version = loaded.version + (f"/sha:{content_hash[:12]}" if content_hash else "")
         self.views = self.model.cfg.views
         self.image_size = self.model.cfg.image_size
         self.action_dim = self.model.cfg.action_dim
@@ -74,8 +76,10 @@ class LearnedDynamics:
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, device="cpu") -> "LearnedDynamics":
         from ..dynamics import load_dynamics
+        from .factory import checkpoint_hash
 
-        return cls(load_dynamics(path, device), device)
+        loaded = load_dynamics(path, device)
+        return cls(loaded, device, content_hash=checkpoint_hash(getattr(loaded, "path", path)))
 
     def bind(self, obs: Observation, need_frames: bool = True, need_states: bool = False) -> RolloutFn:
         if need_states:
@@ -94,18 +98,6 @@ class LearnedDynamics:
                 frames = torch.cat([self.model.predict_final(ctx, actions[i:i + self.chunk])
                                     for i in range(0, actions.shape[0], self.chunk)])
             return Rollout(frames=frames)
-
-        return rollout
-
-    def rollout_one_by_one(self, obs: Observation) -> RolloutFn:
-        """The naive baseline of the latency benchmark: the same model, one candidate per call."""
-        x = images_to_tensor(obs.images, self.device)
-
-        def rollout(actions: Tensor) -> Rollout:
-            with torch.no_grad():
-                frames = [self.model.predict_final(self.model.encode(x), actions[i:i + 1].to(self.device))
-                          for i in range(actions.shape[0])]
-            return Rollout(frames=torch.cat(frames))
 
         return rollout
 

@@ -1,4 +1,9 @@
-"""A planner = rollout model + cost + CEM settings; and the closed-loop episode runner."""
+"""A planner = rollout model + cost + CEM settings; the one MPC loop that executes its plans;
+and the simulated-task episode runner of `lorel plan tasks` on top of that loop.
+
+The evaluation (lorel/eval) and the plan service use the same two pieces: the service answers one
+``Planner.plan`` per request (the robot client runs the loop on its side), the evaluation drives
+``MPC`` once per trial."""
 
 from __future__ import annotations
 
@@ -35,9 +40,11 @@ class Planner:
             raise ValueError(f"planner action_dim {self.config.action_dim} != model's {model.action_dim}")
 
     def plan(self, current: Observation, s0: Observation | None = None, seed: int = 0,
-             config: CEMConfig | None = None, with_frame: bool = True) -> PlanResult:
+             config: CEMConfig | None = None, with_frame: bool = True,
+             generator: torch.Generator | None = None) -> PlanResult:
         """Best action sequence from ``current``; the cost compares predictions with ``s0``
-        (the episode's first view; defaults to ``current``). Same inputs and seed, same plan."""
+        (the episode's first view; defaults to ``current``). Same inputs and seed, same plan.
+        ``generator``, when given, is drawn from instead of a fresh one seeded with ``seed``."""
         cfg = (config or self.config).validate()
         t0 = time.perf_counter()
         need_frames = self.cost.needs_frames
@@ -54,7 +61,7 @@ class Planner:
             spent["cost"] += time.perf_counter() - t
             return s
 
-        g = torch.Generator().manual_seed(int(seed))
+        g = generator if generator is not None else torch.Generator().manual_seed(int(seed))
         res = cem(score, cfg, generator=g, device=self.device)
         frame = None
         if with_frame:
@@ -69,6 +76,49 @@ class Planner:
             versions={"model": f"{self.model.name}:{self.model.version}", "cost": self.cost.version},
             config=cfg.to_dict(),
         )
+
+
+class MPC:
+    """Model-predictive control with a planner: plan from the current view, execute the plan's first
+    ``replan_every`` actions (all of them when it is None), plan again from the view reached then;
+    a plan that runs out is followed by a new one. With ``fix_s0`` the cost keeps comparing with the
+    episode's first view (the paper's R(s0, s, l)).
+
+    Plans draw their random numbers either from one generator for the whole episode, or from a
+    seed per plan (``seed * 1000 + plan index``, the rule the HTTP client in scripts/ follows too).
+    """
+
+    def __init__(self, planner: Planner):
+        self.planner = planner
+        self.config = planner.config
+
+    def start(self, first: Observation, seed: int = 0, generator: torch.Generator | None = None) -> None:
+        self.first = first
+        self.seed = int(seed)
+        self.generator = generator
+        self.actions: np.ndarray | None = None
+        self.plan_t0 = 0
+        self.scores: list[float] = []
+        self.seconds: list[float] = []
+
+    @property
+    def plans(self) -> int:
+        return len(self.scores)
+
+    def act(self, t: int, observe) -> np.ndarray:
+        """The action for step ``t`` (0, 1, ... in order); ``observe()`` -> Observation is called
+        only when a new plan is needed, so a caller renders only then."""
+        k = self.config.replan_every
+        due = self.actions is None or (k is not None and t - self.plan_t0 >= k) \
+            or t - self.plan_t0 >= len(self.actions)
+        if due:
+            current = observe()
+            res = self.planner.plan(current, self.first if self.config.fix_s0 else current,
+                                    seed=self.seed * 1000 + self.plans, generator=self.generator, with_frame=False)
+            self.actions, self.plan_t0 = res.actions, t
+            self.scores.append(res.score)
+            self.seconds.append(res.timing["total_s"])
+        return self.actions[t - self.plan_t0]
 
 
 @dataclass
@@ -88,31 +138,25 @@ class EpisodeResult:
 
 
 def run_task_episode(env, task, planner: Planner, seed: int, stop_on_success: bool = True) -> EpisodeResult:
-    """The simulation protocol: start state from the task, plan, execute (open-loop for the sim
+    """The simulation protocol: start state from the task, then the MPC loop (open-loop for the sim
     preset; replanning every k steps otherwise), success checked after every step."""
     cfg = planner.config
     rng = np.random.default_rng(seed)
     obs, info = env.reset(seed=seed, options={"layout": task.start(rng)})
     q0 = info["state"].copy()
-    first = Observation(obs["image"], env.get_state(), q0)
+    mpc = MPC(planner)
+    mpc.start(Observation(obs["image"], env.get_state(), q0), seed=seed)
     frames = [obs["image"]]
-    step, plans, scores, secs = 0, 0, [], []
     success_step = None
-    execute = cfg.replan_every or cfg.horizon
-    while step < cfg.episode_steps and success_step is None:
-        current = Observation(obs["image"], env.get_state(), info["state"].copy())
-        res = planner.plan(current, first if cfg.fix_s0 else current, seed=seed * 1000 + plans, with_frame=False)
-        plans += 1
-        scores.append(res.score)
-        secs.append(res.timing["total_s"])
-        for a in res.actions[:execute]:
-            obs, _, _, _, info = env.step(a)
-            frames.append(obs["image"])
-            step += 1
-            if task.success(q0, info["state"]) and success_step is None:
-                success_step = step
-                if stop_on_success:
-                    break
-            if step >= cfg.episode_steps:
+    step = 0
+    while step < cfg.episode_steps:
+        a = mpc.act(step, lambda: Observation(obs["image"], env.get_state(), info["state"].copy()))
+        obs, _, _, _, info = env.step(a)
+        frames.append(obs["image"])
+        step += 1
+        if success_step is None and task.success(q0, info["state"]):
+            success_step = step
+            if stop_on_success:
                 break
-    return EpisodeResult(success_step is not None, success_step, step, plans, scores, secs, np.stack(frames))
+    return EpisodeResult(success_step is not None, success_step, step, mpc.plans, mpc.scores, mpc.seconds,
+                         np.stack(frames))

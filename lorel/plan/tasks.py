@@ -13,38 +13,36 @@ from tqdm import tqdm
 
 from ..envs import TASKS, LorelTabletopEnv
 from .cem import CEMConfig
-from .costs import Cost, LorelRewardCost, OracleCost
+from .factory import LoadedReward, build_cost
 from .planner import Planner, run_task_episode
 
-
-def make_cost(kind: str, task, scorer=None, reward_version: str = "") -> Cost:
-    if kind == "reward":
-        if scorer is None:
-            raise ValueError("the reward cost needs a reward checkpoint (--reward)")
-        return LorelRewardCost(scorer, task.instruction, reward_version)
-    if kind == "oracle":
-        return OracleCost(task)
-    raise ValueError(f"unknown cost {kind!r}; choose reward or oracle")
+# `lorel plan tasks --cost` names -> factory cost kinds
+COSTS = {"reward": "lorel", "oracle": "oracle"}
 
 
-def evaluate_tasks(model, cfg: CEMConfig, cost_kind: str = "reward", scorer=None, reward_version: str = "",
+def evaluate_tasks(model, cfg: CEMConfig, cost_kind: str = "reward", reward: LoadedReward | None = None,
                    tasks: list[str] | None = None, trials: int = 5, seed: int = 0, image_size: int = 64,
                    cameras=("lorel_front",), progress: bool = True, keep_frames: int = 1) -> dict:
     """Success per task over ``trials`` start states (seeds seed..seed+trials-1 per task)."""
     names = list(tasks or TASKS)
     unknown = [n for n in names if n not in TASKS]
+    if cost_kind not in COSTS:
+        raise ValueError(f"unknown cost {cost_kind!r}; choose reward or oracle")
+    if cost_kind == "reward" and reward is None:
+        raise ValueError("the reward cost needs a reward checkpoint (--reward)")
     if unknown:
         raise ValueError(f"unknown task(s) {unknown}; choose from {sorted(TASKS)}")
     env = LorelTabletopEnv(image_size=image_size, cameras=tuple(cameras), max_episode_steps=cfg.episode_steps)
     out = {"config": cfg.to_dict(), "cost": cost_kind, "model": f"{model.name}:{model.version}",
-           "reward": reward_version if cost_kind == "reward" else None, "trials": trials, "seed": seed,
+           "reward": reward.version if cost_kind == "reward" else None, "trials": trials, "seed": seed,
            "tasks": {}, "frames": {}}
     bar = tqdm(total=len(names) * trials, desc="tasks", unit="ep", disable=not progress)
     t0 = time.time()
     try:
         for name in names:
             task = TASKS[name]
-            planner = Planner(model, make_cost(cost_kind, task, scorer, reward_version), cfg)
+            cost = build_cost(COSTS[cost_kind], task=task, instruction=task.instruction, reward=reward)
+            planner = Planner(model, cost, cfg)
             eps = []
             for k in range(trials):
                 r = run_task_episode(env, task, planner, seed=seed + k)

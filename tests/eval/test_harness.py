@@ -6,10 +6,12 @@ import torch
 
 from lorel.envs import TASKS, LorelTabletopEnv
 from lorel.eval import report
-from lorel.eval.goal_image import LPIPS, PixelGoalCost, load_lpips
 from lorel.eval.harness import CATEGORIES, Checkpoints, EvalConfig, main_methods, plan_experiments, rephrasings
 from lorel.eval.methods import PlannerMethod, build_method, render_goal
-from lorel.eval.runner import MethodSpec, TrialSpec, load_done, run_trial, run_trials, trial_rng
+from lorel.eval.runner import load_done, run_trial, run_trials, trial_rng
+from lorel.eval.specs import PlannerSpec, RandomSpec, TrialSpec
+from lorel.plan import PRESETS
+from lorel.plan.goal_image import LPIPS, PixelGoalCost, load_lpips
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +41,7 @@ def test_trial_start_states_are_seeded_and_distinct():
 
 
 def test_runner_resumes_and_tolerates_a_torn_line(tmp_path):
-    spec = MethodSpec("random", "random")
+    spec = RandomSpec()
     specs = [TrialSpec("main", spec, "close_drawer", 0, i, "close drawer") for i in range(3)]
     out = tmp_path / "trials.jsonl"
     rows = run_trials(specs[:2], out, workers=1, progress=False)
@@ -66,12 +68,13 @@ def test_success_table_mean_and_standard_error_over_seeds():
 
 
 def test_oracle_planner_beats_random_on_the_true_simulator(env):
-    oracle = PlannerMethod(model="simulator", cost="oracle", cem={"samples": 30, "iterations": 2})
-    rnd = build_method(MethodSpec("random", "random"))
+    oracle = PlannerMethod(PlannerSpec("oracle", "simulator", "oracle",
+                                       cem=PRESETS["sim"].with_options(samples=30, iterations=2)))
+    rnd = build_method(RandomSpec())
     wins = {"oracle": 0, "random": 0}
     for trial in range(3):
         for name, m in (("oracle", oracle), ("random", rnd)):
-            spec = TrialSpec("t", MethodSpec(name, "x"), "move_white_mug_down", 0, trial, "move white mug down")
+            spec = TrialSpec("t", RandomSpec(name), "move_white_mug_down", 0, trial, "move white mug down")
             wins[name] += run_trial(spec, env=env, method=m)["success"]
     assert wins["oracle"] == 3 and wins["oracle"] > wins["random"]
 

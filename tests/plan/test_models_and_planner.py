@@ -54,8 +54,9 @@ def test_learned_model_rolls_all_candidates_at_once(plan_dynamics_ckpt, start_vi
     assert torch.allclose(r.frames, want, atol=1e-5)
     dyn.chunk = 3  # chunking changes memory use, not the answer
     assert torch.allclose(dyn.bind(Observation(img))(acts).frames, r.frames, atol=1e-6)
-    naive = dyn.rollout_one_by_one(Observation(img))(acts)
-    assert torch.allclose(naive.frames, r.frames, atol=1e-5)
+    one = dyn.bind(Observation(img))
+    naive = torch.cat([one(acts[i:i + 1]).frames for i in range(acts.shape[0])])  # one candidate per call
+    assert torch.allclose(naive, r.frames, atol=1e-5)
     with pytest.raises(ValueError, match="needs simulator states"):
         dyn.bind(Observation(img), need_states=True)
     with pytest.raises(ValueError, match="1 view"):

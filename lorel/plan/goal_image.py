@@ -18,8 +18,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..plan.costs import Cost
-from ..plan.models import Observation, Rollout, images_to_tensor
+from .costs import Cost
+from .models import Observation, Rollout, images_to_tensor
 
 LPIPS_CHANNELS = (64, 192, 384, 256, 256)
 
@@ -95,6 +95,9 @@ def load_lpips(folder: str | os.PathLike | None = None) -> LPIPS:
     m.net.load_state_dict({k: v for k, v in sd.items() if k.startswith("features.")})
     lin = torch.load(linear, map_location="cpu", weights_only=True)
     m.lins.load_state_dict({k.replace("lin", "").replace(".model.1", ""): v for k, v in lin.items()})
+    from .factory import checkpoint_hash
+
+    m.version = f"lpips-alex/sha:{checkpoint_hash(folder)[:12]}"
     return m.eval().requires_grad_(False)
 
 
@@ -104,6 +107,10 @@ class LpipsGoalCost(Cost):
     def __init__(self, goal_images: np.ndarray, lpips: LPIPS):
         self.goal = images_to_tensor(goal_images)
         self.lpips = lpips
+
+    @property
+    def version(self) -> str:
+        return getattr(self.lpips, "version", self.name)
 
     def bind(self, s0: Observation):
         @torch.no_grad()

@@ -1,0 +1,115 @@
+"""Typed descriptions of the evaluated methods and trials (picklable: they travel to workers).
+
+A method's fingerprint covers its settings and the content hash of every model file it uses, so a
+trial run with a retrained model, other planner settings or another LPIPS network never passes for
+an old one (runner.py refuses such rows of trials.jsonl).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, fields
+from typing import Literal, Union
+
+from ..plan.cem import PRESETS, CEMConfig
+
+
+@dataclass(frozen=True)
+class RandomSpec:
+    """Uniform actions in [-1, 1]."""
+
+    name: str = "random"
+    kind: Literal["random"] = "random"
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    """CEM over a rollout model ('learned' dynamics or the true 'simulator') and a cost ('lorel' reward,
+    'oracle' task progress, 'pixel' or 'lpips' distance to a goal image), run through the MPC loop of
+    lorel/plan/planner.py: open-loop unless ``cem.replan_every`` is set."""
+
+    name: str
+    model: Literal["learned", "simulator"]
+    cost: Literal["lorel", "oracle", "pixel", "lpips"]
+    dynamics: str | None = None
+    reward: str | None = None
+    lpips_weights: str | None = None
+    cem: CEMConfig = field(default_factory=lambda: PRESETS["sim"])
+    device: str = "cpu"
+    kind: Literal["planner"] = "planner"
+
+    def __post_init__(self):
+        from ..plan.factory import COST_KINDS, MODEL_KINDS
+
+        if self.model not in MODEL_KINDS:
+            raise ValueError(f"{self.name}: unknown rollout model {self.model!r}; choose from {list(MODEL_KINDS)}")
+        if self.cost not in COST_KINDS:
+            raise ValueError(f"{self.name}: unknown cost {self.cost!r}; choose from {list(COST_KINDS)}")
+        if self.model == "learned" and not self.dynamics:
+            raise ValueError(f"{self.name}: the learned-dynamics planner needs a dynamics checkpoint")
+        if self.cost == "lorel" and not self.reward:
+            raise ValueError(f"{self.name}: the LOReL cost needs a reward checkpoint")
+        if self.cost == "oracle" and self.model != "simulator":
+            raise ValueError(f"{self.name}: the oracle cost reads simulator states; use model='simulator'")
+        self.cem.validate()
+
+    @property
+    def slow(self) -> bool:
+        """The true simulator renders every candidate: the slowest methods by far."""
+        return self.model == "simulator"
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A learned language-conditioned policy (LCBC, LCRL) acting from (s0, s, l)."""
+
+    name: str
+    checkpoint: str
+    device: str = "cpu"
+    kind: Literal["policy"] = "policy"
+
+
+MethodSpec = Union[RandomSpec, PlannerSpec, PolicySpec]
+
+# The options that change what a method does (device does not), and the model files it reads.
+_FILES = {"dynamics", "reward", "lpips_weights", "checkpoint"}
+_NOT_IDENTITY = {"device", "name"}
+
+
+def method_fingerprint(spec: MethodSpec) -> str:
+    """sha256 (16 hex digits) over the method's settings and the content of its model files."""
+    from ..plan.factory import checkpoint_hash
+
+    ident = {}
+    for f in fields(spec):
+        if f.name in _NOT_IDENTITY:
+            continue
+        v = getattr(spec, f.name)
+        if f.name in _FILES:
+            v = checkpoint_hash(v) if v else None
+        elif isinstance(v, CEMConfig):
+            v = asdict(v)
+        ident[f.name] = v
+    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    experiment: str
+    method: MethodSpec
+    task: str
+    seed: int
+    trial: int
+    instruction: str
+    category: str = "original"
+    fingerprint: str = ""  # method_fingerprint(method), computed once by whoever plans the trials
+
+    @property
+    def base_key(self) -> str:
+        """Which trial this is, whatever models ran it."""
+        return f"{self.experiment}|{self.method.name}|{self.task}|{self.category}|{self.instruction}|{self.seed}|{self.trial}"
+
+    @property
+    def key(self) -> str:
+        return f"{self.base_key}|{self.fingerprint}"

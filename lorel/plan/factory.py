@@ -1,0 +1,126 @@
+"""Rollout models and costs built from checkpoint paths, each with a version.
+
+Every caller that plans (``lorel plan``, the plan service, the evaluation) builds
+its parts here, so a model is loaded, prepared and named the same way
+everywhere. A version names where a model came from (class, step, snapshot)
+and the content hash of its files, so two trainings from the same recipe
+never share a name.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from .costs import Cost, LorelRewardCost, OracleCost
+from .models import LearnedDynamics, SimulatorModel
+
+MODEL_KINDS = ("learned", "simulator")
+COST_KINDS = ("lorel", "oracle", "pixel", "lpips")
+# Optimiser and sampler state say how training would go on, not what the model computes.
+_NOT_CONTENT = {"train_state.pt"}
+
+
+def checkpoint_folder(path: str | os.PathLike) -> Path:
+    """The folder a loader reads: a run folder's best/ checkpoint, or the folder itself."""
+    path = Path(path)
+    if (path / "best").is_dir():
+        return path / "best"
+    return path
+
+
+def checkpoint_hash(path: str | os.PathLike) -> str:
+    """sha256 over the files that make a checkpoint's model: its weights and config.json (every file
+    but the training state when it holds no safetensors weights, e.g. LPIPS .pth files)."""
+    folder = checkpoint_folder(path)
+    if not folder.exists():
+        raise FileNotFoundError(f"{path}: no such checkpoint")
+    if folder.is_file():
+        files = [folder]
+    else:
+        files = sorted(p for p in folder.iterdir() if p.is_file())
+        weights = [p for p in files if p.suffix == ".safetensors"]
+        if weights:
+            files = sorted(weights + [p for p in files if p.name == "config.json"])
+        else:
+            files = [p for p in files if p.name not in _NOT_CONTENT and not p.name.startswith(".")]
+    if not files:
+        raise FileNotFoundError(f"{path}: no model files to hash")
+    h = hashlib.sha256()
+    for p in files:
+        h.update(p.name.encode() + b"\0")
+        with open(p, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+@dataclass
+class LoadedReward:
+    """A reward scorer ready for planning, with the version its plans report."""
+
+    scorer: object  # lorel.reward.RewardScorer
+    version: str
+    content_hash: str
+
+
+def reward_version(config: dict, content_hash: str = "") -> str:
+    snap = config.get("snapshot")
+    h = str(snap.get("content_hash", "") if isinstance(snap, dict) else config.get("snapshot_hash", ""))[:12]
+    return (f"{config.get('model_class', 'reward')}@step{config.get('step', '?')}" + (f"/snapshot:{h}" if h else "")
+            + (f"/sha:{content_hash[:12]}" if content_hash else ""))
+
+
+def load_reward_for_planning(path: str | os.PathLike, device="cpu", cache_dir=None) -> LoadedReward:
+    """The LOReL reward as planners use it. The scorer is owned here, so its memory layout is set
+    here, once: channels-last gives the same numbers and about twice the speed for the classifier's
+    convs on CPU (oneDNN)."""
+    from ..reward import load_reward
+
+    scorer = load_reward(path, device=device, cache_dir=cache_dir)
+    if scorer.device.type == "cpu":
+        scorer.model.to(memory_format=torch.channels_last)
+    digest = checkpoint_hash(path)
+    return LoadedReward(scorer, reward_version(scorer.config, digest), digest)
+
+
+def build_model(kind: str, dynamics: str | os.PathLike | None = None, device="cpu", image_size: int = 64,
+                cameras=("lorel_front",)):
+    """'learned' (a dynamics checkpoint) or 'simulator' (the true simulator, for diagnostics)."""
+    if kind == "learned":
+        if not dynamics:
+            raise ValueError("the learned-dynamics planner needs a dynamics checkpoint")
+        return LearnedDynamics.from_checkpoint(dynamics, device)
+    if kind == "simulator":
+        return SimulatorModel(image_size=image_size, cameras=cameras)
+    raise ValueError(f"unknown rollout model {kind!r}; choose from {list(MODEL_KINDS)}")
+
+
+def build_cost(kind: str, *, task=None, instruction: str | None = None, reward: LoadedReward | None = None,
+               goal_images=None, lpips=None) -> Cost:
+    """One cost for one trial or request: 'lorel' needs the reward and the instruction, 'oracle' the
+    task, 'pixel' and 'lpips' the goal images (and 'lpips' the loaded network)."""
+    if kind == "lorel":
+        if reward is None:
+            raise ValueError("the LOReL cost needs a reward checkpoint")
+        return LorelRewardCost(reward.scorer, instruction or "", reward.version)
+    if kind == "oracle":
+        if task is None:
+            raise ValueError("the oracle cost needs the task")
+        return OracleCost(task)
+    if kind in ("pixel", "lpips"):
+        from .goal_image import LpipsGoalCost, PixelGoalCost
+
+        if goal_images is None:
+            raise ValueError(f"the {kind} cost needs a goal image")
+        if kind == "pixel":
+            return PixelGoalCost(goal_images)
+        if lpips is None:
+            raise ValueError("the LPIPS cost needs its network (load_lpips)")
+        return LpipsGoalCost(goal_images, lpips)
+    raise ValueError(f"unknown cost {kind!r}; choose from {list(COST_KINDS)}")
