@@ -1,4 +1,7 @@
-"""Service subcommands: serve, db, ingest, export, users, studies (registered into the `lorel` command)."""
+"""Service subcommands: serve, db, ingest, export, users, studies.
+
+They join the `lorel` command through the "lorel.commands" entry points of pyproject.toml; lorel itself
+never imports this package."""
 
 from __future__ import annotations
 
