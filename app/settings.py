@@ -31,6 +31,12 @@ class Settings(BaseSettings):
     playback_fps: float = Field(8.0, gt=0, description="frames per second at 1x in the annotator player")
     reward_checkpoint: Path | None = None
     dynamics_checkpoint: Path | None = None
+    # POST /api/plan: plans queued or running at once (more get 429), and the largest plan a caller may ask for
+    plan_queue_size: int = Field(4, ge=1, le=1000)
+    plan_max_samples: int = Field(400, ge=2, le=100_000, description="CEM candidates per iteration (M)")
+    plan_max_horizon: int = Field(30, ge=1, le=200, description="actions per candidate (H)")
+    plan_max_iterations: int = Field(5, ge=1, le=50)
+    plan_threads: int | None = Field(None, ge=1, le=256, description="torch threads of the planner (default: torch's)")
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     public_url: str = Field("", description="base URL printed in sign-in links; default http://host:port")

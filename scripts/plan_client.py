@@ -2,7 +2,9 @@
 """Closed-loop client: runs the simulator and asks the service for plans over HTTP.
 
     lorel serve ...   (with LOREL_DYNAMICS_CHECKPOINT and LOREL_REWARD_CHECKPOINT set)
-    .venv/bin/python scripts/plan_client.py --url http://127.0.0.1:8000 --task open_drawer --preset robot
+    lorel users add robot-1 --role planner      (prints the token once)
+    LOREL_TOKEN=... .venv/bin/python scripts/plan_client.py --url http://127.0.0.1:8000 --task open_drawer \
+        --preset robot
 
 Each episode starts from the task's start state. The client sends the current
 camera image(s) and the episode's first image(s) as s0, executes the returned
@@ -33,10 +35,15 @@ def png_b64(img: np.ndarray) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
-def request_plan(client: httpx.Client, url: str, instruction: str, current, first, options: dict) -> dict:
+def request_plan(client: httpx.Client, url: str, instruction: str, current, first, options: dict,
+                 busy_retries: int = 30) -> dict:
     body = {"instruction": instruction, "images": [png_b64(v) for v in current],
             "initial_images": [png_b64(v) for v in first], "options": options}
-    r = client.post(f"{url.rstrip('/')}/api/plan", json=body)
+    for _ in range(busy_retries + 1):
+        r = client.post(f"{url.rstrip('/')}/api/plan", json=body)
+        if r.status_code != 429:
+            break
+        time.sleep(float(r.headers.get("Retry-After", "1")))  # the planner's queue is full: wait as told
     if r.status_code != 200:
         try:
             detail = r.json().get("detail", r.text)
@@ -89,6 +96,8 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int)
     p.add_argument("--episode-steps", type=int, help="default: the preset's (20 sim, 30 robot)")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds per HTTP request")
+    p.add_argument("--token", default=os.environ.get("LOREL_TOKEN", ""),
+                   help="a planner token (`lorel users add NAME --role planner`); default: $LOREL_TOKEN")
     args = p.parse_args(argv)
 
     options = {"preset": args.preset}
@@ -99,7 +108,8 @@ def main(argv=None) -> int:
     env = LorelTabletopEnv(max_episode_steps=10**6)
     results = []
     try:
-        with httpx.Client(timeout=args.timeout) as client:
+        headers = {"Authorization": f"Bearer {args.token}"} if args.token else {}
+        with httpx.Client(timeout=args.timeout, headers=headers) as client:
             for k in range(args.episodes):
                 res = run_episode(client, args.url, env, TASKS[args.task], args.seed + k, options, args.episode_steps)
                 results.append(res)

@@ -1,37 +1,39 @@
 """POST /api/plan: an instruction and camera image(s) in, a CEM action plan out.
 
-The dynamics and reward models load once when the app starts (router
-lifespan), or on the first request when the app was started without running
-its lifespan. Missing or broken checkpoints do not stop the service: the
-endpoint answers 503 and says which `lorel` command makes the model. Planning
-is CPU-bound, so it runs in a worker thread, one plan at a time.
+A thin route over app/plan_service.py, which owns the models, their versions and the planner's
+worker thread. The order of the checks is the point: the caller's planner token, then whether
+the models are loaded, then a free slot in the plan queue (429 with Retry-After when there is
+none), and only then is the body read; image sizes are read from the PNG/JPEG header and refused
+before any pixel is decoded; planner options are bounded by the service's settings. Missing or
+broken checkpoints do not stop the service: the endpoint answers 503 and says which `lorel`
+command makes the model.
 """
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import binascii
 import io
 import json
 import logging
-import threading
 import time
 from contextlib import asynccontextmanager
-from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, HTTPException, Request, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.concurrency import run_in_threadpool
+
+from ..deps import PlannerDep
+from ..plan_service import PlanCancelled, PlanJob, PlanService, QueueFull
 
 log = logging.getLogger("lorel.app.plan")
 
 MAX_IMAGES = 8
 MAX_PLAN_BODY = 4 * 1024 * 1024  # images in base64 outgrow the service's default body limit
-
-TRAIN_DYNAMICS = "lorel dynamics train --snapshot SNAPSHOT --out data/checkpoints/dynamics-small"
-TRAIN_REWARD = "lorel reward train --snapshot SNAPSHOT --out data/checkpoints/reward-small"
+DISCONNECT_POLL_S = 0.25
 
 
 # -- bodies ------------------------------------------------------------------
@@ -67,91 +69,29 @@ class PlanOut(BaseModel):
     options: dict
 
 
-# -- models ------------------------------------------------------------------
-@dataclass
-class PlanModels:
-    dynamics: object | None = None  # lorel.plan.LearnedDynamics
-    reward: object | None = None  # lorel.reward.RewardScorer
-    reward_version: str = ""
-    problems: list[str] = field(default_factory=list)
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    text_cache: dict = field(default_factory=dict)
-
-    @property
-    def ready(self) -> bool:
-        return self.dynamics is not None and self.reward is not None and not self.problems
-
-
-def _reward_version(config: dict) -> str:
-    snap = config.get("snapshot")
-    h = str(snap.get("content_hash", "") if isinstance(snap, dict) else config.get("snapshot_hash", ""))[:12]
-    return f"{config.get('model_class', 'reward')}@step{config.get('step', '?')}" + (f"/snapshot:{h}" if h else "")
-
-
-def load_plan_models(settings) -> PlanModels:
-    """Both models from settings.dynamics_checkpoint / settings.reward_checkpoint; problems recorded, not raised."""
-    import torch
-
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    pm = PlanModels()
-    if not settings.dynamics_checkpoint:
-        pm.problems.append(f"no dynamics model configured: train one with `{TRAIN_DYNAMICS}` and set "
-                           "LOREL_DYNAMICS_CHECKPOINT to that folder")
-    else:
-        try:
-            from lorel.plan.models import LearnedDynamics
-
-            pm.dynamics = LearnedDynamics.from_checkpoint(settings.dynamics_checkpoint, device)
-        except (ValueError, OSError) as exc:
-            pm.problems.append(f"dynamics model {settings.dynamics_checkpoint} could not be loaded ({exc}); "
-                               f"train one with `{TRAIN_DYNAMICS}`")
-    if not settings.reward_checkpoint:
-        pm.problems.append(f"no reward model configured: train one with `{TRAIN_REWARD}` and set "
-                           "LOREL_REWARD_CHECKPOINT to that folder")
-    else:
-        try:
-            from lorel.reward import load_reward
-
-            pm.reward = load_reward(settings.reward_checkpoint, device=device, cache_dir=settings.cache_dir)
-            pm.reward_version = _reward_version(pm.reward.config)
-        except (ValueError, OSError, ImportError) as exc:
-            pm.problems.append(f"reward model {settings.reward_checkpoint} could not be loaded ({exc}); "
-                               f"train one with `{TRAIN_REWARD}`")
-    if pm.dynamics is not None and pm.reward is not None:
-        d, r = pm.dynamics, pm.reward
-        if (d.views, d.image_size) != (r.views, r.image_size):
-            pm.problems.append(f"the dynamics model sees {d.views} camera(s) at {d.image_size}px but the reward "
-                               f"model {r.views} at {r.image_size}px; train both on the same snapshot")
-    for p in pm.problems:
-        log.warning("plan endpoint unavailable: %s", p)
-    return pm
-
-
-_load_lock = threading.Lock()
-
-
-def _models(app) -> PlanModels:
-    pm = getattr(app.state, "plan_models", None)
-    if pm is None:
-        with _load_lock:
-            pm = getattr(app.state, "plan_models", None)
-            if pm is None:
-                pm = load_plan_models(app.state.settings)
-                app.state.plan_models = pm
-    return pm
+# -- the service ------------------------------------------------------------
+def plan_service(app) -> PlanService:
+    svc = getattr(app.state, "plan_service", None)
+    if svc is None:
+        svc = app.state.plan_service = PlanService(app.state.settings)
+    return svc
 
 
 @asynccontextmanager
 async def _lifespan(app):
-    await run_in_threadpool(_models, app)
+    svc = plan_service(app)
+    await run_in_threadpool(svc.models)
     yield
+    await run_in_threadpool(svc.close)
 
 
 router = APIRouter(tags=["plan"], lifespan=_lifespan)
 
 
 # -- images ------------------------------------------------------------------
-def _decode_image(data: bytes, where: str) -> np.ndarray:
+def _decode_image(data: bytes, where: str, size: int) -> np.ndarray:
+    """PIL's open reads only the header (PNG IHDR, JPEG SOF): format and size are checked before the
+    pixels are decoded, so a small file that claims 9000x9000 pixels costs nothing."""
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -159,6 +99,8 @@ def _decode_image(data: bytes, where: str) -> np.ndarray:
         fmt = im.format
         if fmt not in ("PNG", "JPEG"):
             raise HTTPException(422, f"{where}: a {fmt or 'unknown'} image; send PNG or JPEG")
+        if im.size != (size, size):
+            raise HTTPException(422, f"{where}: image is {im.size[0]}x{im.size[1]}, the models expect {size}x{size}")
         im = im.convert("RGB")
     except (UnidentifiedImageError, OSError, ValueError) as exc:
         raise HTTPException(422, f"{where}: not a readable PNG or JPEG image ({exc.__class__.__name__})") from exc
@@ -174,15 +116,11 @@ def _b64(s: str, where: str) -> bytes:
         raise HTTPException(422, f"{where}: not valid base64") from exc
 
 
-def _stack_views(images: list[np.ndarray], field_name: str, views: int, size: int) -> np.ndarray:
-    if len(images) != views:
-        raise HTTPException(422, f"{field_name}: got {len(images)} image(s), the models use {views} camera(s); "
+def _views(raw: list[bytes], field_name: str, views: int, size: int) -> np.ndarray:
+    if len(raw) != views:
+        raise HTTPException(422, f"{field_name}: got {len(raw)} image(s), the models use {views} camera(s); "
                                  "send one image per camera")
-    for i, im in enumerate(images):
-        if im.shape[:2] != (size, size):
-            raise HTTPException(422, f"{field_name}[{i}]: image is {im.shape[1]}x{im.shape[0]}, the models expect "
-                                     f"{size}x{size}")
-    return np.stack(images)
+    return np.stack([_decode_image(b, f"{field_name}[{i}]", size) for i, b in enumerate(raw)])
 
 
 def _png_b64(img: np.ndarray) -> str:
@@ -261,37 +199,69 @@ _PLAN_BODY = {
 }
 
 
-@router.post("/api/plan", response_model=PlanOut, max_body_size=MAX_PLAN_BODY,
-             openapi_extra={"requestBody": _PLAN_BODY},
-             responses={422: {"description": "bad instruction, image, camera count or options"},
-                        503: {"description": "no trained model; the message names the command that trains one"}})
-async def plan(request: Request) -> PlanOut:
-    """Plan with CEM through the learned dynamics model, scored by the LOReL reward."""
-    t0 = time.perf_counter()
-    body, imgs, init = await _parse(request)
-    pm = await run_in_threadpool(_models, request.app)
-    if not pm.ready:
-        raise HTTPException(503, "; ".join(pm.problems))
-    views, size = pm.dynamics.views, pm.dynamics.image_size
-    current = _stack_views([_decode_image(b, f"images[{i}]") for i, b in enumerate(imgs)], "images", views, size)
-    first = _stack_views([_decode_image(b, f"initial_images[{i}]") for i, b in enumerate(init)], "initial_images",
-                         views, size) if init else current
+def _bounded_config(opts: PlanOptions, settings):
     from lorel.plan import PRESETS
 
-    opts = body.options
     overrides = {k: v for k, v in opts.model_dump().items() if k not in ("preset", "seed") and v is not None}
     try:
         cfg = PRESETS[opts.preset].with_options(**overrides)
     except ValueError as exc:
         raise HTTPException(422, f"options: {exc}") from exc
-    decode_s = time.perf_counter() - t0
-    result = await run_in_threadpool(_run_plan, pm, body.instruction.strip(), current, first, cfg, opts.seed)
+    for name, limit in (("samples", settings.plan_max_samples), ("horizon", settings.plan_max_horizon),
+                        ("iterations", settings.plan_max_iterations)):
+        if getattr(cfg, name) > limit:
+            raise HTTPException(422, f"options.{name}: {getattr(cfg, name)} is above this service's limit of {limit} "
+                                     f"(LOREL_PLAN_MAX_{name.upper()})")
+    return cfg
+
+
+@router.post("/api/plan", response_model=PlanOut, max_body_size=MAX_PLAN_BODY,
+             openapi_extra={"requestBody": _PLAN_BODY},
+             responses={401: {"description": "no or unknown token"},
+                        403: {"description": "the token is not a planner's or an admin's"},
+                        422: {"description": "bad instruction, image, camera count or options"},
+                        429: {"description": "the plan queue is full; Retry-After says when to try again"},
+                        503: {"description": "no trained model; the message names the command that trains one"}})
+async def plan(request: Request, caller: PlannerDep) -> PlanOut:
+    """Plan with CEM through the learned dynamics model, scored by the LOReL reward."""
+    t0 = time.perf_counter()
+    svc = plan_service(request.app)
+    pm = svc.models() if svc.loaded else await run_in_threadpool(svc.models)
+    if not pm.ready:
+        raise HTTPException(503, "; ".join(pm.problems))
+    try:
+        svc.admit()
+    except QueueFull as exc:
+        raise HTTPException(429, str(exc), headers={"Retry-After": str(exc.retry_after)}) from exc
+    try:
+        body, imgs, init = await _parse(request)
+        views, size = pm.dynamics.views, pm.dynamics.image_size
+        current = _views(imgs, "images", views, size)
+        first = _views(init, "initial_images", views, size) if init else current
+        opts = body.options
+        cfg = _bounded_config(opts, svc.settings)
+        job = PlanJob(body.instruction.strip(), current, first, cfg, opts.seed)
+        decode_s = time.perf_counter() - t0
+    except BaseException:
+        svc.release()
+        raise
+    waiting = asyncio.wrap_future(svc.submit(job))
+    waiting.add_done_callback(lambda f: f.cancelled() or f.exception())  # a dropped job's error is expected
+    while not (await asyncio.wait({waiting}, timeout=DISCONNECT_POLL_S))[0]:
+        if await request.is_disconnected():
+            job.cancel()
+            log.info("plan dropped: the client went away")
+            return Response(status_code=499)
+    try:
+        result = waiting.result()
+    except PlanCancelled:  # only a job whose client went away is cancelled
+        return Response(status_code=499)
     return PlanOut(
         actions=[[round(float(x), 6) for x in row] for row in result.actions],
         predicted_reward=float(result.score),
         predicted_final_images=[_png_b64(v) for v in result.final_frame],
         iteration_best=[float(x) for x in result.iteration_best],
-        models={"dynamics": pm.dynamics.version, "reward": pm.reward_version},
+        models=pm.versions,
         timing={"decode_s": round(decode_s, 4), "plan_s": round(result.timing["total_s"], 4),
                 "model_s": round(result.timing["model_s"], 4), "cost_s": round(result.timing["cost_s"], 4),
                 "total_s": round(time.perf_counter() - t0, 4)},
@@ -299,15 +269,7 @@ async def plan(request: Request) -> PlanOut:
     )
 
 
-def _run_plan(pm: PlanModels, instruction: str, current: np.ndarray, first: np.ndarray, cfg, seed: int):
-    from lorel.plan import LorelRewardCost, Observation, Planner
-
-    with pm.lock:
-        cost = pm.text_cache.get(instruction)
-        if cost is None:
-            cost = LorelRewardCost(pm.reward, instruction, pm.reward_version)
-            if len(pm.text_cache) > 1000:
-                pm.text_cache.clear()
-            pm.text_cache[instruction] = cost
-        planner = Planner(pm.dynamics, cost, cfg, device=pm.dynamics.device)
-        return planner.plan(Observation(current), Observation(first), seed=seed, config=cfg)
+@router.get("/api/plan/status", responses={401: {"description": "no or unknown token"}})
+async def plan_status(request: Request, caller: PlannerDep) -> dict:
+    """Queue capacity and use, and counts of completed, cancelled, failed and refused plans."""
+    return plan_service(request.app).status()

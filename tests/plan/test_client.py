@@ -47,7 +47,11 @@ def server(plan_dynamics_ckpt, plan_reward_run, plan_text_cache, tmp_path_factor
             if time.time() > deadline:
                 raise RuntimeError("uvicorn did not start in 180 s")
             time.sleep(0.5)
-        yield url
+        made = subprocess.run([sys.executable, "-m", "lorel", "users", "add", "robot-1", "--role", "planner"],
+                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+        assert made.returncode == 0, made.stderr
+        token = [x for x in made.stdout.splitlines() if x.startswith("token: ")][0].split(" ", 1)[1]
+        yield url, token
     finally:
         proc.terminate()
         try:
@@ -58,7 +62,9 @@ def server(plan_dynamics_ckpt, plan_reward_run, plan_text_cache, tmp_path_factor
 
 
 def test_closed_loop_client_runs_an_episode_over_http(server):
-    cmd = [sys.executable, str(ROOT / "scripts" / "plan_client.py"), "--url", server, "--task", "open_drawer",
+    url, token = server
+    cmd = [sys.executable, str(ROOT / "scripts" / "plan_client.py"), "--url", url, "--token", token,
+           "--task", "open_drawer",
            "--preset", "robot", "--samples", "8", "--iterations", "2", "--episode-steps", "10", "--seed", "1"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT,
                           env=dict(os.environ, OMP_NUM_THREADS="1"))
@@ -74,7 +80,52 @@ def test_closed_loop_client_runs_an_episode_over_http(server):
 
 
 def test_client_reports_service_errors(server):
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "plan_client.py"), "--url", server + "/nope",
+    url, token = server
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "plan_client.py"), "--url", url + "/nope",
                            "--episode-steps", "1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert proc.returncode != 0
     assert "404" in proc.stderr
+    # without a planner token the service refuses, and the client says so
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "plan_client.py"), "--url", url, "--token", "",
+                           "--episode-steps", "1"], capture_output=True, text=True, timeout=120, cwd=ROOT,
+                          env={k: v for k, v in os.environ.items() if k != "LOREL_TOKEN"})
+    assert proc.returncode != 0 and "401" in proc.stderr
+
+
+def _body(start_view, png_b64, **options):
+    return {"instruction": "open drawer", "images": [png_b64(start_view[0][0])], "options": options}
+
+
+def test_a_plan_whose_client_went_away_is_dropped(server, start_view, png_b64):
+    """One long plan occupies the planner; a second request is queued and its client hangs up: the
+    queued plan is never run (the status counts it cancelled), and the first still completes."""
+    import threading
+
+    url, token = server
+    auth = {"Authorization": f"Bearer {token}"}
+    before = httpx.get(f"{url}/api/plan/status", headers=auth, timeout=10).json()
+    long = {}
+
+    def first():
+        long["r"] = httpx.post(f"{url}/api/plan", json=_body(start_view, png_b64, samples=400, iterations=5, horizon=30),
+                               headers=auth, timeout=300)
+
+    t = threading.Thread(target=first)
+    t.start()
+    deadline = time.time() + 60
+    while httpx.get(f"{url}/api/plan/status", headers=auth, timeout=10).json()["in_use"] < 1:
+        assert time.time() < deadline
+        time.sleep(0.05)
+    with pytest.raises(httpx.TimeoutException):
+        httpx.post(f"{url}/api/plan", json=_body(start_view, png_b64, samples=8, iterations=1), headers=auth,
+                   timeout=httpx.Timeout(10, read=1.0))
+    t.join(300)
+    assert long["r"].status_code == 200, long["r"].text
+    deadline = time.time() + 30
+    while True:
+        st = httpx.get(f"{url}/api/plan/status", headers=auth, timeout=10).json()
+        if st["cancelled"] > before["cancelled"] or time.time() > deadline:
+            break
+        time.sleep(0.2)
+    assert st["cancelled"] == before["cancelled"] + 1, st
+    assert st["completed"] == before["completed"] + 1 and st["in_use"] == 0, st

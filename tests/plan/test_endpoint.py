@@ -1,4 +1,4 @@
-"""POST /api/plan through the real app (FastAPI TestClient, no browser): plans, 422s, 503s."""
+"""POST /api/plan through the real app (FastAPI TestClient, no browser): plans, 401/403s, 422s, 429s, 503s."""
 
 from __future__ import annotations
 
@@ -12,19 +12,28 @@ from fastapi.testclient import TestClient
 from PIL import Image
 
 
-def _app(tmp_path, **models):
+def _app(tmp_path, **settings):
     from app.main import create_app
     from app.settings import Settings
 
-    return create_app(Settings(data_dir=tmp_path, migrate_on_start=True, **models))
+    return create_app(Settings(data_dir=tmp_path, migrate_on_start=True, **settings))
+
+
+def _token(app, name="robot", role="planner") -> dict:
+    from app.users import add_user
+
+    with app.state.store.writing() as s:
+        _, token = add_user(s, name, role)
+    return {"Authorization": f"Bearer {token}"}
 
 
 @pytest.fixture(scope="module")
 def client(plan_dynamics_ckpt, plan_reward_run, plan_text_cache, tmp_path_factory):
     app = _app(tmp_path_factory.mktemp("svc"), dynamics_checkpoint=plan_dynamics_ckpt,
                reward_checkpoint=plan_reward_run)
-    with TestClient(app) as c:  # runs the lifespan: models load here, once
-        assert app.state.plan_models.ready, app.state.plan_models.problems
+    with TestClient(app, headers=_token(app)) as c:  # runs the lifespan: models load here, once
+        pm = app.state.plan_service.models()
+        assert pm.ready, pm.problems
         yield c
 
 
@@ -111,7 +120,8 @@ def _gif(img):
 
 def test_no_models_means_503_naming_the_training_commands(tmp_path, start_view, png_b64):
     body = {"instruction": "open drawer", "images": [png_b64(start_view[0][0])]}
-    with TestClient(_app(tmp_path / "a")) as c:
+    app = _app(tmp_path / "a")
+    with TestClient(app, headers=_token(app)) as c:
         r = c.post("/api/plan", json=body)
     assert r.status_code == 503
     d = r.json()["detail"]
@@ -121,7 +131,7 @@ def test_no_models_means_503_naming_the_training_commands(tmp_path, start_view, 
 def test_broken_checkpoint_is_503_not_a_crash(tmp_path, plan_reward_run, start_view, png_b64):
     (tmp_path / "empty").mkdir()
     app = _app(tmp_path / "b", dynamics_checkpoint=tmp_path / "empty", reward_checkpoint=plan_reward_run)
-    c = TestClient(app)  # no lifespan run: models load on the first request instead
+    c = TestClient(app, headers=_token(app))  # no lifespan run: models load on the first request instead
     r = c.post("/api/plan", json={"instruction": "open drawer", "images": [png_b64(start_view[0][0])]})
     assert r.status_code == 503
     assert "could not be loaded" in r.json()["detail"] and "lorel dynamics train" in r.json()["detail"]
@@ -132,3 +142,129 @@ def test_openapi_lists_the_plan_route(client):
     spec = client.get("/openapi.json").json()
     body = spec["paths"]["/api/plan"]["post"]["requestBody"]["content"]
     assert "application/json" in body and "multipart/form-data" in body
+
+
+# -- issue 12, item 1: who may plan, and what a plan request may cost the service --------------------------
+def test_plan_callers_need_a_planner_or_admin_token(client, start_view, png_b64):
+    body = {"instruction": "open drawer", "images": [png_b64(start_view[0][0])], "options": SMALL}
+    r = client.post("/api/plan", json=body, headers={"Authorization": ""})
+    assert r.status_code == 401
+    assert client.post("/api/plan", json=body, headers={"Authorization": "Bearer nope"}).status_code == 401
+    r = client.post("/api/plan", json=body, headers=_token(client.app, "annotator-a", "annotator"))
+    assert r.status_code == 403 and "planner" in r.json()["detail"]
+    assert client.post("/api/plan", json=body, headers=_token(client.app, "boss", "admin")).status_code == 200
+    assert client.get("/api/plan/status", headers={"Authorization": ""}).status_code == 401
+
+
+def test_readiness_is_checked_before_the_body_is_read(tmp_path):
+    app = _app(tmp_path / "r")
+    with TestClient(app, headers=_token(app)) as c:
+        r = c.post("/api/plan", content=b"{not json", headers={"content-type": "application/json"})
+    assert r.status_code == 503 and "lorel dynamics train" in r.json()["detail"]
+
+
+def test_a_full_plan_queue_answers_429_with_retry_after_before_reading_the_body(client, start_view, png_b64):
+    svc = client.app.state.plan_service
+    taken = 0
+    try:
+        while True:  # hold every slot, as waiting plans would
+            try:
+                svc.admit()
+            except Exception:
+                break
+            taken += 1
+        assert taken == svc.capacity
+        r = client.post("/api/plan", content=b"{not json", headers={"content-type": "application/json"})
+        assert r.status_code == 429, r.text
+        assert int(r.headers["Retry-After"]) >= 1 and "busy" in r.json()["detail"]
+    finally:
+        for _ in range(taken):
+            svc.release()
+    body = {"instruction": "open drawer", "images": [png_b64(start_view[0][0])], "options": SMALL}
+    assert client.post("/api/plan", json=body).status_code == 200
+    assert svc.status()["in_use"] == 0 and svc.status()["refused"] >= 1
+
+
+def test_a_huge_image_is_refused_from_its_header_without_decoding(client, monkeypatch):
+    from PIL import Image, ImageFile
+
+    buf = io.BytesIO()
+    Image.new("1", (9000, 9000)).save(buf, format="PNG")  # a small file that claims 81 megapixels
+    decoded = []
+    real_load = ImageFile.ImageFile.load
+    monkeypatch.setattr(ImageFile.ImageFile, "load", lambda self: decoded.append(self.size) or real_load(self))
+    body = {"instruction": "open drawer", "images": [base64.b64encode(buf.getvalue()).decode()], "options": SMALL}
+    r = client.post("/api/plan", json=body)
+    assert r.status_code == 422 and "9000x9000" in r.json()["detail"]
+    assert decoded == []
+
+
+def test_planner_options_are_bounded_by_the_settings(client, start_view, png_b64):
+    body = {"instruction": "open drawer", "images": [png_b64(start_view[0][0])]}
+    s = client.app.state.settings
+    for name, value in (("samples", s.plan_max_samples + 1), ("iterations", s.plan_max_iterations + 1),
+                        ("horizon", s.plan_max_horizon + 1)):
+        r = client.post("/api/plan", json={**body, "options": {name: value}})
+        assert r.status_code == 422, r.text
+        assert f"LOREL_PLAN_MAX_{name.upper()}" in r.json()["detail"]
+
+
+def test_plans_run_on_the_planner_thread_and_a_cancelled_job_is_skipped(client, start_view):
+    import threading
+
+    from app.plan_service import PlanCancelled, PlanJob
+    from lorel.plan import PRESETS
+
+    svc = client.app.state.plan_service
+    seen = []
+    real = svc._plan
+
+    def record(job):
+        seen.append(threading.current_thread().name)
+        return real(job)
+
+    img = start_view[0]
+    cfg = PRESETS["sim"].with_options(**SMALL)
+    svc._plan = record
+    try:
+        svc.admit()
+        assert svc.submit(PlanJob("open drawer", img, img, cfg, 0)).result(120).actions.shape == (20, 5)
+        job = PlanJob("open drawer", img, img, cfg, 0)
+        job.cancel()  # the client went away while the job waited
+        svc.admit()
+        before = svc.stats.cancelled
+        with pytest.raises(PlanCancelled):
+            svc.submit(job).result(120)
+    finally:
+        svc._plan = real
+    assert seen == ["lorel-planner"] and svc.stats.cancelled == before + 1 and svc.status()["in_use"] == 0
+
+
+def test_a_running_plan_stops_at_the_next_iteration_once_cancelled():
+    import threading
+
+    import torch
+
+    from app.plan_service import PlanCancelled, _Cancellable
+    from lorel.plan import CallableCost, CEMConfig, LearnedDynamics, Observation, Planner  # noqa: F401
+
+    cancelled = threading.Event()
+    calls = []
+
+    def score(s0, frames):
+        calls.append(1)
+        cancelled.set()  # the disconnect arrives during the first iteration
+        return frames.flatten(1).mean(1)
+
+    class Still:  # a rollout model that returns the start frame: enough to drive CEM
+        name, version, views, image_size, action_dim = "still", "0", 1, 8, 5
+
+        def bind(self, obs, need_frames=True, need_states=False):
+            from lorel.plan import Rollout
+
+            return lambda a: Rollout(frames=torch.zeros(a.shape[0], 1, 3, 8, 8))
+
+    planner = Planner(Still(), _Cancellable(CallableCost(score), cancelled), CEMConfig(samples=4, iterations=5))
+    with pytest.raises(PlanCancelled):
+        planner.plan(Observation(np.zeros((1, 8, 8, 3), np.uint8)), with_frame=False)
+    assert len(calls) == 1
