@@ -165,9 +165,11 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
                                                        workers=cfg.workers, progress=progress))}
     summary = {"skipped": skipped, "config": {"trials_per_task_per_seed": cfg.trials, "seeds": cfg.seeds,
                                              "cem": cfg.cem, "replan_every": cfg.replan_every}}
-    for name, specs in experiments.items():
-        rows = [dict(done[_identity(s)], experiment=name, category=s.category) for s in specs]
-        summary[name] = write_experiment(name, rows, out, skipped)
+    rows_of = {name: [dict(done[_identity(s)], experiment=name, category=s.category) for s in specs]
+               for name, specs in experiments.items()}
+    refs = references(rows_of)
+    for name, rows in rows_of.items():
+        summary[name] = write_experiment(name, rows, out, skipped, refs)
     report.write_json(summary, out / "summary.json")
     return summary
 
@@ -176,35 +178,56 @@ def _identity(s: TrialSpec):
     return (s.method.name, s.fingerprint, s.task, s.seed, s.trial, s.instruction)
 
 
-def write_experiment(name: str, rows: list[dict], out: Path, skipped: dict) -> dict:
+def references(rows_of: dict[str, list[dict]]) -> dict[str, list[dict]]:
+    """The trials every table is compared with: Random and LOReL on the original instructions, from the
+    main experiment (or LOReL's own rows of the experiment when main was not run)."""
+    main = rows_of.get("main", [])
+    refs = {"random": [r for r in main if r["method"] == "random"],
+            "lorel": [r for r in main if r["method"] == "lorel"]}
+    if not refs["lorel"]:
+        for rows in rows_of.values():
+            refs["lorel"] = [r for r in rows if r["method"] == "lorel" and r["category"] == "original"]
+            if refs["lorel"]:
+                break
+    return refs
+
+
+def write_experiment(name: str, rows: list[dict], out: Path, skipped: dict,
+                     refs: dict[str, list[dict]] | None = None) -> dict:
+    refs = refs if refs is not None else references({name: rows})
     with open(out / f"{name}_trials.json", "w") as f:
         json.dump(rows, f)
     if name == "main":
         table = report.success_table(rows)
-        md = report.markdown_main(table, MAIN_ORDER)
+        compared = report.comparisons(rows, refs)
+        md = report.markdown_main(table, MAIN_ORDER, compared)
         report.bar_chart(table, MAIN_ORDER, out / "main_average.png", "Six-task average success",
                          paper=report.PAPER_AVERAGE)
         report.per_task_chart(table, MAIN_ORDER, out / "main_per_task.png", "Success per task")
     elif name == "generalisation":
-        tables = {}
+        tables, compared = {}, {}
         md_parts = []
         for method in sorted({r["method"] for r in rows}):
-            t = report.success_table([r for r in rows if r["method"] == method], group="category")
+            mine = [r for r in rows if r["method"] == method]
+            t = report.success_table(mine, group="category")
             tables[method] = t
+            compared[method] = report.comparisons(mine, refs, group="category")
             col = 0 if method == "lorel" else 1
             paper = {k: v[col] for k, v in report.PAPER_GENERALISATION.items()}
-            md_parts.append(f"### {method}\n\n" + report.markdown_grouped(t, CATEGORIES, paper))
+            md_parts.append(f"### {method}\n\n" + report.markdown_grouped(t, CATEGORIES, paper,
+                                                                          compared=compared[method]))
             report.bar_chart(t, CATEGORIES, out / f"generalisation_{method}.png",
                              f"Rephrased instructions: {method}", paper=paper)
         md = "\n\n".join(md_parts)
         table = tables
     else:
         table = report.success_table(rows)
+        compared = report.comparisons(rows, refs)
         order = ["lorel", "lorel_no_flipped_negatives", "lorel_no_diff_instr_negatives"]
-        md = report.markdown_grouped(table, order, report.PAPER_ABLATIONS)
+        md = report.markdown_grouped(table, order, report.PAPER_ABLATIONS, compared=compared)
         report.bar_chart(table, order, out / "ablations.png", "Ablations", paper=report.PAPER_ABLATIONS)
     notes = [f"- {k}: not run ({v})" for k, v in skipped.items() if k.startswith(f"{name}/") or
              (name == "main" and "/" not in k)]
     text = f"## {name}\n\n{md}\n" + ("\n" + "\n".join(notes) + "\n" if notes else "")
     (out / f"{name}.md").write_text(text)
-    return {"table": table, "markdown": text}
+    return {"table": table, "comparisons": compared, "markdown": text}

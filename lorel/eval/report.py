@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +57,99 @@ def success_table(rows: list[dict], group: str = "method") -> dict:
     return out
 
 
+# -- paired comparisons ---------------------------------------------------------------------------------
+# Every method sees the same start states (runner.trial_rng(task, seed, trial)), so two methods' trials
+# pair by (task, seed, trial) and their difference is judged on the discordant pairs.
+Z95 = 1.959963984540054
+
+
+def pair_key(row: dict) -> tuple:
+    return (row["task"], row["seed"], row["trial"])
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a proportion k/n."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (float(centre - half), float(centre + half))
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value: the discordant pairs b (only the first method succeeded) and c
+    (only the second) against Binomial(b + c, 1/2)."""
+    n = b + c
+    if n == 0:
+        return 1.0
+    k = min(b, c)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
+    return float(min(1.0, 2 * tail))
+
+
+def paired_difference(x: list[bool], y: list[bool]) -> dict:
+    """Success rate of x minus that of y over paired trials, with Newcombe's score interval for paired
+    proportions (his method 10, 1998) and the exact McNemar p-value; in percentage points."""
+    if len(x) != len(y):
+        raise ValueError(f"paired samples differ in length ({len(x)} vs {len(y)})")
+    n = len(x)
+    a = sum(1 for u, v in zip(x, y) if u and v)
+    b = sum(1 for u, v in zip(x, y) if u and not v)
+    c = sum(1 for u, v in zip(x, y) if v and not u)
+    d = n - a - b - c
+    if n == 0:
+        return {"n": 0, "diff": None, "ci": (None, None), "p": None, "b": 0, "c": 0}
+    p1, p2 = (a + b) / n, (a + c) / n
+    l1, u1 = wilson(a + b, n)
+    l2, u2 = wilson(a + c, n)
+    den = (a + b) * (c + d) * (a + c) * (b + d)
+    cross = a * d - b * c
+    # Newcombe's correlation term: a positive product difference is shrunk by n/2 (and floored at 0)
+    cross = cross - n / 2 if cross > n / 2 else (cross if cross < 0 else 0.0)
+    phi = cross / math.sqrt(den) if den > 0 else 0.0
+    delta = p1 - p2
+    lo = delta - math.sqrt(max(0.0, (p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2))
+    hi = delta + math.sqrt(max(0.0, (u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2))
+    return {"n": n, "diff": 100 * delta, "ci": (100 * max(-1.0, lo), 100 * min(1.0, hi)),
+            "p": mcnemar_exact(b, c), "b": b, "c": c}
+
+
+def compare(rows: list[dict], reference: list[dict]) -> dict:
+    """paired_difference of ``rows`` against ``reference`` over the trials both have."""
+    ref = {pair_key(r): bool(r["success"]) for r in reference}
+    pairs = [(bool(r["success"]), ref[pair_key(r)]) for r in rows if pair_key(r) in ref]
+    return paired_difference([u for u, _ in pairs], [v for _, v in pairs])
+
+
+def comparisons(rows: list[dict], references: dict[str, list[dict]], group: str = "method") -> dict:
+    """{group value: {reference name: paired_difference}}; a group is not compared with itself."""
+    by = collections.defaultdict(list)
+    for r in rows:
+        by[r[group]].append(r)
+    out = {}
+    for g, rs in by.items():
+        out[g] = {name: compare(rs, ref) for name, ref in references.items()
+                  if ref and not (group == "method" and g == name)}
+    return out
+
+
+def _fmt_cmp(c: dict | None) -> str:
+    if not c or not c["n"]:
+        return "–"
+    lo, hi = c["ci"]
+    p = c["p"]
+    ps = f"{p:.3f}" if p >= 0.001 else f"{p:.1e}"
+    return f"{c['diff']:+.0f} [{lo:+.0f}, {hi:+.0f}] p={ps} (n={c['n']})"
+
+
+def comparison_note(references) -> str:
+    names = " and ".join(references)
+    return (f"Δ vs {names}: paired difference in success points over the trials both ran from the same start "
+            "states (task, seed, trial), 95 % Newcombe score interval, exact McNemar p; n = pairs. "
+            "± is the standard error over evaluation seeds of one trained model, not over trainings.")
+
+
 def _sem(x) -> float | None:
     """Standard error over seeds; None with one seed (no spread to report)."""
     x = np.asarray(x, float)
@@ -67,34 +161,44 @@ def _fmt(ms) -> str:
     return f"{m:.0f} ± {s:.0f}" if s is not None else f"{m:.0f}"
 
 
-def markdown_main(table: dict, order: list[str]) -> str:
+def markdown_main(table: dict, order: list[str], compared: dict | None = None,
+                  references: tuple[str, ...] = ("random", "lorel")) -> str:
     tasks = TASK_ORDER
-    head = "| method | " + " | ".join(TASK_SHORT[t] for t in tasks) + " | average | paper average | trials |"
-    lines = [head, "|" + " --- |" * (len(tasks) + 4)]
+    compared = compared or {}
+    head = ("| method | " + " | ".join(TASK_SHORT[t] for t in tasks) + " | average | paper average | trials | "
+            + " | ".join(f"Δ vs {r} [95 % CI] p" for r in references) + " |")
+    lines = [head, "|" + " --- |" * (len(tasks) + 4 + len(references))]
     for m in order:
         if m not in table:
             continue
         row = table[m]
         cells = [_fmt(row["per_task"][t]) if t in row["per_task"] else "–" for t in tasks]
         paper = PAPER_AVERAGE.get(m)
+        vs = [_fmt_cmp(compared.get(m, {}).get(r)) for r in references]
         lines.append(f"| {m} | " + " | ".join(cells) + f" | **{_fmt(row['average'])}** | "
-                     f"{paper if paper is not None else '–'} | {row['n']} |")
+                     f"{paper if paper is not None else '–'} | {row['n']} | " + " | ".join(vs) + " |")
     for m, per in PAPER_PER_TASK.items():
-        lines.append(f"| paper: {m} | " + " | ".join(str(v) for v in per) + f" | {PAPER_AVERAGE[m]} | | |")
-    return "\n".join(lines)
+        lines.append(f"| paper: {m} | " + " | ".join(str(v) for v in per) + f" | {PAPER_AVERAGE[m]} | | |"
+                     + " |" * len(references))
+    return "\n".join(lines) + "\n\n" + comparison_note(references)
 
 
-def markdown_grouped(table: dict, order: list[str], paper: dict | None = None, paper_cols=("paper",)) -> str:
-    lines = ["| condition | success % (mean ± s.e. over seeds) | " + " | ".join(paper_cols) + " | trials |",
-             "| --- | --- |" + " --- |" * len(paper_cols) + " --- |"]
+def markdown_grouped(table: dict, order: list[str], paper: dict | None = None, paper_cols=("paper",),
+                     compared: dict | None = None, references: tuple[str, ...] = ("random", "lorel")) -> str:
+    compared = compared or {}
+    lines = ["| condition | success % (mean ± s.e. over evaluation seeds) | " + " | ".join(paper_cols)
+             + " | trials | " + " | ".join(f"Δ vs {r} [95 % CI] p" for r in references) + " |",
+             "| --- | --- |" + " --- |" * (len(paper_cols) + 1 + len(references))]
     for g in order:
         if g not in table:
             continue
         p = (paper or {}).get(g, ())
         p = p if isinstance(p, tuple) else (p,)
         cells = [str(v) for v in p] + ["–"] * (len(paper_cols) - len(p))
-        lines.append(f"| {g} | {_fmt(table[g]['average'])} | " + " | ".join(cells) + f" | {table[g]['n']} |")
-    return "\n".join(lines)
+        vs = [_fmt_cmp(compared.get(g, {}).get(r)) for r in references]
+        lines.append(f"| {g} | {_fmt(table[g]['average'])} | " + " | ".join(cells) + f" | {table[g]['n']} | "
+                     + " | ".join(vs) + " |")
+    return "\n".join(lines) + "\n\n" + comparison_note(references)
 
 
 def bar_chart(table: dict, order: list[str], path: str | Path, title: str, paper: dict | None = None) -> None:

@@ -128,15 +128,16 @@ def check_stale(specs: list[TrialSpec], done: dict[str, dict], path: Path) -> No
     for row in done.values():
         base = row["key"].rsplit("|", 1)[0] if row.get("fingerprint") else row["key"]
         by_base.setdefault(base, []).append(row)
-    stale: dict[str, set] = {}
+    stale: dict[str, tuple[str, set]] = {}  # method -> (this run's fingerprint, the file's)
+    n = 0
     for s in specs:
         for row in by_base.get(s.base_key, ()):
             if row.get("fingerprint") != s.fingerprint:
-                stale.setdefault(s.method.name, set()).add(row.get("fingerprint") or "none")
-    if stale:
-        n = sum(1 for s in specs for row in by_base.get(s.base_key, ()) if row.get("fingerprint") != s.fingerprint)
-        what = "; ".join(f"{m}: file has fingerprint(s) {sorted(fps)}, this run "
-                         f"{next(s.fingerprint for s in specs if s.method.name == m)}" for m, fps in sorted(stale.items()))
+                n += 1
+                stale.setdefault(s.method.name, (s.fingerprint, set()))[1].add(row.get("fingerprint") or "none")
+    if n:
+        what = "; ".join(f"{m}: this run {fp}, the file {', '.join(sorted(old))}"
+                         for m, (fp, old) in sorted(stale.items()))
         raise StaleTrialsError(
             f"{path}: {n} trial row(s) were made with other models or settings than this run's ({what}); "
             "a retrained checkpoint or changed planner options makes old rows stale. Use a new --out folder, "

@@ -120,3 +120,41 @@ def test_experiment_plan_names_what_cannot_run(tmp_path):
     assert len(exps["main"]) == 2 * 6 * 2 * 2
     specs, _ = main_methods(Checkpoints(dynamics=str(tmp_path)), cfg)
     assert "pixel" in specs
+
+
+def test_a_retrained_model_makes_old_trial_rows_stale_and_they_are_refused(tmp_path):
+    from lorel.eval.runner import StaleTrialsError
+    from lorel.eval.specs import PolicySpec, method_fingerprint
+
+    # a "checkpoint" is any folder of model files; its content is what the fingerprint covers
+    ck = tmp_path / "lcbc"
+    ck.mkdir()
+    (ck / "model.safetensors").write_bytes(b"weights v1")
+    (ck / "config.json").write_text("{}")
+    spec = PolicySpec("lcbc", str(ck))
+    v1 = method_fingerprint(spec)
+    (ck / "train_state.pt").write_bytes(b"optimizer")  # training state is not model content
+    assert method_fingerprint(spec) == v1
+    assert method_fingerprint(PolicySpec("lcbc", str(ck), device="cuda")) == v1
+
+    out = tmp_path / "trials.jsonl"
+    rnd = [TrialSpec("main", RandomSpec(), "close_drawer", 0, i, "close drawer") for i in range(2)]
+    run_trials(rnd, out, workers=1, progress=False)
+    fake = TrialSpec("main", spec, "close_drawer", 0, 0, "close drawer", fingerprint=v1)
+    with open(out, "a") as f:  # a row as an earlier run with the v1 model wrote it
+        f.write(json.dumps({"key": fake.key, "fingerprint": v1, "method": "lcbc", "success": True}) + "\n")
+
+    (ck / "model.safetensors").write_bytes(b"weights v2")  # retrained
+    assert method_fingerprint(spec) != v1
+    with pytest.raises(StaleTrialsError, match=r"1 trial row\(s\) were made with other models or settings.*lcbc"):
+        run_trials(rnd + [TrialSpec("main", spec, "close_drawer", 0, 0, "close drawer")], out, workers=1,
+                   progress=False)
+    # rows written before trial identity had fingerprints are refused too
+    old = tmp_path / "old.jsonl"
+    old.write_text(json.dumps({"key": rnd[0].base_key, "method": "random", "success": False}) + "\n")
+    with pytest.raises(StaleTrialsError, match="none"):
+        run_trials(rnd[:1], old, workers=1, progress=False)
+    # the planner's settings are part of the identity as well
+    a = PlannerSpec("oracle", "simulator", "oracle")
+    b = PlannerSpec("oracle", "simulator", "oracle", cem=PRESETS["sim"].with_options(samples=50))
+    assert method_fingerprint(a) != method_fingerprint(b)
