@@ -1,11 +1,14 @@
-"""The plan service behind POST /api/plan: it owns the planning models (loaded once, with their
-versions), and runs plans on its own worker thread behind a bounded queue.
+"""The plan service behind POST /api/plan: it owns the planning models (loaded once, in a planner
+process of their own, with their versions) and a bounded queue of plans.
 
-Why a worker of its own: the request thread pool is shared with the annotator routes, so a plan
-request must never hold one of its threads while it waits or plans. A request takes a slot first
+Why a process of its own: the request thread pool and the interpreter lock are shared with the
+annotator routes; a plan is seconds of small torch calls, and run in a thread of the server it slowed
+every annotator call (benchmarks/plan_saturation.py measures it). Here a request takes a slot first
 (``admit``, before its body is read); when every slot is taken the route answers 429 with a
-Retry-After estimated from recent plan times. A request whose client went away is cancelled: a
-queued plan is skipped, a running one stops at its next CEM iteration.
+Retry-After estimated from recent plan times. A dispatcher thread hands one job at a time to the
+planner process and waits for its answer. A request whose client went away is cancelled: a queued
+plan is skipped, a running one stops at its next CEM iteration. If the planner process dies, the
+plan it ran fails with a message and the next plan starts a new one.
 """
 
 from __future__ import annotations
@@ -14,22 +17,26 @@ import collections
 import concurrent.futures
 import logging
 import math
+import multiprocessing as mp
+import os
 import queue
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from lorel.plan import Cost, LearnedDynamics, Observation, Planner, PlanResult
-from lorel.plan.cem import CEMConfig
-from lorel.plan.factory import LoadedReward, build_cost, load_reward_for_planning
+if TYPE_CHECKING:  # torch and the models load in the planner process only
+    from lorel.plan import LearnedDynamics
+    from lorel.plan.factory import LoadedReward
 
 log = logging.getLogger("lorel.app.plan")
 
 TRAIN_DYNAMICS = "lorel dynamics train --snapshot SNAPSHOT --out data/checkpoints/dynamics-small"
 TRAIN_REWARD = "lorel reward train --snapshot SNAPSHOT --out data/checkpoints/reward-small"
-_TEXT_CACHE = 1000  # instructions whose embedding (inside their cost) is kept
+_TEXT_CACHE = 1000  # instructions whose embedding (inside their cost) the planner process keeps
+_POLL_S = 0.05
 
 
 class QueueFull(Exception):
@@ -43,42 +50,56 @@ class PlanCancelled(Exception):
     """The client went away; the plan was dropped."""
 
 
+class PlanFailed(Exception):
+    """The planner process raised or died; the message says how."""
+
+
 @dataclass
 class PlanModels:
     dynamics: LearnedDynamics | None = None
     reward: LoadedReward | None = None
     problems: list[str] = field(default_factory=list)
 
-    @property
-    def ready(self) -> bool:
-        return self.dynamics is not None and self.reward is not None and not self.problems
+
+@dataclass
+class ModelInfo:
+    """What the server side needs to know of the models the planner process holds."""
+
+    problems: list[str] = field(default_factory=list)
+    versions: dict[str, str] = field(default_factory=dict)
+    views: int = 0
+    image_size: int = 0
 
     @property
-    def versions(self) -> dict[str, str]:
-        return {"dynamics": self.dynamics.version if self.dynamics else "",
-                "reward": self.reward.version if self.reward else ""}
+    def ready(self) -> bool:
+        return not self.problems and self.views > 0
 
 
 def load_plan_models(settings) -> PlanModels:
     """Both models from settings.dynamics_checkpoint / settings.reward_checkpoint; problems recorded, not
     raised, so a service without models still serves annotators and says which command makes them."""
-    import torch
-
-    device = "cuda" if torch.cuda.is_available() else "cpu"
     pm = PlanModels()
     if not settings.dynamics_checkpoint:
         pm.problems.append(f"no dynamics model configured: train one with `{TRAIN_DYNAMICS}` and set "
                            "LOREL_DYNAMICS_CHECKPOINT to that folder")
-    else:
+    if not settings.reward_checkpoint:
+        pm.problems.append(f"no reward model configured: train one with `{TRAIN_REWARD}` and set "
+                           "LOREL_REWARD_CHECKPOINT to that folder")
+    if not settings.dynamics_checkpoint and not settings.reward_checkpoint:
+        return pm  # nothing to load: no torch import for a service that does not plan
+    import torch
+
+    from lorel.plan import LearnedDynamics
+    from lorel.plan.factory import load_reward_for_planning
+
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    if settings.dynamics_checkpoint:
         try:
             pm.dynamics = LearnedDynamics.from_checkpoint(settings.dynamics_checkpoint, device)
         except (ValueError, OSError) as exc:
             pm.problems.append(f"dynamics model {settings.dynamics_checkpoint} could not be loaded ({exc}); "
                                f"train one with `{TRAIN_DYNAMICS}`")
-    if not settings.reward_checkpoint:
-        pm.problems.append(f"no reward model configured: train one with `{TRAIN_REWARD}` and set "
-                           "LOREL_REWARD_CHECKPOINT to that folder")
-    else:
+    if settings.reward_checkpoint:
         try:
             pm.reward = load_reward_for_planning(settings.reward_checkpoint, device, cache_dir=settings.cache_dir)
         except (ValueError, OSError, ImportError) as exc:
@@ -89,16 +110,22 @@ def load_plan_models(settings) -> PlanModels:
         if (d.views, d.image_size) != (r.views, r.image_size):
             pm.problems.append(f"the dynamics model sees {d.views} camera(s) at {d.image_size}px but the reward "
                                f"model {r.views} at {r.image_size}px; train both on the same snapshot")
-    for p in pm.problems:
-        log.warning("plan endpoint unavailable: %s", p)
     return pm
 
 
-class _Cancellable(Cost):
-    """A cost that stops the plan (between CEM iterations) once its request is cancelled."""
+def model_info(pm: PlanModels) -> ModelInfo:
+    info = ModelInfo(problems=list(pm.problems))
+    if pm.dynamics is not None and pm.reward is not None:
+        info.versions = {"dynamics": pm.dynamics.version, "reward": pm.reward.version}
+        info.views, info.image_size = pm.dynamics.views, pm.dynamics.image_size
+    return info
 
-    def __init__(self, inner: Cost, cancelled: threading.Event):
-        self.inner, self.cancelled = inner, cancelled
+
+class Cancellable:
+    """Wraps a cost so the plan stops (between CEM iterations) once ``is_cancelled()`` holds."""
+
+    def __init__(self, inner, is_cancelled):
+        self.inner, self.is_cancelled = inner, is_cancelled
         self.name, self.needs_frames, self.needs_states = inner.name, inner.needs_frames, inner.needs_states
 
     @property
@@ -109,11 +136,55 @@ class _Cancellable(Cost):
         score = self.inner.bind(s0)
 
         def checked(r):
-            if self.cancelled.is_set():
+            if self.is_cancelled():
                 raise PlanCancelled()
             return score(r)
 
         return checked
+
+
+def _planner_process(conn, settings, cancel) -> None:
+    """The planner process: load the models, report them, then plan one job at a time until told to
+    stop or until the server goes away (its end of the pipe closes)."""
+    threads = getattr(settings, "plan_threads", None)
+    if threads:
+        import torch
+
+        torch.set_num_threads(int(threads))
+    # planning is batch work; the annotators' requests are interactive and go first for the CPU
+    os.nice(int(getattr(settings, "plan_nice", 0)))
+    pm = load_plan_models(settings)
+    conn.send(("loaded", model_info(pm)))
+    if pm.problems:
+        return
+    from lorel.plan import Observation, Planner
+    from lorel.plan.factory import build_cost
+
+    costs: collections.OrderedDict = collections.OrderedDict()
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        job_id, instruction, current, first, cfg, seed = msg
+        try:
+            cost = costs.get(instruction)
+            if cost is None:
+                cost = costs[instruction] = build_cost("lorel", instruction=instruction, reward=pm.reward)
+                if len(costs) > _TEXT_CACHE:
+                    costs.popitem(last=False)
+            costs.move_to_end(instruction)
+            planner = Planner(pm.dynamics, Cancellable(cost, lambda: cancel.value == job_id), cfg,
+                              device=pm.dynamics.device)
+            # one step of lorel.plan's MPC loop: the robot client executes the actions and asks again
+            res = planner.plan(Observation(current), Observation(first), seed=seed, config=cfg)
+            conn.send(("done", job_id, res))
+        except PlanCancelled:
+            conn.send(("cancelled", job_id, None))
+        except Exception as exc:  # noqa: BLE001 - the request gets the error, the process lives on
+            conn.send(("failed", job_id, f"{type(exc).__name__}: {exc}"))
 
 
 @dataclass
@@ -121,7 +192,7 @@ class PlanJob:
     instruction: str
     current: np.ndarray  # (V, H, W, 3) uint8
     first: np.ndarray
-    config: CEMConfig
+    config: object  # lorel.plan.CEMConfig
     seed: int
     future: concurrent.futures.Future = field(default_factory=concurrent.futures.Future)
     cancelled: threading.Event = field(default_factory=threading.Event)
@@ -139,34 +210,60 @@ class Stats:
 
 
 class PlanService:
-    def __init__(self, settings, loader=load_plan_models):
+    def __init__(self, settings):
         self.settings = settings
         self.capacity = int(settings.plan_queue_size)
-        self._loader = loader
-        self._models: PlanModels | None = None
+        self._info: ModelInfo | None = None
         self._load_lock = threading.Lock()
+        self._ctx = mp.get_context("spawn")
+        self._proc = None
+        self._conn = None
+        self._cancel = self._ctx.Value("q", -1, lock=False)  # id of the job the planner should drop
         self._slots = threading.BoundedSemaphore(self.capacity)
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
-        self._start_lock = threading.Lock()
-        self._costs: collections.OrderedDict[str, Cost] = collections.OrderedDict()  # worker thread only
         self._recent = collections.deque(maxlen=20)  # seconds of recent plans, for Retry-After
+        self._next_id = 0
         self.stats = Stats()
         self.in_use = 0
         self._count_lock = threading.Lock()
 
     # -- models -------------------------------------------------------------
-    def models(self) -> PlanModels:
+    def models(self) -> ModelInfo:
         """Loaded once (the app's lifespan, or the first request); later calls return the same."""
-        if self._models is None:
+        if self._info is None:
             with self._load_lock:
-                if self._models is None:
-                    self._models = self._loader(self.settings)
-        return self._models
+                if self._info is None:
+                    self._info = self._start_planner()
+        return self._info
 
     @property
     def loaded(self) -> bool:
-        return self._models is not None
+        return self._info is not None
+
+    def _start_planner(self) -> ModelInfo:
+        s = self.settings
+        if not s.dynamics_checkpoint or not s.reward_checkpoint:
+            info = model_info(load_plan_models(s))  # what is missing is known without loading anything
+        else:
+            parent, child = self._ctx.Pipe()
+            proc = self._ctx.Process(target=_planner_process, args=(child, s, self._cancel), name="lorel-planner",
+                                     daemon=True)
+            proc.start()
+            child.close()
+            try:
+                kind, info = parent.recv()
+            except (EOFError, OSError):
+                proc.join(5)
+                info = ModelInfo(problems=[f"the planner process exited while loading the models (exit code "
+                                           f"{proc.exitcode}); see the server log"])
+            if info.ready:
+                self._proc, self._conn = proc, parent
+            else:
+                proc.join(10)
+        for p in info.problems:
+            log.warning("plan endpoint unavailable: %s", p)
+        return info
 
     # -- admission ----------------------------------------------------------
     def admit(self) -> None:
@@ -191,34 +288,41 @@ class PlanService:
         return {"ready": self.loaded and self.models().ready, "capacity": self.capacity, "in_use": self.in_use,
                 "completed": self.stats.completed, "cancelled": self.stats.cancelled, "failed": self.stats.failed,
                 "refused": self.stats.refused,
+                "planner_pid": self._proc.pid if self._proc is not None and self._proc.is_alive() else None,
                 "recent_plan_s": round(float(np.median(self._recent)), 4) if self._recent else None}
 
     # -- work -----------------------------------------------------------------
     def submit(self, job: PlanJob) -> concurrent.futures.Future:
         """Queue an admitted job; its slot is released when the job ends, however it ends."""
-        self._ensure_worker()
+        if not self.models().ready:
+            self.release()
+            raise PlanFailed("; ".join(self.models().problems))
+        with self._load_lock:
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._dispatch, name="lorel-plan-dispatch", daemon=True)
+                self._thread.start()
         self._jobs.put(job)
         return job.future
 
-    def _ensure_worker(self) -> None:
-        with self._start_lock:
-            if self._thread is None or not self._thread.is_alive():
-                self._thread = threading.Thread(target=self._work, name="lorel-planner", daemon=True)
-                self._thread.start()
-
     def close(self, timeout: float = 10.0) -> None:
-        with self._start_lock:
-            t, self._thread = self._thread, None
+        t, self._thread = self._thread, None
         if t is not None:
             self._jobs.put(None)
             t.join(timeout)
+        proc, conn = self._proc, self._conn
+        self._proc = self._conn = None
+        if conn is not None:
+            try:
+                conn.send(None)
+            except OSError:
+                pass
+        if proc is not None:
+            proc.join(timeout)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(5)
 
-    def _work(self) -> None:
-        threads = getattr(self.settings, "plan_threads", None)
-        if threads:
-            import torch
-
-            torch.set_num_threads(int(threads))
+    def _dispatch(self) -> None:
         while True:
             job = self._jobs.get()
             if job is None:
@@ -228,16 +332,16 @@ class PlanService:
                 if job.cancelled.is_set():
                     raise PlanCancelled()
                 t0 = time.perf_counter()
-                result = self._plan(job)
+                result = self._run(job)
                 self._recent.append(time.perf_counter() - t0)
                 self.stats.completed += 1
             except PlanCancelled as exc:
                 self.stats.cancelled += 1
                 error = exc
-            except Exception as exc:  # noqa: BLE001 - the request gets the error, the worker lives on
+            except Exception as exc:  # noqa: BLE001 - the request gets the error, the dispatcher lives on
                 self.stats.failed += 1
-                log.exception("plan failed")
-                error = exc
+                log.error("plan failed: %s", exc)
+                error = exc if isinstance(exc, PlanFailed) else PlanFailed(f"{type(exc).__name__}: {exc}")
             # the slot is free before the caller hears back, so it may ask again at once
             self.release()
             if error is not None:
@@ -245,20 +349,45 @@ class PlanService:
             else:
                 job.future.set_result(result)
 
-    def _cost(self, pm: PlanModels, instruction: str) -> Cost:
-        cost = self._costs.get(instruction)
-        if cost is None:
-            cost = build_cost("lorel", instruction=instruction, reward=pm.reward)
-            self._costs[instruction] = cost
-            if len(self._costs) > _TEXT_CACHE:
-                self._costs.popitem(last=False)
-        else:
-            self._costs.move_to_end(instruction)
-        return cost
+    def _ensure_planner(self) -> None:
+        if self._proc is None or not self._proc.is_alive():
+            with self._load_lock:
+                info = self._start_planner()  # the last one died: start another
+            if not info.ready:
+                raise PlanFailed("; ".join(info.problems))
 
-    def _plan(self, job: PlanJob) -> PlanResult:
-        pm = self.models()
-        cost = _Cancellable(self._cost(pm, job.instruction), job.cancelled)
-        planner = Planner(pm.dynamics, cost, job.config, device=pm.dynamics.device)
-        # one step of lorel.plan's MPC loop: the robot client executes the actions and asks again
-        return planner.plan(Observation(job.current), Observation(job.first), seed=job.seed, config=job.config)
+    def _died(self, what: str) -> PlanFailed:
+        proc = self._proc
+        self._proc = self._conn = None
+        if proc is not None:
+            proc.join(5)
+        code = proc.exitcode if proc is not None else None
+        return PlanFailed(f"the planner process died {what} (exit code {code}); the next plan starts a new one")
+
+    def _run(self, job: PlanJob):
+        self._next_id += 1
+        job_id = self._next_id
+        msg = (job_id, job.instruction, job.current, job.first, job.config, job.seed)
+        self._ensure_planner()
+        try:
+            self._conn.send(msg)
+        except (OSError, EOFError):  # it died between plans: nothing ran yet, so start another and send again
+            self._died("between plans")
+            self._ensure_planner()
+            self._conn.send(msg)
+        try:
+            while not self._conn.poll(_POLL_S):
+                if job.cancelled.is_set():
+                    self._cancel.value = job_id
+                if not self._proc.is_alive():
+                    raise self._died("during the plan")
+            kind, got, payload = self._conn.recv()
+        except (OSError, EOFError) as exc:
+            raise self._died("during the plan") from exc
+        if got != job_id:
+            raise PlanFailed(f"the planner answered job {got}, expected {job_id}")
+        if kind == "done":
+            return payload
+        if kind == "cancelled":
+            raise PlanCancelled()
+        raise PlanFailed(payload)

@@ -27,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from ..deps import PlannerDep
-from ..plan_service import PlanCancelled, PlanJob, PlanService, QueueFull
+from ..plan_service import PlanCancelled, PlanFailed, PlanJob, PlanService, QueueFull
 
 log = logging.getLogger("lorel.app.plan")
 
@@ -221,6 +221,7 @@ def _bounded_config(opts: PlanOptions, settings):
                         403: {"description": "the token is not a planner's or an admin's"},
                         422: {"description": "bad instruction, image, camera count or options"},
                         429: {"description": "the plan queue is full; Retry-After says when to try again"},
+                        500: {"description": "the planner failed; the message says how"},
                         503: {"description": "no trained model; the message names the command that trains one"}})
 async def plan(request: Request, caller: PlannerDep) -> PlanOut:
     """Plan with CEM through the learned dynamics model, scored by the LOReL reward."""
@@ -235,7 +236,7 @@ async def plan(request: Request, caller: PlannerDep) -> PlanOut:
         raise HTTPException(429, str(exc), headers={"Retry-After": str(exc.retry_after)}) from exc
     try:
         body, imgs, init = await _parse(request)
-        views, size = pm.dynamics.views, pm.dynamics.image_size
+        views, size = pm.views, pm.image_size
         current = _views(imgs, "images", views, size)
         first = _views(init, "initial_images", views, size) if init else current
         opts = body.options
@@ -256,6 +257,8 @@ async def plan(request: Request, caller: PlannerDep) -> PlanOut:
         result = waiting.result()
     except PlanCancelled:  # only a job whose client went away is cancelled
         return Response(status_code=499)
+    except PlanFailed as exc:
+        raise HTTPException(500, f"planning failed: {exc}") from exc
     return PlanOut(
         actions=[[round(float(x), 6) for x in row] for row in result.actions],
         predicted_reward=float(result.score),

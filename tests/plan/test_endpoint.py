@@ -209,62 +209,64 @@ def test_planner_options_are_bounded_by_the_settings(client, start_view, png_b64
         assert f"LOREL_PLAN_MAX_{name.upper()}" in r.json()["detail"]
 
 
-def test_plans_run_on_the_planner_thread_and_a_cancelled_job_is_skipped(client, start_view):
-    import threading
+def test_plans_run_in_the_planner_process_and_a_cancelled_job_is_skipped(client, start_view):
+    import os
 
     from app.plan_service import PlanCancelled, PlanJob
     from lorel.plan import PRESETS
 
     svc = client.app.state.plan_service
-    seen = []
-    real = svc._plan
-
-    def record(job):
-        seen.append(threading.current_thread().name)
-        return real(job)
-
     img = start_view[0]
     cfg = PRESETS["sim"].with_options(**SMALL)
-    svc._plan = record
-    try:
-        svc.admit()
-        assert svc.submit(PlanJob("open drawer", img, img, cfg, 0)).result(120).actions.shape == (20, 5)
-        job = PlanJob("open drawer", img, img, cfg, 0)
-        job.cancel()  # the client went away while the job waited
-        svc.admit()
-        before = svc.stats.cancelled
-        with pytest.raises(PlanCancelled):
-            svc.submit(job).result(120)
-    finally:
-        svc._plan = real
-    assert seen == ["lorel-planner"] and svc.stats.cancelled == before + 1 and svc.status()["in_use"] == 0
+    svc.admit()
+    assert svc.submit(PlanJob("open drawer", img, img, cfg, 0)).result(120).actions.shape == (20, 5)
+    pid = svc.status()["planner_pid"]
+    assert pid and pid != os.getpid()  # not the server's threads: its own process
+    job = PlanJob("open drawer", img, img, cfg, 0)
+    job.cancel()  # the client went away while the job waited
+    before = svc.stats.cancelled
+    svc.admit()
+    with pytest.raises(PlanCancelled):
+        svc.submit(job).result(120)
+    assert svc.stats.cancelled == before + 1 and svc.status()["in_use"] == 0
+
+
+def test_a_planner_process_that_dies_fails_its_plan_and_the_next_plan_gets_a_new_one(client, start_view, png_b64):
+    import os
+    import signal
+
+    svc = client.app.state.plan_service
+    body = {"instruction": "open drawer", "images": [png_b64(start_view[0][0])], "options": SMALL}
+    assert client.post("/api/plan", json=body).status_code == 200
+    old = svc.status()["planner_pid"]
+    os.kill(old, signal.SIGKILL)
+    r = client.post("/api/plan", json=body)
+    if r.status_code == 500:  # the dispatcher saw the death while sending: this plan fails, with the reason
+        assert "planner process" in r.json()["detail"]
+        r = client.post("/api/plan", json=body)
+    assert r.status_code == 200, r.text
+    assert svc.status()["planner_pid"] not in (None, old)
 
 
 def test_a_running_plan_stops_at_the_next_iteration_once_cancelled():
-    import threading
-
     import torch
 
-    from app.plan_service import PlanCancelled, _Cancellable
-    from lorel.plan import CallableCost, CEMConfig, LearnedDynamics, Observation, Planner  # noqa: F401
+    from app.plan_service import Cancellable, PlanCancelled
+    from lorel.plan import CallableCost, CEMConfig, Observation, Planner, Rollout
 
-    cancelled = threading.Event()
     calls = []
 
     def score(s0, frames):
-        calls.append(1)
-        cancelled.set()  # the disconnect arrives during the first iteration
+        calls.append(1)  # the disconnect arrives during the first iteration
         return frames.flatten(1).mean(1)
 
-    class Still:  # a rollout model that returns the start frame: enough to drive CEM
+    class Still:  # a rollout model that returns a blank frame: enough to drive CEM
         name, version, views, image_size, action_dim = "still", "0", 1, 8, 5
 
         def bind(self, obs, need_frames=True, need_states=False):
-            from lorel.plan import Rollout
-
             return lambda a: Rollout(frames=torch.zeros(a.shape[0], 1, 3, 8, 8))
 
-    planner = Planner(Still(), _Cancellable(CallableCost(score), cancelled), CEMConfig(samples=4, iterations=5))
+    planner = Planner(Still(), Cancellable(CallableCost(score), lambda: bool(calls)), CEMConfig(samples=4, iterations=5))
     with pytest.raises(PlanCancelled):
         planner.plan(Observation(np.zeros((1, 8, 8, 3), np.uint8)), with_frame=False)
     assert len(calls) == 1
