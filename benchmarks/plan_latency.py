@@ -65,6 +65,22 @@ def naive_score_fn(dyn, scorer, x0_img, emb):
     return score
 
 
+def planner_token(data: Path) -> str:
+    sys.path.insert(0, str(ROOT))
+    from app.db import Store, upgrade
+    from app.settings import Settings
+    from app.users import add_user
+
+    settings = Settings(data_dir=data)
+    upgrade(settings.database_url)
+    store = Store(settings)
+    try:
+        with store.writing() as s:
+            return add_user(s, "bench-robot", "planner")[1]
+    finally:
+        store.dispose()
+
+
 class Service:
     """A real uvicorn on loopback serving the same checkpoints; `plan()` times one POST /api/plan."""
 
@@ -75,7 +91,8 @@ class Service:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
         self.data = Path(tempfile.mkdtemp(prefix="plan-bench-"))
-        env = dict(os.environ, LOREL_DATA_DIR=str(self.data), LOREL_MIGRATE_ON_START="true",
+        self.headers = {"Authorization": f"Bearer {planner_token(self.data)}"}  # plan calls need a planner token
+        env = dict(os.environ, LOREL_DATA_DIR=str(self.data), LOREL_PLAN_THREADS=str(args.threads),
                    LOREL_DYNAMICS_CHECKPOINT=str(Path(args.dynamics).resolve()),
                    LOREL_REWARD_CHECKPOINT=str(Path(args.reward).resolve()), OMP_NUM_THREADS=str(args.threads))
         self.log = open(self.data / "server.log", "w")
@@ -99,7 +116,8 @@ class Service:
 
     def plan(self, body: dict, seed: int) -> tuple[float, float]:
         t = time.perf_counter()
-        r = self.client.post(self.url, json={**body, "options": {**body["options"], "seed": seed}})
+        r = self.client.post(self.url, json={**body, "options": {**body["options"], "seed": seed}},
+                             headers=self.headers)
         dt = time.perf_counter() - t
         if r.status_code != 200:
             raise SystemExit(f"service answered {r.status_code}: {r.text[:500]}")
@@ -129,14 +147,15 @@ def main(argv=None) -> int:
     p.add_argument("--json", help="also write the figures here")
     args = p.parse_args(argv)
 
-    from lorel.plan import CEMConfig, LearnedDynamics, LorelRewardCost, Observation, Planner, cem
-    from lorel.reward import load_reward
+    from lorel.plan import CEMConfig, LearnedDynamics, Observation, Planner, cem
+    from lorel.plan.factory import build_cost, load_reward_for_planning
 
     torch.set_num_threads(args.threads)
     dyn = LearnedDynamics.from_checkpoint(args.dynamics)
-    scorer = load_reward(args.reward)
+    reward = load_reward_for_planning(args.reward)  # as every planner gets it (channels-last on CPU)
+    scorer = reward.scorer
     instruction = "open drawer"
-    cost = LorelRewardCost(scorer, instruction)
+    cost = build_cost("lorel", instruction=instruction, reward=reward)
     cfg = CEMConfig(samples=args.samples, horizon=args.horizon, iterations=args.iterations)
     planner = Planner(dyn, cost, cfg)
     img = start_view("open_drawer", 0)
