@@ -119,3 +119,42 @@ def test_robot_preset_replans_every_five_steps_with_s0_fixed(plan_dynamics_ckpt,
     assert len(seen) == 6 * cfg.iterations
     first = torch.from_numpy(res.frames[0]).permute(0, 3, 1, 2).float().div(255)
     assert all(torch.equal(s[0], first) for s in seen)
+
+
+def test_the_evaluation_plans_through_the_mpc_loop_with_its_old_random_stream(sim, env):
+    """The evaluation's planner method now runs lorel.plan's MPC loop; its plans are the ones the
+    evaluation made before (one generator per trial, drawn by every replan), so old figures still hold."""
+    from lorel.eval.methods import PlannerMethod
+    from lorel.eval.runner import trial_rng
+    from lorel.eval.specs import PlannerSpec
+    from lorel.plan import cem
+
+    task = TASKS["move_black_mug_right"]
+    cfg = PRESETS["sim"].with_options(samples=12, iterations=2, horizon=10, replan_every=5)
+    method = PlannerMethod(PlannerSpec("oracle", "simulator", "oracle", cem=cfg))
+    method.model.close()
+    method.model = sim  # share the module's simulator
+    layout = task.start(trial_rng("move_black_mug_right", 0, 1))
+    env.reset(options={"layout": layout})
+    rng = np.random.default_rng([7, 0, 1])
+    method.start(env, task, task.instruction, layout, rng)
+    acts = []
+    for t in range(12):
+        acts.append(method.act(env, None, t))
+        env.step(acts[-1])
+    assert method.trial_info()["plans"] == 3  # t = 0, 5, 10
+
+    # the same by hand, as lorel/eval/methods.py did it before: cem with one continuing generator
+    env.reset(options={"layout": layout})
+    g = torch.Generator().manual_seed(int(np.random.default_rng([7, 0, 1]).integers(2**62)))
+    q0 = env.qpos_state
+    want = []
+    for t in range(12):
+        if t % 5 == 0:
+            obs = Observation(env.render_images(), env.get_state(), env.qpos_state)
+            roll = sim.bind(obs, need_frames=False, need_states=True)
+            score = OracleCost(task).bind(Observation(None, None, q0))
+            plan, t0 = cem(lambda a: score(roll(a)), cfg, generator=g).actions.numpy(), t
+        want.append(plan[t - t0])
+        env.step(want[-1])
+    assert np.array_equal(np.stack(acts), np.stack(want))
