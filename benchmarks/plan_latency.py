@@ -36,7 +36,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def pct(xs, q):
-    return float(np.percentile(np.asarray(xs), q))
+    return float(np.percentile(np.asarray(xs), q)) if len(xs) else float("nan")
+
+
+def write_figures(path: str | None, res: dict) -> None:
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(res, indent=2))
 
 
 def start_view(task_name: str, seed: int):
@@ -79,6 +85,15 @@ def planner_token(data: Path) -> str:
             return add_user(s, "bench-robot", "planner")[1]
     finally:
         store.dispose()
+
+
+def stop_server(proc: subprocess.Popen, log) -> None:
+    proc.terminate()
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    log.close()
 
 
 class Service:
@@ -125,12 +140,7 @@ class Service:
 
     def close(self):
         self.client.close()
-        self.proc.terminate()
-        try:
-            self.proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-        self.log.close()
+        stop_server(self.proc, self.log)
 
 
 def main(argv=None) -> int:
@@ -227,9 +237,7 @@ def main(argv=None) -> int:
     print(f"naive / batched (p50): {res['naive_over_batched_p50']:.1f}x")
     if service:
         print(f"service overhead over the plan itself (p50): {res['service_overhead_p50_s'] * 1000:.0f} ms")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=2))
+    write_figures(args.json, res)
     return 0
 
 

@@ -19,7 +19,6 @@ import argparse
 import asyncio
 import base64
 import io
-import json
 import os
 import socket
 import subprocess
@@ -35,10 +34,9 @@ import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
-
-def pct(xs, q):
-    return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
+from plan_latency import pct, stop_server, write_figures  # noqa: E402
 
 
 def free_port() -> int:
@@ -132,12 +130,7 @@ class Server:
         return float("nan")
 
     def close(self):
-        self.proc.terminate()
-        try:
-            self.proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-        self.log.close()
+        stop_server(self.proc, self.log)
 
 
 async def annotator(client, token: str, stop: asyncio.Event, lat: dict, codes: Counter):
@@ -278,15 +271,14 @@ def main(argv=None) -> int:
             r = res[f"{endpoint}_{name}"]
             print(f"{endpoint + ' ' + name:18}{r['n']:7d}{r['p50_ms']:9.1f}{r['p95_ms']:9.1f}{r['p99_ms']:9.1f}")
         for q in ("p50_ms", "p99_ms"):
-            res[f"{endpoint}_saturated_over_idle_{q[:3]}"] = res[f"{endpoint}_saturated"][q] / res[f"{endpoint}_idle"][q]
+            ratio = res[f"{endpoint}_saturated"][q] / res[f"{endpoint}_idle"][q]
+            res[f"{endpoint}_saturated_over_idle_{q[:3]}"] = ratio
         print(f"{endpoint}: saturated / idle  p50 {res[f'{endpoint}_saturated_over_idle_p50']:.2f}x, "
               f"p99 {res[f'{endpoint}_saturated_over_idle_p99']:.2f}x")
     print(f"plans completed {final['completed']} (median {final['recent_plan_s']} s), refused with 429: "
           f"{plan_codes.get(429, 0)}; annotator errors: {res['errors'] or 'none'}; "
           f"server peak RSS {res['server_peak_rss_mb']} MB")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=2))
+    write_figures(args.json, res)
     return 0
 
 

@@ -108,7 +108,8 @@ class TrialSpec:
     @property
     def base_key(self) -> str:
         """Which trial this is, whatever models ran it."""
-        return f"{self.experiment}|{self.method.name}|{self.task}|{self.category}|{self.instruction}|{self.seed}|{self.trial}"
+        return "|".join(str(x) for x in (self.experiment, self.method.name, self.task, self.category, self.instruction,
+                                         self.seed, self.trial))
 
     @property
     def key(self) -> str:

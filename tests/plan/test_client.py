@@ -107,8 +107,8 @@ def test_a_plan_whose_client_went_away_is_dropped(server, start_view, png_b64):
     long = {}
 
     def first():
-        long["r"] = httpx.post(f"{url}/api/plan", json=_body(start_view, png_b64, samples=400, iterations=5, horizon=30),
-                               headers=auth, timeout=300)
+        body = _body(start_view, png_b64, samples=400, iterations=5, horizon=30)  # the largest the settings allow
+        long["r"] = httpx.post(f"{url}/api/plan", json=body, headers=auth, timeout=300)
 
     t = threading.Thread(target=first)
     t.start()

@@ -266,7 +266,8 @@ def test_a_running_plan_stops_at_the_next_iteration_once_cancelled():
         def bind(self, obs, need_frames=True, need_states=False):
             return lambda a: Rollout(frames=torch.zeros(a.shape[0], 1, 3, 8, 8))
 
-    planner = Planner(Still(), Cancellable(CallableCost(score), lambda: bool(calls)), CEMConfig(samples=4, iterations=5))
+    cost = Cancellable(CallableCost(score), lambda: bool(calls))
+    planner = Planner(Still(), cost, CEMConfig(samples=4, iterations=5))
     with pytest.raises(PlanCancelled):
         planner.plan(Observation(np.zeros((1, 8, 8, 3), np.uint8)), with_frame=False)
     assert len(calls) == 1
