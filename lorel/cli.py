@@ -40,16 +40,14 @@ def _load_problem(ep, exc: BaseException) -> str:
 
 
 def _unavailable(sub, name: str, problem: str) -> None:
-    """A stand-in command that says why the real one is missing, instead of argparse's 'invalid choice'."""
-    p = sub.add_parser(name, help=f"(unavailable: {problem.split(':')[0]})", add_help=False)
-
-    def fail(args):
-        raise CLIError(problem)
-
-    p.set_defaults(func=fail, stand_in=True)
+    """A stand-in command, listed in --help, that says why the real one is missing (main() answers it
+    before parsing, so whatever options the user gave do not matter)."""
+    sub.add_parser(name, help=f"(unavailable: {problem.split(':')[0]})", add_help=False)
 
 
-def register_entry_points(sub) -> None:
+def register_entry_points(sub) -> dict[str, str]:
+    """Add each entry point's commands; -> {command: why it is unavailable} for those that failed."""
+    unavailable: dict[str, str] = {}
     by_target: dict[str, list] = {}
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         by_target.setdefault(ep.value, []).append(ep)
@@ -59,7 +57,9 @@ def register_entry_points(sub) -> None:
         except Exception as exc:  # noqa: BLE001 - any failure of a plug-in is reported, never fatal to lorel
             for ep in eps:
                 if ep.name not in sub.choices:
-                    _unavailable(sub, ep.name, _load_problem(ep, exc))
+                    unavailable[ep.name] = _load_problem(ep, exc)
+                    _unavailable(sub, ep.name, unavailable[ep.name])
+    return unavailable
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
-    register_entry_points(sub)
+    p.unavailable = register_entry_points(sub)  # on the parser, not in every command's namespace
     return p
 
 
@@ -78,9 +78,12 @@ def print_json(obj) -> None:
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     parser = build_parser()
-    args, extra = parser.parse_known_args(argv)
-    if extra and not getattr(args, "stand_in", False):  # a stand-in takes whatever the real command would
-        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    argv = sys.argv[1:] if argv is None else argv
+    missing = parser.unavailable
+    if argv and argv[0] in missing:
+        print(f"lorel: error: {missing[argv[0]]}", file=sys.stderr)
+        return 2
+    args = parser.parse_args(argv)
     try:
         rc = args.func(args)
     except CLIError as exc:
