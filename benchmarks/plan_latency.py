@@ -36,7 +36,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def pct(xs, q):
-    return float(np.percentile(np.asarray(xs), q))
+    return float(np.percentile(np.asarray(xs), q)) if len(xs) else float("nan")
+
+
+def write_figures(path: str | None, res: dict) -> None:
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(res, indent=2))
 
 
 def start_view(task_name: str, seed: int):
@@ -65,6 +71,31 @@ def naive_score_fn(dyn, scorer, x0_img, emb):
     return score
 
 
+def planner_token(data: Path) -> str:
+    sys.path.insert(0, str(ROOT))
+    from app.db import Store, upgrade
+    from app.settings import Settings
+    from app.users import add_user
+
+    settings = Settings(data_dir=data)
+    upgrade(settings.database_url)
+    store = Store(settings)
+    try:
+        with store.writing() as s:
+            return add_user(s, "bench-robot", "planner")[1]
+    finally:
+        store.dispose()
+
+
+def stop_server(proc: subprocess.Popen, log) -> None:
+    proc.terminate()
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    log.close()
+
+
 class Service:
     """A real uvicorn on loopback serving the same checkpoints; `plan()` times one POST /api/plan."""
 
@@ -75,7 +106,8 @@ class Service:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
         self.data = Path(tempfile.mkdtemp(prefix="plan-bench-"))
-        env = dict(os.environ, LOREL_DATA_DIR=str(self.data), LOREL_MIGRATE_ON_START="true",
+        self.headers = {"Authorization": f"Bearer {planner_token(self.data)}"}  # plan calls need a planner token
+        env = dict(os.environ, LOREL_DATA_DIR=str(self.data), LOREL_PLAN_THREADS=str(args.threads),
                    LOREL_DYNAMICS_CHECKPOINT=str(Path(args.dynamics).resolve()),
                    LOREL_REWARD_CHECKPOINT=str(Path(args.reward).resolve()), OMP_NUM_THREADS=str(args.threads))
         self.log = open(self.data / "server.log", "w")
@@ -99,7 +131,8 @@ class Service:
 
     def plan(self, body: dict, seed: int) -> tuple[float, float]:
         t = time.perf_counter()
-        r = self.client.post(self.url, json={**body, "options": {**body["options"], "seed": seed}})
+        r = self.client.post(self.url, json={**body, "options": {**body["options"], "seed": seed}},
+                             headers=self.headers)
         dt = time.perf_counter() - t
         if r.status_code != 200:
             raise SystemExit(f"service answered {r.status_code}: {r.text[:500]}")
@@ -107,12 +140,7 @@ class Service:
 
     def close(self):
         self.client.close()
-        self.proc.terminate()
-        try:
-            self.proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-        self.log.close()
+        stop_server(self.proc, self.log)
 
 
 def main(argv=None) -> int:
@@ -129,14 +157,15 @@ def main(argv=None) -> int:
     p.add_argument("--json", help="also write the figures here")
     args = p.parse_args(argv)
 
-    from lorel.plan import CEMConfig, LearnedDynamics, LorelRewardCost, Observation, Planner, cem
-    from lorel.reward import load_reward
+    from lorel.plan import CEMConfig, LearnedDynamics, Observation, Planner, cem
+    from lorel.plan.factory import build_cost, load_reward_for_planning
 
     torch.set_num_threads(args.threads)
     dyn = LearnedDynamics.from_checkpoint(args.dynamics)
-    scorer = load_reward(args.reward)
+    reward = load_reward_for_planning(args.reward)  # as every planner gets it (channels-last on CPU)
+    scorer = reward.scorer
     instruction = "open drawer"
-    cost = LorelRewardCost(scorer, instruction)
+    cost = build_cost("lorel", instruction=instruction, reward=reward)
     cfg = CEMConfig(samples=args.samples, horizon=args.horizon, iterations=args.iterations)
     planner = Planner(dyn, cost, cfg)
     img = start_view("open_drawer", 0)
@@ -208,9 +237,7 @@ def main(argv=None) -> int:
     print(f"naive / batched (p50): {res['naive_over_batched_p50']:.1f}x")
     if service:
         print(f"service overhead over the plan itself (p50): {res['service_overhead_p50_s'] * 1000:.0f} ms")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=2))
+    write_figures(args.json, res)
     return 0
 
 
