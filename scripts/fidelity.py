@@ -1,63 +1,102 @@
 """Scene fidelity check: the uniform random policy from each task's start states.
 
-Prints the success rate per task next to the paper's Random row (FACTS.md).
-Large gaps mean the scene, action scaling or start states differ from the
-paper's. Rendering is off: success depends on the state alone.
+Prints our success rate per task, the paper's Random row, and the difference
+with its 95 % interval (docs/scene.md, "Fidelity"). Large gaps mean the scene,
+the action scaling or the start states differ from the paper's. Rendering is
+off: success depends on the state alone.
 
-    python scripts/fidelity.py --trials 300
+    python scripts/fidelity.py --trials 1000 --workers 2 --json fid.json --plot fid.png
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
-from lorel.envs import TASKS, LorelTabletopEnv
-
-PAPER_RANDOM = {"close_drawer": 52, "open_drawer": 14, "turn_faucet_left": 24, "turn_faucet_right": 15,
-                "move_black_mug_right": 12, "move_white_mug_down": 5}
+from lorel.envs import DEFAULT_MUG_SLIDES, MUG_SLIDES
+from lorel.envs.fidelity import PAPER_RANDOM, PAPER_TRIALS, random_policy_rates
 
 
-def random_trials(task_name: str, trials: int, seed: int, env: LorelTabletopEnv) -> float:
-    task = TASKS[task_name]
-    rng = np.random.default_rng(seed)
-    wins = 0
-    for _ in range(trials):
-        env.reset(options={"layout": task.start(rng)})
-        s0 = env.qpos_state
-        for _ in range(20):
-            env.step(rng.uniform(-1, 1, 5))
-            if task.success(s0, env.qpos_state):
-                wins += 1
-                break
-    return wins / trials
-
-
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--trials", type=int, default=300)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", help="also write the rates here")
-    args = ap.parse_args(argv)
-    env = LorelTabletopEnv(render=False)
-    t0 = time.time()
-    rates = {}
-    for i, name in enumerate(tqdm(TASKS, desc="tasks")):
-        rates[name] = random_trials(name, args.trials, args.seed + i, env)
-    print(f"\nuniform random policy, {args.trials} trials per task ({time.time() - t0:.0f} s)")
-    print(f"{'task':24s} {'ours %':>7s} {'paper %':>8s}")
+def table(rates, trials: int, mug_slides: str) -> str:
+    lines = [f"uniform random policy, {trials} trials a task, mug slides {mug_slides!r}",
+             f"{'task':24s} {'ours %':>7s} {'paper %':>8s} {'diff':>6s}   95 % CI",
+             ]
     for name, r in rates.items():
-        print(f"{name:24s} {100 * r:7.1f} {PAPER_RANDOM[name]:8d}")
-    mean = 100 * np.mean(list(rates.values()))
-    print(f"{'average':24s} {mean:7.1f} {np.mean(list(PAPER_RANDOM.values())):8.1f}")
+        d, lo, hi = r.diff_ci(PAPER_RANDOM[name])
+        lines.append(f"{name:24s} {100 * r.rate:7.1f} {PAPER_RANDOM[name]:8d} {d:+6.1f}   [{lo:+.1f}, {hi:+.1f}]")
+    ours = 100 * np.mean([r.rate for r in rates.values()])
+    paper = np.mean([PAPER_RANDOM[n] for n in rates])
+    # The average's interval: independent tasks, each with both sampling errors.
+    var = sum(r.rate * (1 - r.rate) / r.trials + (PAPER_RANDOM[n] / 100) * (1 - PAPER_RANDOM[n] / 100) / PAPER_TRIALS
+              for n, r in rates.items()) / len(rates) ** 2
+    half = 196 * np.sqrt(var)
+    lines.append(f"{'average':24s} {ours:7.1f} {paper:8.1f} {ours - paper:+6.1f}   "
+                 f"[{ours - paper - half:+.1f}, {ours - paper + half:+.1f}]")
+    return "\n".join(lines)
+
+
+def plot(rates, path: str, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(rates)
+    x = np.arange(len(names))
+    ours = [100 * rates[n].rate for n in names]
+    err = [196 * np.sqrt(rates[n].rate * (1 - rates[n].rate) / rates[n].trials) for n in names]
+    fig, ax = plt.subplots(figsize=(7, 3))
+    ax.bar(x - 0.2, ours, 0.4, yerr=err, label="ours (95 % CI)")
+    ax.bar(x + 0.2, [PAPER_RANDOM[n] for n in names], 0.4, label="paper")
+    ax.set_xticks(x, [n.replace("_", "\n") for n in names], fontsize=7)
+    ax.set_ylabel("random-policy success %")
+    ax.set_title(title, fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = Path(path).with_name(f".{Path(path).name}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", type=int, default=1000, help="trials a task (default 1000)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--mug-slides", choices=MUG_SLIDES, default=DEFAULT_MUG_SLIDES)
+    ap.add_argument("--tasks", nargs="+", help="a subset of the six tasks")
+    ap.add_argument("--json", help="also write the rates here")
+    ap.add_argument("--plot", help="also draw ours against the paper's as a PNG here")
+    args = ap.parse_args(argv)
+    if args.trials < 1:
+        ap.error("--trials must be at least 1")
+    t0 = time.time()
+    try:
+        rates = random_policy_rates(args.trials, args.seed, args.workers, args.mug_slides, args.tasks)
+    except ValueError as exc:
+        print(f"fidelity: error: {exc}", file=sys.stderr)
+        return 2
+    text = table(rates, args.trials, args.mug_slides)
+    print(f"\n{text}\n({time.time() - t0:.0f} s, {args.workers} workers, seed {args.seed})")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"trials": args.trials, "rates": rates, "paper_random_percent": PAPER_RANDOM}, f, indent=2)
+        out = {"trials": args.trials, "seed": args.seed, "mug_slides": args.mug_slides,
+               "successes": {n: r.successes for n, r in rates.items()},
+               "rates": {n: r.rate for n, r in rates.items()}, "paper_random_percent": PAPER_RANDOM}
+        tmp = Path(args.json).with_name(f".{Path(args.json).name}.tmp")
+        tmp.write_text(json.dumps(out, indent=2))
+        os.replace(tmp, args.json)
+    if args.plot:
+        plot(rates, args.plot, f"random policy, {args.trials} trials a task, mug slides {args.mug_slides}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    sys.exit(main())

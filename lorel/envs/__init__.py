@@ -2,7 +2,9 @@
 
 import gymnasium as gym
 
-from .tabletop import HORIZON, STATE_DIM, STATE_NAMES, LorelTabletopEnv, SceneLayout, random_layout
+from .scene import DEFAULT_MUG_SLIDES, MUG_SLIDES
+from .tabletop import (HORIZON, STATE_DIM, STATE_NAMES, LorelTabletopEnv, SceneLayout, TaskStart,
+                       random_layout)
 from .tasks import TASKS, Task
 
 ENV_ID = "LorelTabletop-v0"
@@ -10,5 +12,5 @@ ENV_ID = "LorelTabletop-v0"
 if ENV_ID not in gym.registry:
     gym.register(id=ENV_ID, entry_point="lorel.envs.tabletop:LorelTabletopEnv", max_episode_steps=HORIZON)
 
-__all__ = ["ENV_ID", "HORIZON", "STATE_DIM", "STATE_NAMES", "LorelTabletopEnv", "SceneLayout", "TASKS", "Task",
-           "random_layout"]
+__all__ = ["DEFAULT_MUG_SLIDES", "ENV_ID", "HORIZON", "MUG_SLIDES", "STATE_DIM", "STATE_NAMES", "LorelTabletopEnv",
+           "SceneLayout", "TASKS", "Task", "TaskStart", "random_layout"]

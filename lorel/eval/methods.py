@@ -38,12 +38,8 @@ class RandomMethod(Method):
 
 
 def render_goal(env, task, layout) -> np.ndarray:
-    """The goal image of FACTS.md: the start layout with the task's object moved to its goal."""
-    saved = env.get_state()
-    env.apply_layout(task.goal(layout))
-    img = env.render_images()
-    env.set_state(saved)
-    return img
+    """The trial's goal image, made by the env's start chain (docs/scene.md, "Goal images")."""
+    return env.render_goal(task)
 
 
 class PlannerMethod(Method):

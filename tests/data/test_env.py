@@ -46,22 +46,26 @@ def test_gym_registration_and_spaces():
 
 
 def test_reset_distribution_matches_facts(env):
-    hands, mugs, faucets, drawers = [], [], [], []
-    for s in range(40):
+    # The draw itself (docs/scene.md, "Reset chains").
+    from lorel.envs import random_layout
+
+    draws = [random_layout(np.random.default_rng(s)) for s in range(400)]
+    hands = np.array([d.hand for d in draws])
+    mugs = np.array([np.r_[d.white_mug, d.black_mug] for d in draws]).reshape(-1, 2)
+    assert np.all(np.abs(mugs - [-0.2, 0.65]) <= 0.1) and (np.abs(mugs - [-0.2, 0.65]) > 0.09).any(axis=0).all()
+    assert all(abs(d.faucet) <= np.pi / 4 for d in draws) and all(-0.09 <= d.drawer <= 0 for d in draws)
+    at_default = np.all(np.isclose(hands, [0, 0.5, 0.07]), axis=1)
+    assert 0.4 < at_default.mean() < 0.6
+    assert np.all(np.abs(hands[~at_default, :2] - [-0.2, 0.65]) <= 0.05 + 1e-9)
+    # After the chain: the drawer stays where it was put; the default (limited) mug slides
+    # hold the mugs within +-0.1 of (0, 0.5), up to the soft limits' give.
+    for s in range(12):
         env.reset(seed=s)
         st = env.qpos_state
-        mugs.append(st[QPOS_WHITE_MUG])
-        faucets.append(st[QPOS_FAUCET])
-        drawers.append(st[QPOS_DRAWER])
-        hands.append(env.data.mocap_pos[0].copy())
-    mugs, hands = np.array(mugs), np.array(hands)
-    # Mugs start within (-0.2, 0.65) +- 0.1 (settling may nudge them a little).
-    assert np.all(np.abs(mugs - [-0.2, 0.65]) < 0.1 + 0.01)
-    assert np.all(np.abs(faucets) <= np.pi / 4 + 0.01)
-    assert np.all((np.array(drawers) <= 0.001) & (np.array(drawers) >= -0.091))
-    at_default = np.all(np.isclose(hands, [0, 0.5, 0.07]), axis=1)
-    assert 0.2 < at_default.mean() < 0.8
-    assert np.all(np.abs(hands[~at_default, :2] - [-0.2, 0.65]) <= 0.05 + 1e-9)
+        assert -0.0905 <= st[QPOS_DRAWER] <= 0.0005
+        for mug in (st[QPOS_WHITE_MUG], st[QPOS_BLACK_MUG]):
+            assert np.all(np.abs(mug - [0.0, 0.5]) <= 0.1 + 0.01)
+        np.testing.assert_allclose(env.data.mocap_pos[0][2], 0.07)
 
 
 def test_action_clipping_and_hand_bounds(env):
@@ -94,12 +98,13 @@ def test_get_set_state_restores_exactly(env):
 
 
 def test_rendered_frame_not_blank_and_changes_when_object_moves(env):
-    layout = SceneLayout(hand=np.array([0.0, 0.5, 0.07]), white_mug=np.array([-0.2, 0.65]),
-                         black_mug=np.array([-0.15, 0.7]), faucet=0.0, drawer=-0.05)
+    # Positions inside the default (limited) mug slides, +-0.1 about (0, 0.5).
+    layout = SceneLayout(hand=np.array([0.0, 0.5, 0.07]), white_mug=np.array([-0.07, 0.45]),
+                         black_mug=np.array([0.07, 0.55]), faucet=0.0, drawer=-0.05)
     env.reset(options={"layout": layout})
     img = env.render_images()[0].astype(int)
     assert img.std() > 20 and len(np.unique(img.reshape(-1, 3), axis=0)) > 100
-    env.reset(options={"layout": SceneLayout(**{**layout.__dict__, "white_mug": np.array([-0.28, 0.58])})})
+    env.reset(options={"layout": SceneLayout(**{**layout.__dict__, "white_mug": np.array([-0.07, 0.58])})})
     moved = env.render_images()[0].astype(int)
     changed = np.abs(moved - img).sum(-1) > 30
     assert changed.sum() > 20  # the mug moved in the picture
@@ -153,17 +158,26 @@ def test_task_start_states():
     rng = np.random.default_rng(0)
     for _ in range(30):
         l = TASKS["open_drawer"].start(rng)
-        assert -0.05 <= l.drawer <= 0 and np.allclose(l.hand, [0, 0.45, 0.1])
+        assert -0.05 <= l.task.drawer <= 0 and np.allclose(l.task.hand, [0, 0.45, 0.1])
+        assert l.task.faucet is None and abs(l.faucet) <= np.pi / 4  # the rest from the collection draw
         l = TASKS["close_drawer"].start(rng)
-        assert -0.15 <= l.drawer <= -0.05
+        assert -0.15 <= l.task.drawer <= -0.05
         l = TASKS["turn_faucet_left"].start(rng)
-        assert abs(l.faucet) <= np.pi / 5
+        assert abs(l.task.faucet) <= np.pi / 5
         l = TASKS["move_black_mug_right"].start(rng)
-        assert np.all(np.abs(l.black_mug - [-0.2, 0.65]) <= 0.05) and np.allclose(l.hand, [-0.1, 0.55, 0.1])
+        assert np.all(np.abs(l.task.black_mug - [-0.2, 0.65]) <= 0.05) and np.allclose(l.task.hand, [-0.1, 0.55, 0.1])
         l = TASKS["move_white_mug_down"].start(rng)
-        assert np.all(np.abs(l.white_mug - [-0.2, 0.65]) <= 0.05)
-    goal = TASKS["open_drawer"].goal(TASKS["open_drawer"].start(rng))
-    assert goal.drawer == -0.15
-    g = TASKS["move_white_mug_down"]
-    l = g.start(rng)
-    assert np.allclose(g.goal(l).white_mug - l.white_mug, [0, 0.1])
+        assert np.all(np.abs(l.task.white_mug - [-0.2, 0.65]) <= 0.05)
+
+
+def test_goal_states_drawer_absolute_faucet_and_mugs_relative():
+    s0 = _state(white=(-0.05, 0.55), black=(0.02, 0.48), faucet=0.3, drawer=-0.07)
+    g = {name: t.goal(s0) for name, t in TASKS.items()}
+    assert g["close_drawer"][QPOS_DRAWER] == 0.0 and g["open_drawer"][QPOS_DRAWER] == pytest.approx(-0.15)
+    assert g["turn_faucet_left"][QPOS_FAUCET] == pytest.approx(0.3 + np.pi / 5)
+    assert g["turn_faucet_right"][QPOS_FAUCET] == pytest.approx(0.3 - np.pi / 5)
+    np.testing.assert_allclose(g["move_black_mug_right"][QPOS_BLACK_MUG], [0.02 - 0.1, 0.48])
+    np.testing.assert_allclose(g["move_white_mug_down"][QPOS_WHITE_MUG], [-0.05, 0.55 + 0.1])
+    for name, t in TASKS.items():  # only the task's value moves, and the goal is a success
+        changed = np.flatnonzero(~np.isclose(g[name], s0))
+        assert list(changed) == [t.value] and t.success(s0, g[name])
