@@ -7,12 +7,16 @@ from pathlib import Path
 
 
 def _collect(args) -> int:
-    from ..cli import print_json
-    from .collect import CollectConfig, collect
+    from ..cli import CLIError, print_json
+    from .collect import CollectConfig, CollectError, collect
 
     cfg = CollectConfig(out=args.out, episodes=args.episodes, seed=args.seed, workers=args.workers,
-                        steps=args.steps, image_size=args.image_size, cameras=tuple(args.cameras))
-    summary = collect(cfg)
+                        steps=args.steps, image_size=args.image_size, cameras=tuple(args.cameras),
+                        mug_slides=args.mug_slides)
+    try:
+        summary = collect(cfg)
+    except CollectError as exc:
+        raise CLIError(str(exc)) from None
     print_json(summary)
     return 0
 
@@ -66,6 +70,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--cameras", nargs="+", default=["lorel_front"])
+    p.add_argument("--mug-slides", choices=["limited", "unlimited"], default=None,
+                   help="scene variant (docs/scene.md); default: the scene's default")
     p.set_defaults(func=_collect)
 
     p = sub.add_parser("snapshot", help="an immutable dataset snapshot from a folder of episodes")

@@ -16,6 +16,12 @@ from .episode import Episode, EpisodeFileError, EpisodeReader, write_episode
 from .labels import DO_NOTHING, procedural_label
 
 ENV_ID = "LorelTabletop-v0"
+# How an episode's seed drives it (recorded in each episode; docs/scene.md, "Data protocol").
+SEED_PROTOCOL = "SeedSequence(seed).spawn(2): reset, actions"
+
+
+class CollectError(RuntimeError):
+    """A collection that cannot go on (a worker that could not start, a folder of other episodes)."""
 
 
 def episode_name(seed: int) -> str:
@@ -31,28 +37,49 @@ class CollectConfig:
     steps: int = 20
     image_size: int = 64
     cameras: tuple[str, ...] = ("lorel_front",)
+    mug_slides: str | None = None  # None: the scene's default (lorel.envs.DEFAULT_MUG_SLIDES)
 
 
 _ENV = None
 _CFG: CollectConfig | None = None
+_INIT_ERROR: str | None = None
 
 
 def _init_worker(cfg: CollectConfig):
-    global _ENV, _CFG
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    """Pool initializer. It must not raise: a Pool respawns a worker whose initializer
+    fails, forever, so the failure is kept and reported by the first task instead."""
+    global _ENV, _CFG, _INIT_ERROR
+    _CFG, _ENV, _INIT_ERROR = cfg, None, None
+    try:
+        _ENV = _make_env(cfg)
+    except Exception as exc:
+        _INIT_ERROR = f"{type(exc).__name__}: {exc}"
+
+
+def _make_env(cfg: CollectConfig):
+    from ..envs.scene import DEFAULT_MUG_SLIDES
     from ..envs.tabletop import LorelTabletopEnv
 
-    _CFG = cfg
-    _ENV = LorelTabletopEnv(image_size=cfg.image_size, cameras=cfg.cameras, max_episode_steps=cfg.steps)
+    return LorelTabletopEnv(image_size=cfg.image_size, cameras=cfg.cameras, max_episode_steps=cfg.steps,
+                            mug_slides=cfg.mug_slides or DEFAULT_MUG_SLIDES)
+
+
+def episode_streams(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """Independent (reset, action) generators of one episode: the two children of
+    ``SeedSequence(seed)``, so the actions say nothing about the start state."""
+    reset_ss, action_ss = np.random.SeedSequence(seed).spawn(2)
+    return np.random.default_rng(reset_ss), np.random.default_rng(action_ss)
 
 
 def rollout_random(env, seed: int, steps: int) -> Episode:
     """One uniform-random-policy episode; the same seed gives the same episode."""
-    rng = np.random.default_rng(seed)
-    obs, _ = env.reset(seed=seed)
+    from ..envs.tabletop import random_layout
+
+    reset_rng, action_rng = episode_streams(seed)
+    obs, _ = env.reset(options={"layout": random_layout(reset_rng)})
     images, states, actions = [obs["image"]], [obs["state"]], []
     for _ in range(steps):
-        a = rng.uniform(-1.0, 1.0, 5).astype(np.float32)
+        a = action_rng.uniform(-1.0, 1.0, 5).astype(np.float32)
         obs, *_ = env.step(a)
         actions.append(a)
         images.append(obs["image"])
@@ -64,6 +91,7 @@ def rollout_random(env, seed: int, steps: int) -> Episode:
         actions=np.stack(actions),
         states=states,
         metadata={"source": "sim", "env_id": ENV_ID, "seed": seed, "policy": "uniform_random",
+                  "seed_protocol": SEED_PROTOCOL, "mug_slides": env.mug_slides,
                   "state_names": _state_names(), "procedural_label": procedural_label(states[0], states[-1], seed)},
     )
 
@@ -74,19 +102,36 @@ def _state_names():
     return STATE_NAMES
 
 
+def _worker_failed(detail: str) -> CollectError:
+    return CollectError(f"a collection worker could not start the simulator: {detail}")
+
+
 def _collect_one(seed: int) -> tuple[int, str]:
+    if _INIT_ERROR is not None:
+        raise _worker_failed(_INIT_ERROR)
     ep = rollout_random(_ENV, seed, _CFG.steps)
     write_episode(Path(_CFG.out) / episode_name(seed), ep)
     return seed, ep.metadata["procedural_label"]
 
 
-def existing_label(path: Path) -> str | None:
-    """The label of a complete episode file, or None if it must be (re)collected."""
+def existing_label(path: Path, mug_slides: str | None = None) -> str | None:
+    """The label of a complete episode file, or None if it must be (re)collected.
+
+    A complete file made under another seed protocol or scene variant is refused:
+    resuming into it would mix two datasets."""
+    from ..envs.scene import DEFAULT_MUG_SLIDES
+
     try:
         with EpisodeReader(path) as r:
-            return r.metadata.get("procedural_label")
+            meta = r.metadata
     except EpisodeFileError:
         return None
+    want = {"seed_protocol": SEED_PROTOCOL, "mug_slides": mug_slides or DEFAULT_MUG_SLIDES}
+    for key, value in want.items():
+        if meta.get(key) != value:
+            raise CollectError(f"{path}: collected with {key}={meta.get(key)!r}, this collection uses {value!r}; "
+                               "collect into a new --out folder")
+    return meta.get("procedural_label")
 
 
 def collect(cfg: CollectConfig, progress: bool = True) -> dict:
@@ -96,26 +141,28 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
     labels: dict[int, str] = {}
     todo = []
     for s in seeds:
-        lab = existing_label(out / episode_name(s)) if (out / episode_name(s)).exists() else None
+        lab = existing_label(out / episode_name(s), cfg.mug_slides) if (out / episode_name(s)).exists() else None
         if lab is None:
             todo.append(s)
         else:
             labels[s] = lab
     skipped = len(labels)
     bar = tqdm(total=len(seeds), initial=skipped, desc="collect", unit="ep", disable=not progress)
-    if todo:
-        if cfg.workers <= 1:
+    try:
+        if todo and cfg.workers <= 1:
             _init_worker(cfg)
             for s in todo:
                 labels.update([_collect_one(s)])
                 bar.update()
-        else:
+        elif todo:
             ctx = mp.get_context("spawn")
+            # Leaving the with-block terminates the pool, also when a task raised.
             with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg,)) as pool:
                 for s, lab in pool.imap_unordered(_collect_one, todo, chunksize=4):
                     labels[s] = lab
                     bar.update()
-    bar.close()
+    finally:
+        bar.close()
     write_labels_csv(out / "labels.csv", labels)
     return summarize(labels, skipped=skipped)
 

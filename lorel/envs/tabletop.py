@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import atexit
+import os
+import warnings
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -87,6 +89,30 @@ def random_layout(rng: np.random.Generator) -> SceneLayout:
     )
 
 
+class RendererError(RuntimeError):
+    """MuJoCo could not open an OpenGL context for offscreen rendering."""
+
+
+def _open_renderer(model, size: int):
+    # A half-built mujoco.Renderer prints an AttributeError from __del__ when
+    # its constructor fails; pre-setting the two contexts keeps that quiet, so
+    # the one error below is all a user sees.
+    r = mujoco.Renderer.__new__(mujoco.Renderer)
+    r._gl_context = r._mjr_context = None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            mujoco.Renderer.__init__(r, model, size, size)
+        except Exception as exc:  # mujoco.FatalError, GLFW/EGL errors: all mean no GL context
+            backend = os.environ.get("MUJOCO_GL")
+            detail = "; ".join(dict.fromkeys([str(w.message) for w in caught] + [f"{type(exc).__name__}: {exc}"]))
+            raise RendererError(
+                f"MuJoCo could not start its offscreen renderer with MUJOCO_GL={backend!r} ({detail}). "
+                "Set MUJOCO_GL=egl (or MUJOCO_GL=osmesa where EGL is missing) in the environment, "
+                "e.g. `MUJOCO_GL=egl lorel collect ...`") from None
+    return r
+
+
 class Renderer:
     """One offscreen MuJoCo renderer for a list of cameras."""
 
@@ -96,7 +122,8 @@ class Renderer:
                 raise ValueError(f"unknown camera {cam!r}")
         self.cameras = tuple(cameras)
         self.size = size
-        self._r = mujoco.Renderer(model, size, size)
+        self._r = None
+        self._r = _open_renderer(model, size)
         # Free the GL context before interpreter shutdown tears EGL down
         # (otherwise MuJoCo's destructor prints EGL errors at exit).
         atexit.register(self.close)

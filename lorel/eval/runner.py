@@ -58,7 +58,6 @@ _WORKER: dict = {}
 
 
 def _worker_init(cameras):
-    os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
     torch.set_num_threads(1)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 
@@ -122,7 +121,6 @@ def _cem_args(p):
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    os.environ.setdefault("MUJOCO_GL", "egl")
     p = sub.add_parser("plan", help="CEM planning: on the six sim tasks, or once from an image")
     ps = p.add_subparsers(dest="plan_command", required=True)
 

@@ -117,7 +117,6 @@ class SimulatorModel:
     name = "simulator"
 
     def __init__(self, image_size: int = 64, cameras=("lorel_front",)):
-        os.environ.setdefault("MUJOCO_GL", "egl")
         from ..envs import LorelTabletopEnv
         from ..envs.tabletop import Renderer
 
