@@ -74,9 +74,18 @@ def main(argv=None) -> int:
     ap.add_argument("--tasks", nargs="+", help="a subset of the six tasks")
     ap.add_argument("--json", help="also write the rates here")
     ap.add_argument("--plot", help="also draw ours against the paper's as a PNG here")
+    ap.add_argument("--faucet-study", action="store_true",
+                    help="instead: the faucet tasks' drag before s0 and success from the set value (one process)")
     args = ap.parse_args(argv)
     if args.trials < 1:
         ap.error("--trials must be at least 1")
+    if args.faucet_study:
+        from lorel.envs import LorelTabletopEnv
+        from lorel.envs.fidelity import faucet_drag_study
+
+        study = faucet_drag_study(LorelTabletopEnv(render=False, mug_slides=args.mug_slides), args.trials, args.seed)
+        print(json.dumps({"trials": args.trials, "seed": args.seed, "mug_slides": args.mug_slides, **study}, indent=2))
+        return 0
     t0 = time.time()
     try:
         rates = random_policy_rates(args.trials, args.seed, args.workers, args.mug_slides, args.tasks)

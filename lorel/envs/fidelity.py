@@ -25,6 +25,12 @@ PAPER_RANDOM = {"close_drawer": 52, "open_drawer": 14, "turn_faucet_left": 24, "
                 "move_black_mug_right": 12, "move_white_mug_down": 5}
 PAPER_TRIALS = 300  # 3 seeds x 100 trials a task
 
+# Ours on the default scene (limited mug slides), percent, measured with
+# `python scripts/fidelity.py --trials 1000 --workers 2 --seed 0` (docs/scene.md,
+# "Fidelity"); the slow test checks that the scene still gives these.
+MEASURED_1000 = {"close_drawer": 54.8, "open_drawer": 19.3, "turn_faucet_left": 8.1, "turn_faucet_right": 9.8,
+                 "move_black_mug_right": 4.8, "move_white_mug_down": 11.5}
+
 
 def trial_streams(seed: int, task_index: int, trial: int) -> tuple[np.random.Generator, np.random.Generator]:
     """(start-state stream, action stream) of one trial."""
@@ -104,3 +110,42 @@ def random_policy_rates(trials: int, seed: int = 0, workers: int = 2, mug_slides
     finally:
         bar.close()
     return {n: Rate(wins[n], trials) for n in names}
+
+
+def faucet_drag_study(env, trials: int, seed: int = 0) -> dict:
+    """Faucet tasks: success from s0 (the protocol) and from the value the task set, before the
+    evaluation chain's hand move dragged the faucet; the drag itself; success by hand-start branch.
+    The trials are those of ``random_trial`` (same streams)."""
+    from .tabletop import QPOS_FAUCET
+
+    out = {}
+    for name in ("turn_faucet_left", "turn_faucet_right"):
+        task = TASKS[name]
+        wins_s0 = wins_set = 0
+        drags, branch, ok = [], [], []
+        for i in range(trials):
+            reset_rng, action_rng = trial_streams(seed, list(TASKS).index(name), i)
+            layout = task.start(reset_rng)
+            env.reset(options={"layout": layout})
+            s0 = env.qpos_state.astype(np.float64)
+            ref = s0.copy()
+            ref[QPOS_FAUCET] = layout.task.faucet
+            a = b = False
+            for _ in range(HORIZON):
+                env.step(action_rng.uniform(-1.0, 1.0, 5))
+                s = env.qpos_state
+                a, b = a or task.success(s0, s), b or task.success(ref, s)
+                if a and b:
+                    break
+            wins_s0 += a
+            wins_set += b
+            drags.append(s0[QPOS_FAUCET] - layout.task.faucet)
+            branch.append(bool(np.allclose(layout.hand, [0.0, 0.5, 0.07])))
+            ok.append(a)
+        d, br, ok = np.array(drags), np.array(branch), np.array(ok)
+        out[name] = {"success_from_s0": wins_s0 / trials, "success_from_set_value": wins_set / trials,
+                     "drag_mean_rad": float(d.mean()), "dragged_left_over_0.05": float(np.mean(d > 0.05)),
+                     "dragged_right_over_0.05": float(np.mean(d < -0.05)),
+                     "success_hand_began_at_default": float(ok[br].mean()) if br.any() else None,
+                     "success_hand_began_elsewhere": float(ok[~br].mean()) if (~br).any() else None}
+    return out

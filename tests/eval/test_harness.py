@@ -71,7 +71,7 @@ def test_oracle_planner_beats_random_on_the_true_simulator(env):
     wins = {"oracle": 0, "random": 0}
     for trial in range(3):
         for name, m in (("oracle", oracle), ("random", rnd)):
-            spec = TrialSpec("t", MethodSpec(name, "x"), "move_white_mug_down", 0, trial, "move white mug down")
+            spec = TrialSpec("t", MethodSpec(name, "x"), "open_drawer", 0, trial, "open drawer")
             wins[name] += run_trial(spec, env=env, method=m)["success"]
     assert wins["oracle"] == 3 and wins["oracle"] > wins["random"]
 

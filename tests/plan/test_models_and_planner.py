@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -111,8 +113,7 @@ def test_robot_preset_replans_every_five_steps_with_s0_fixed(plan_dynamics_ckpt,
     dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
     cfg = PRESETS["robot"].with_options(samples=8)
     planner = Planner(dyn, CallableCost(record), cfg)
-    never = type(TASKS["open_drawer"])("never", "x", TASKS["open_drawer"].start, lambda s0, s: False,
-                                       TASKS["open_drawer"].goal)
+    never = dataclasses.replace(TASKS["open_drawer"], name="never", instruction="x", tolerance=float("inf"))
     res = run_task_episode(env, never, planner, seed=2)
     assert res.steps == 30 and res.plans == 6 and not res.success
     assert len(seen) == 6 * cfg.iterations
