@@ -1,4 +1,4 @@
-"""Procedural instructions from the first and last state of an episode (FACTS.md)."""
+"""Procedural instructions from the first and last state of an episode (docs/scene.md, "Data protocol")."""
 
 from __future__ import annotations
 

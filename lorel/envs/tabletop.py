@@ -1,4 +1,4 @@
-"""LorelTabletop-v0: Sawyer, drawer, faucet and two mugs (FACTS.md, "Simulated tabletop")."""
+"""LorelTabletop-v0: Sawyer, drawer, faucet and two mugs (docs/scene.md)."""
 
 from __future__ import annotations
 
