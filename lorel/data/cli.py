@@ -7,16 +7,13 @@ from pathlib import Path
 
 
 def _collect(args) -> int:
-    from ..cli import CLIError, print_json
-    from .collect import CollectConfig, CollectError, collect
+    from ..cli import print_json
+    from .collect import CollectConfig, collect
 
     cfg = CollectConfig(out=args.out, episodes=args.episodes, seed=args.seed, workers=args.workers,
                         steps=args.steps, image_size=args.image_size, cameras=tuple(args.cameras),
                         mug_slides=args.mug_slides)
-    try:
-        summary = collect(cfg)
-    except CollectError as exc:
-        raise CLIError(str(exc)) from None
+    summary = collect(cfg)  # a CollectError is a CLIError: one line, exit status 2
     print_json(summary)
     return 0
 

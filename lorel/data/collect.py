@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ..cli import CLIError
 from .episode import Episode, EpisodeFileError, EpisodeReader, write_episode
 from .labels import DO_NOTHING, procedural_label
 
@@ -20,8 +21,11 @@ ENV_ID = "LorelTabletop-v0"
 SEED_PROTOCOL = "SeedSequence(seed).spawn(2): reset, actions"
 
 
-class CollectError(RuntimeError):
-    """A collection that cannot go on (a worker that could not start, a folder of other episodes)."""
+class CollectError(CLIError, RuntimeError):
+    """A collection that cannot go on (a worker that could not start, a folder of other episodes).
+
+    A CLIError, so `lorel collect` and `lorel serve --demo` (which collects) both
+    end with this one line instead of a traceback."""
 
 
 def episode_name(seed: int) -> str:

@@ -78,3 +78,13 @@ def test_collect_without_a_renderer_stops_with_one_clear_error(tmp_path, workers
     assert "MUJOCO_GL=''" in errors[0]  # names the cause
     assert "Traceback" not in p.stderr and "Exception ignored" not in p.stderr
     assert not list((tmp_path / "eps").glob("*.mcap"))
+
+
+def test_serve_demo_without_a_renderer_stops_with_the_same_error(tmp_path):
+    # `lorel serve --demo` collects through the same code before it serves.
+    env = {**os.environ, "MUJOCO_GL": "", "LOREL_DATA_DIR": str(tmp_path / "data")}
+    p = subprocess.run([sys.executable, "-m", "lorel", "serve", "--demo", "--demo-episodes", "4", "--port", "18937"],
+                       env=env, capture_output=True, text=True, timeout=240)
+    assert p.returncode == 2, (p.stdout[-1000:], p.stderr[-2000:])
+    errors = [line for line in p.stderr.splitlines() if line.startswith("lorel: error:")]
+    assert len(errors) == 1 and "MUJOCO_GL=egl" in errors[0] and "Traceback" not in p.stderr
