@@ -11,8 +11,9 @@ def _collect(args) -> int:
     from .collect import CollectConfig, collect
 
     cfg = CollectConfig(out=args.out, episodes=args.episodes, seed=args.seed, workers=args.workers,
-                        steps=args.steps, image_size=args.image_size, cameras=tuple(args.cameras))
-    summary = collect(cfg)
+                        steps=args.steps, image_size=args.image_size, cameras=tuple(args.cameras),
+                        mug_slides=args.mug_slides)
+    summary = collect(cfg)  # a CollectError is a CLIError: one line, exit status 2
     print_json(summary)
     return 0
 
@@ -66,6 +67,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--cameras", nargs="+", default=["lorel_front"])
+    p.add_argument("--mug-slides", choices=["limited", "unlimited"], default=None,
+                   help="scene variant (docs/scene.md); default: the scene's default")
     p.set_defaults(func=_collect)
 
     p = sub.add_parser("snapshot", help="an immutable dataset snapshot from a folder of episodes")
