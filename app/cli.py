@@ -177,7 +177,7 @@ def _users(args) -> int:
     from sqlalchemy import func, select
 
     from .models import Annotation, Annotator
-    from .routes.admin import sign_in_url
+    from .links import sign_in_url
     from .users import UserError, add_user, get_user, issue_token, revoke_tokens
 
     settings = _settings(args)
@@ -220,7 +220,7 @@ def _studies(args) -> int:
     from sqlalchemy import select
 
     from .models import Dataset
-    from .routes.admin import study_link
+    from .links import study_link
     from .users import UserError, add_study
 
     settings = _settings(args)

@@ -7,7 +7,7 @@ from sqlalchemy import func, select
 from .db import Store
 from .ingest import ingest_folder
 from .models import Annotator, Dataset
-from .routes.admin import sign_in_url
+from .links import sign_in_url
 from .users import add_user, get_user, issue_token
 
 DEMO_DATASET = "demo"

@@ -1,0 +1,9 @@
+"""Admin API, one module per resource. Every route needs an admin token (401 anonymous, 403 annotator)."""
+
+from fastapi import APIRouter
+
+from . import agreement, annotations, config, datasets, stats, studies, users
+
+router = APIRouter()
+for _m in (datasets, annotations, stats, agreement, users, studies, config):
+    router.include_router(_m.router)
