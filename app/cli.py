@@ -20,9 +20,16 @@ def _settings(args=None, **overrides):
 
 def _store(settings, check: bool = True):
     from lorel.cli import CLIError
+    from sqlalchemy.engine import make_url
 
     from .db import SchemaError, Store, check_schema
 
+    u = make_url(settings.database_url)
+    if check and u.get_backend_name() == "sqlite" and u.database not in (None, "", ":memory:") \
+            and not Path(u.database).exists():
+        # Opening it would leave an empty database file (and its folder) behind.
+        raise CLIError(f"database {u.database} does not exist, so it has no lorel schema: run `lorel db upgrade` "
+                       f"(or `lorel serve`, which upgrades) with the same --data-dir / LOREL_DATA_DIR first")
     store = Store(settings)
     if check:
         try:
@@ -51,6 +58,33 @@ KEEP_ALIVE_S = 30
 
 # --- serve ---------------------------------------------------------------------------------------------------
 
+def listen_socket(host: str, port: int):
+    """The service's listening socket, bound here so that a taken port is one clear message, not a traceback."""
+    import errno
+    import socket
+
+    from lorel.cli import CLIError
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        raise CLIError(f"cannot listen on {host!r}: {exc.strerror} (set --host or LOREL_HOST)") from exc
+    family, _, _, _, addr = infos[0]
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does: TIME_WAIT leftovers are fine
+    try:
+        sock.bind(addr)
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise CLIError(f"port {port} on {host} is already in use: another `lorel serve` (or another program) "
+                           f"is listening there. Stop it (`ss -ltnp 'sport = :{port}'` shows which), or choose "
+                           f"another port with --port / LOREL_PORT") from exc
+        raise CLIError(f"cannot listen on {host}:{port}: {exc.strerror}") from exc
+    sock.set_inheritable(True)
+    return sock
+
+
 def _serve(args) -> int:
     import uvicorn
 
@@ -60,43 +94,60 @@ def _serve(args) -> int:
     if args.port is not None:
         overrides["port"] = args.port
     settings = _settings(args, **overrides)
-    if not args.no_upgrade:
-        rev = _upgrade(settings)
-        print(f"database {settings.database_url.split('@')[-1]} at schema revision {rev}", flush=True)
-    store = _store(settings)
-    from .demo import ensure_demo, sign_in_links
-
-    if args.demo:
-        ensure_demo(store, episodes=args.demo_episodes, procedural_labels=args.procedural_labels,
-                    workers=args.collect_workers)
-    links = sign_in_links(store, demo=args.demo)
-    banner = "\n" + "".join(f"  {title:<22} {url}\n" for title, url in links) + \
-        f"  {'API docs':<22} {settings.base_url()}/docs\n"
-    if args.workers > 1:
-        store.dispose()
-        print(banner, flush=True)
-        # Worker processes build the app from LOREL_* variables, so pass on what the command line chose.
-        os.environ["LOREL_DATABASE_URL"] = settings.database_url
-        os.environ["LOREL_DATA_DIR"] = str(settings.data_dir)
-        os.environ["LOREL_HOST"], os.environ["LOREL_PORT"] = settings.host, str(settings.port)
-        uvicorn.run("app.main:create_app", factory=True, host=settings.host, port=settings.port,
-                    workers=args.workers, log_level=args.log_level, timeout_graceful_shutdown=5,
-                    timeout_keep_alive=KEEP_ALIVE_S)
-        return 0
-    from .main import create_app
-
-    class _Server(uvicorn.Server):
-        async def startup(self, sockets=None):
-            await super().startup(sockets)
-            if self.started:  # the links last, where the eye lands once the server is up
-                print(banner, flush=True)
-
-    config = uvicorn.Config(create_app(settings, store), host=settings.host, port=settings.port,
-                            log_level=args.log_level, timeout_graceful_shutdown=5, timeout_keep_alive=KEEP_ALIVE_S)
+    sock = listen_socket(settings.host, settings.port)  # first: a taken port fails before any other work
     try:
-        _Server(config).run()
+        if not args.no_upgrade:
+            rev = _upgrade(settings)
+            print(f"database {settings.database_url.split('@')[-1]} at schema revision {rev}", flush=True)
+        store = _store(settings)
+        from .demo import ensure_demo, sign_in_links
+
+        if args.demo:
+            ensure_demo(store, episodes=args.demo_episodes, procedural_labels=args.procedural_labels,
+                        workers=args.collect_workers)
+        links = sign_in_links(store, demo=args.demo)
+        banner = "\n" + "".join(f"  {title:<22} {url}\n" for title, url in links) + \
+            f"  {'API docs':<22} {settings.base_url()}/docs\n"
+        if args.workers > 1:
+            return _serve_workers(args, settings, store, sock, banner)
+        from .main import create_app
+
+        class _Server(uvicorn.Server):
+            async def startup(self, sockets=None):
+                await super().startup(sockets)
+                if self.started:  # the links last, where the eye lands once the server is up
+                    print(banner, flush=True)
+
+        config = uvicorn.Config(create_app(settings, store), host=settings.host, port=settings.port,
+                                log_level=args.log_level, timeout_graceful_shutdown=5,
+                                timeout_keep_alive=KEEP_ALIVE_S)
+        try:
+            _Server(config).run(sockets=[sock])
+        finally:
+            store.dispose()
+        return 0
     finally:
-        store.dispose()
+        sock.close()
+
+
+def _serve_workers(args, settings, store, sock, banner: str) -> int:
+    import uvicorn
+    from uvicorn.supervisors import Multiprocess
+
+    from .main import SUPERVISOR_ENV
+
+    store.dispose()
+    print(banner, flush=True)
+    # Worker processes build the app from LOREL_* variables, so pass on what the command line chose, and
+    # who their parent is: they stop when it goes away (app.main.watch_parent).
+    os.environ["LOREL_DATABASE_URL"] = settings.database_url
+    os.environ["LOREL_DATA_DIR"] = str(settings.data_dir)
+    os.environ["LOREL_HOST"], os.environ["LOREL_PORT"] = settings.host, str(settings.port)
+    os.environ[SUPERVISOR_ENV] = str(os.getpid())
+    config = uvicorn.Config("app.main:create_worker_app", factory=True, host=settings.host, port=settings.port,
+                            workers=args.workers, log_level=args.log_level, timeout_graceful_shutdown=5,
+                            timeout_keep_alive=KEEP_ALIVE_S)
+    Multiprocess(config, sockets=[sock]).run()
     return 0
 
 
@@ -186,7 +237,8 @@ def _users(args) -> int:
         if args.users_command == "add":
             try:
                 with store.writing() as s:
-                    a, token = add_user(s, args.name, "admin" if args.admin else args.role)
+                    a, token = add_user(s, args.name, "admin" if args.admin else args.role,
+                                        lifetime=settings.user_token_lifetime)
                     role = a.role
             except UserError as exc:
                 raise CLIError(str(exc)) from exc
@@ -200,8 +252,15 @@ def _users(args) -> int:
                     raise CLIError(f"no user {args.name!r} (see `lorel users list`)")
                 if args.revoke_old:
                     print(f"revoked {revoke_tokens(s, a)} earlier token(s)")
-                token, role = issue_token(s, a, note="cli link"), a.role
+                token, role = issue_token(s, a, note="cli link", lifetime=settings.user_token_lifetime), a.role
             print(sign_in_url(settings, role, token))
+        elif args.users_command == "revoke":
+            with store.writing() as s:
+                a = get_user(s, args.name)
+                if a is None or a.name == "procedural":
+                    raise CLIError(f"no user {args.name!r} (see `lorel users list`)")
+                n = revoke_tokens(s, a)
+            print(f"revoked {n} token(s) of {args.name!r}; `lorel users link {args.name}` makes a new one")
         elif args.users_command == "list":
             with store.reading() as s:
                 counts = dict(s.execute(select(Annotation.annotator_id, func.count(Annotation.id))
@@ -234,10 +293,12 @@ def _studies(args) -> int:
                     raise CLIError(f"no dataset {args.dataset!r}")
             try:
                 st, key = add_study(s, args.name, args.platform, dataset_id=ds_id,
-                                    episodes_per_worker=args.episodes, completion_code=args.code)
+                                    episodes_per_worker=args.episodes, completion_code=args.code,
+                                    max_participants=args.participants)
             except UserError as exc:
                 raise CLIError(str(exc)) from exc
             out = {"study": st.name, "platform": st.platform, "episodes_per_worker": st.episodes_per_worker,
+                   "max_participants": st.max_participants,
                    "completion_code": st.completion_code, "key": key, "link": study_link(settings, st.platform, key)}
     finally:
         store.dispose()
@@ -296,7 +357,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", choices=["all", "labelled", "complete"], default="all")
     p.set_defaults(func=_export)
 
-    p = sub.add_parser("users", help="annotators and admins: add, link (new sign-in link), list")
+    p = sub.add_parser("users", help="annotators and admins: add, link (new sign-in link), revoke, list")
     usub = p.add_subparsers(dest="users_command", required=True)
     u = usub.add_parser("add", help="a new annotator (or --admin, or --role planner for robot clients); "
                                     "prints its sign-in link once")
@@ -309,6 +370,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common(u)
     u.add_argument("name")
     u.add_argument("--revoke-old", action="store_true")
+    u = usub.add_parser("revoke", help="end every token of a user now (sign-in links and crowd sessions)")
+    _common(u)
+    u.add_argument("name")
     _common(usub.add_parser("list"))
     p.set_defaults(func=_users)
 
@@ -318,5 +382,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--platform", choices=["mturk", "prolific", "other"], default="prolific")
     p.add_argument("--dataset")
     p.add_argument("--episodes", type=int, default=10, help="episodes per worker before the completion code")
+    p.add_argument("--participants", type=int, default=100,
+                   help="at most this many worker ids may join (new ones beyond it are refused)")
     p.add_argument("--code", help="completion code (default: random)")
     p.set_defaults(func=_studies)

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import json
+import os
+from pathlib import Path
+
 from sqlalchemy import func, select
 
 from .db import Store
 from .ingest import ingest_folder
 from .models import Annotator, Dataset
 from .links import sign_in_url
-from .users import add_user, get_user, issue_token
+from .users import add_user, get_user, issue_token, user_for_token
 
 DEMO_DATASET = "demo"
 DEMO_SEED = 0
@@ -35,22 +39,58 @@ def ensure_demo(store: Store, *, episodes: int = 24, procedural_labels: bool = F
         print(f"demo: skipped {p}", flush=True)
 
 
-def _user_link(store: Store, name: str, role: str, note: str) -> str:
+DEMO_TOKENS_FILE = "demo-tokens.json"  # in the data dir, readable by its owner only
+
+
+def _load_demo_tokens(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _save_demo_tokens(path: Path, tokens: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        json.dump(tokens, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _user_link(store: Store, name: str, role: str, note: str, saved: dict | None = None) -> str:
+    """A sign-in link for the user; with `saved` (the demo's token file), its still valid token is reused."""
     with store.writing() as s:
         a = get_user(s, name)
-        if a is None:
-            a, token = add_user(s, name, role)
+        old = saved.get(name) if saved is not None else None
+        found = user_for_token(s, old) if isinstance(old, str) else None
+        if a is not None and found is not None and found[0].id == a.id:
+            token = old
+        elif a is None:
+            a, token = add_user(s, name, role, lifetime=store.settings.user_token_lifetime)
         else:
-            token = issue_token(s, a, note=note)
+            token = issue_token(s, a, note=note, lifetime=store.settings.user_token_lifetime)
         role = a.role
+    if saved is not None:
+        saved[name] = token
     return sign_in_url(store.settings, role, token)
 
 
 def sign_in_links(store: Store, *, demo: bool) -> list[tuple[str, str]]:
-    """Links to print at start-up. Tokens are stored hashed, so each start issues new ones (old ones stay valid)."""
+    """Links to print at start-up. The demo's tokens are kept in the data dir and reused while valid, so a
+    restart does not mint a new admin token each time; other stores print a new admin link only when they
+    have no admin (tokens are stored hashed, so an old link cannot be shown again)."""
     if demo:
-        return [("annotator sign-in:", _user_link(store, "demo", "annotator", "serve --demo")),
-                ("admin sign-in:", _user_link(store, "admin", "admin", "serve --demo"))]
+        path = store.settings.data_dir / DEMO_TOKENS_FILE
+        saved = _load_demo_tokens(path)
+        before = dict(saved)
+        links = [("annotator sign-in:", _user_link(store, "demo", "annotator", "serve --demo", saved)),
+                 ("admin sign-in:", _user_link(store, "admin", "admin", "serve --demo", saved))]
+        if saved != before:
+            _save_demo_tokens(path, saved)
+        return links
     with store.reading() as s:
         has_admin = s.scalar(select(Annotator.id).where(Annotator.role == "admin").limit(1)) is not None
     if not has_admin:

@@ -45,7 +45,7 @@ def get_caller(store: StoreDep, cred: Annotated[HTTPAuthorizationCredentials | N
     with store.reading() as s:
         found = user_for_token(s, cred.credentials)
     if found is None:
-        raise HTTPException(401, "unknown or revoked token; ask for a new sign-in link",
+        raise HTTPException(401, "unknown, expired or revoked token; ask for a new sign-in link",
                             headers={"WWW-Authenticate": "Bearer"})
     return Caller(*found)
 

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
-from sqlalchemy import or_, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from lorel.data.episode import EpisodeFileError
@@ -21,6 +21,7 @@ from lorel.data.snapshot import EpisodeRef, LabelRow, Snapshot, SnapshotError, w
 
 from .db import Store
 from .models import Annotation, Annotator, Dataset, Episode, Export
+from .textnorm import nothing_clause
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
 
@@ -40,19 +41,6 @@ class ExportFilters(BaseModel):
     episodes: Literal["all", "labelled", "complete"] = Field(
         "all", description="all episodes (dynamics needs them), only those with a kept label, or only those "
                            "with annotations_per_episode kept labels")
-
-
-def nothing_clause(phrases: list[str]):
-    """SQL: the text contains one of the phrases (case-insensitive substring), the same test as matches_nothing."""
-    if not phrases:
-        return None
-    return or_(*[Annotation.text.ilike("%" + p.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%",
-                                       escape="\\") for p in phrases])
-
-
-def matches_nothing(text: str, phrases: list[str]) -> bool:
-    low = text.lower()
-    return any(p in low for p in phrases)
 
 
 def label_instruction(text: str, did_nothing: bool) -> str:

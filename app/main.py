@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
+import signal
+import threading
+import time
+from urllib.parse import parse_qsl, urlencode
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -31,8 +36,39 @@ ROUTE_MODULES = [
 ]
 
 
+# Query parameters the access log may show as they are; every other value (study keys, worker and assignment
+# ids that crowd platforms append, free-text searches) is written as "-".
+LOGGED_PARAMS = frozenset({"dataset_id", "annotator_id", "limit", "offset", "flag", "nothing", "excluded", "source",
+                           "revoke_old"})
+
+
+def redact_query(path: str) -> str:
+    base, sep, query = path.partition("?")
+    if not sep:
+        return path
+    pairs = parse_qsl(query, keep_blank_values=True)
+    return base + "?" + urlencode([(k, v if k in LOGGED_PARAMS else "-") for k, v in pairs], safe="-")
+
+
+class RedactAccessLog(logging.Filter):
+    """uvicorn's access line is ('%s - "%s %s HTTP/%s" %d', client, method, path?query, version, status)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        args = record.args
+        if isinstance(args, tuple) and len(args) >= 3 and isinstance(args[2], str) and "?" in args[2]:
+            record.args = (*args[:2], redact_query(args[2]), *args[3:])
+        return True
+
+
+def _redact_access_log() -> None:
+    log_ = logging.getLogger("uvicorn.access")
+    if not any(isinstance(f, RedactAccessLog) for f in log_.filters):
+        log_.addFilter(RedactAccessLog())
+
+
 def create_app(settings: Settings | None = None, store: Store | None = None) -> FastAPI:
     settings = settings or get_settings()
+    _redact_access_log()
     if settings.migrate_on_start:
         upgrade(settings.database_url)
     store = store or Store(settings, pool_size=20, max_overflow=40)
@@ -67,6 +103,39 @@ def create_app(settings: Settings | None = None, store: Store | None = None) -> 
                             headers={"Retry-After": "1"})
 
     return app
+
+
+# --- `lorel serve --workers N`: workers end with their parent -----------------------------------------------
+
+SUPERVISOR_ENV = "LOREL_SUPERVISOR_PID"
+
+
+def watch_parent(parent: int, *, every_s: float = 0.5, grace_s: float = 10.0) -> threading.Thread:
+    """End this process when `parent` is gone (a kill -9 of `lorel serve` must not leave workers serving).
+
+    uvicorn's supervisor stops its workers when it is stopped, but a killed supervisor cannot; the workers
+    would keep the port. A worker sees its parent go when it is re-parented (getppid changes); it then
+    shuts down as on SIGTERM, and is killed outright if that takes longer than grace_s.
+    """
+    def run():
+        while os.getppid() == parent:
+            time.sleep(every_s)
+        log.warning("the lorel serve process %d is gone; this worker stops", parent)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(grace_s)
+        os._exit(1)
+
+    t = threading.Thread(target=run, name="lorel-parent-watch", daemon=True)
+    t.start()
+    return t
+
+
+def create_worker_app() -> FastAPI:
+    """The app of one `serve --workers N` worker process (uvicorn's factory)."""
+    parent = os.environ.get(SUPERVISOR_ENV)
+    if parent:
+        watch_parent(int(parent))
+    return create_app()
 
 
 def _jsonable(errors):

@@ -5,8 +5,10 @@ from __future__ import annotations
 import datetime as dt
 
 from sqlalchemy import (JSON, Boolean, CheckConstraint, DateTime, Float, ForeignKey, Index, Integer, MetaData,
-                        String, Text, TypeDecorator, UniqueConstraint)
+                        String, Text, TypeDecorator, UniqueConstraint, false)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+from .textnorm import normalise_text
 
 ROLES = ("annotator", "admin", "planner")  # planner: robot/plan clients, POST /api/plan only
 SOURCES = ("human", "procedural")
@@ -80,7 +82,8 @@ class Episode(Base):
     source: Mapped[str] = mapped_column(String(50), default="")
     content_hash: Mapped[str] = mapped_column(String(64), index=True)
     meta: Mapped[dict] = mapped_column(JSON, default=dict)
-    # Submitted human annotations; only changed while the episode row is locked (see app.queue).
+    # Human annotations holding a slot (submitted, minus exclusions that freed theirs); only changed while
+    # the episode row is locked (see app.queue).
     human_labels: Mapped[int] = mapped_column(Integer, default=0)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
 
@@ -99,6 +102,8 @@ class Study(Base):
     dataset_id: Mapped[int | None] = mapped_column(ForeignKey("datasets.id", ondelete="SET NULL"))
     episodes_per_worker: Mapped[int] = mapped_column(Integer, default=10)
     completion_code: Mapped[str] = mapped_column(String(100))
+    # New worker ids beyond this many are refused (docs/service.md: what a study link trusts).
+    max_participants: Mapped[int] = mapped_column(Integer, default=100, server_default="100")
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
 
@@ -113,6 +118,8 @@ class Annotator(Base):
     external_worker_id: Mapped[str | None] = mapped_column(String(200))
     platform: Mapped[str | None] = mapped_column(String(20))
     study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="SET NULL"))
+    # Crowd workers: hash of the secret their browser got at the first visit; later sessions must show it.
+    crowd_secret_hash: Mapped[str | None] = mapped_column(String(64))
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
 
@@ -128,6 +135,7 @@ class Token(Base):
     note: Mapped[str] = mapped_column(String(200), default="")
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
     revoked_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+    expires_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)  # None: never (set at issue, see app.users)
 
     annotator: Mapped[Annotator] = relationship()
 
@@ -163,11 +171,16 @@ class Annotation(Base):
     assignment_id: Mapped[int | None] = mapped_column(ForeignKey("assignments.id", ondelete="SET NULL"),
                                                       unique=True)
     text: Mapped[str] = mapped_column(Text)  # exactly as typed
+    # What the "nothing" filter matches (app.textnorm); filled from text on insert.
+    text_norm: Mapped[str] = mapped_column(Text, server_default="", default=lambda ctx: normalise_text(
+        ctx.get_current_parameters()["text"]))
     did_nothing: Mapped[bool] = mapped_column(Boolean, default=False)
     cant_tell: Mapped[bool] = mapped_column(Boolean, default=False)
     source: Mapped[str] = mapped_column(String(20), default="human")
     time_spent_ms: Mapped[int | None] = mapped_column(Integer)
     excluded: Mapped[bool] = mapped_column(Boolean, default=False, index=True)  # current state; history in reviews
+    # An exclusion that gave the episode's slot back (episodes.human_labels no longer counts this label).
+    slot_freed: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
 
     episode: Mapped[Episode] = relationship()

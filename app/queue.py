@@ -12,7 +12,9 @@ episode, so two transactions cannot deadlock. On SQLite the write transaction is
 Slots: an episode's taken slots are its submitted human labels plus live (unexpired) leases of other
 annotators. Expired leases simply stop counting, so their episodes go back to the pool without a
 sweeper; a late submit on an expired lease is still accepted if the episode has room.
-Procedural labels (simulation) do not take slots: they are not the crowd's work.
+Procedural labels (simulation) do not take slots: they are not the crowd's work. An admin's exclusion
+gives the label's slot back unless the admin keeps it (``review``): ``episodes.human_labels`` counts the
+human labels that hold a slot.
 
 Time: the clock is read after the locks are taken, so lease decisions follow the lock order (reading
 it before a lock wait let a lease that expired during the wait count as live; the 50-annotator test
@@ -29,7 +31,7 @@ from dataclasses import dataclass
 from sqlalchemy import and_, bindparam, exists, func, select
 from sqlalchemy.orm import Session
 
-from .models import Annotation, Annotator, Assignment, Dataset, Episode, Study, UTCDateTime, utcnow
+from .models import Annotation, Annotator, Assignment, Dataset, Episode, Review, Study, UTCDateTime, utcnow
 
 
 class QueueError(Exception):
@@ -81,6 +83,8 @@ def _live_leases_of_others(episode_id):
 
 _LABELLED_BY_ME = exists().where(Annotation.episode_id == Episode.id, Annotation.annotator_id == _ME)
 _LIVE_OTHERS = select(_live_leases_of_others(bindparam("ep")))
+_LIVE_ALL = select(func.count(Assignment.id)).where(Assignment.episode_id == bindparam("ep"),
+                                                    Assignment.state == "leased", Assignment.lease_expires_at > _NOW)
 _MY_ROW = select(Assignment).where(Assignment.episode_id == bindparam("ep"), Assignment.annotator_id == _ME)
 _MY_ANNOTATION = select(Annotation).where(Annotation.episode_id == bindparam("ep"), Annotation.annotator_id == _ME)
 _NEEDS_LABELS = (Dataset.open_for_labelling.is_(True), Episode.human_labels < _TARGET, ~_LABELLED_BY_ME)
@@ -175,10 +179,8 @@ def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, d
     me = annotator.id
     _lock_annotator(s, me)
     a = s.get(Assignment, assignment_id, populate_existing=True)
-    if a is None:
-        raise NotFound(f"no assignment {assignment_id}")
-    if a.annotator_id != me:
-        raise Forbidden(f"assignment {assignment_id} belongs to another annotator")
+    if a is None or a.annotator_id != me:  # someone else's looks like a missing one: ids reveal nothing
+        raise NotFound(f"no assignment {assignment_id} for you")
     ep = _lock_episode(s, a.episode_id)
     # The clock is read once both locks are held: whoever held the episode before us has committed, so
     # "my lease is still live" and "others took my slot" cannot both be true.
@@ -205,6 +207,64 @@ def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, d
     ep.human_labels += 1
     s.flush()
     return ann, True
+
+
+@dataclass
+class ReviewResult:
+    changed: int
+    unchanged: int
+    slots_freed: int  # episodes reopened by this exclusion
+    slots_retaken: int  # by this restore
+
+
+def review(s: Session, ids: list[int], *, action: str, free_slot: bool, admin_id: int, reason: str,
+           target: int, now: dt.datetime | None = None) -> ReviewResult:
+    """Exclude or restore annotations. An exclusion frees the episode's slot (the queue offers the episode
+    again) unless free_slot is false; restoring a label whose slot was freed takes the slot back, and is
+    refused when that would put the episode over its target (counting live leases), with nothing changed.
+
+    Locks: the episodes (in id order), then the annotations; the queue takes annotator then episode and never
+    an annotation row, so neither can wait on the other in a cycle.
+    """
+    ids = sorted(set(ids))
+    want = action == "exclude"
+    ep_ids = sorted(set(s.scalars(select(Annotation.episode_id).where(Annotation.id.in_(ids)))))
+    eps = {e: _lock_episode(s, e) for e in ep_ids}
+    found = {a.id: a for a in s.scalars(select(Annotation).where(Annotation.id.in_(ids)).with_for_update()
+                                        .execution_options(populate_existing=True))}
+    missing = [i for i in ids if i not in found]
+    if missing:
+        raise NotFound(f"no annotations {missing[:10]}; nothing was changed")
+    now = now or utcnow()
+    todo = [a for a in found.values() if a.excluded != want]
+    if not want:
+        back: dict[int, int] = {}
+        for a in todo:
+            if a.slot_freed:
+                back[a.episode_id] = back.get(a.episode_id, 0) + 1
+        full = [e for e, n in back.items()
+                if eps[e].human_labels + s.scalar(_LIVE_ALL, {"ep": e, "now": now}) + n > target]
+        if full:
+            raise Conflict(f"episodes {full[:10]} were labelled again after the exclusion; restoring would put "
+                           f"them over {target} labels (exclude another of their labels first). Nothing was changed")
+    freed = retaken = 0
+    for a in todo:
+        ep = eps[a.episode_id]
+        if want:
+            a.excluded = True
+            if free_slot and a.source == "human":
+                a.slot_freed = True
+                ep.human_labels -= 1
+                freed += 1
+        else:
+            a.excluded = False
+            if a.slot_freed:
+                a.slot_freed = False
+                ep.human_labels += 1
+                retaken += 1
+        s.add(Review(annotation_id=a.id, admin_id=admin_id, action=action, reason=reason, created_at=now))
+    s.flush()
+    return ReviewResult(changed=len(todo), unchanged=len(ids) - len(todo), slots_freed=freed, slots_retaken=retaken)
 
 
 @dataclass

@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictBool
 
 from .export import ExportFilters
 
@@ -78,8 +78,8 @@ class NextTaskOut(BaseModel):
 class SubmitIn(Strict):
     instruction: str = Field("", max_length=100_000,
                              description="the command the robot carried out, as typed (may be empty with a flag)")
-    did_nothing: bool = False
-    cant_tell: bool = False
+    did_nothing: StrictBool = False
+    cant_tell: StrictBool = False
 
 
 class AnnotationOut(BaseModel):
@@ -103,10 +103,14 @@ class CrowdSessionIn(Strict):
     study: str = Field(min_length=1, max_length=200, description="the study key from the study link")
     worker_id: str = Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9_.:@-]+$")
     assignment_id: str | None = Field(None, max_length=200)
+    secret: str | None = Field(None, max_length=200,
+                               description="the secret this worker id got at its first visit (required after it)")
 
 
 class CrowdSessionOut(BaseModel):
     token: str
+    secret: str | None = Field(None, description="first visit only: keep it; later sessions of this worker id "
+                                                 "must send it")
     user: UserOut
     study: str
     platform: str
@@ -134,12 +138,12 @@ class DatasetIn(Strict):
 
 
 class DatasetPatch(Strict):
-    open_for_labelling: bool
+    open_for_labelling: StrictBool
 
 
 class IngestIn(Strict):
     folder: str = Field(min_length=1, max_length=500, description="folder of .mcap files, relative to the data dir")
-    procedural_labels: bool = False
+    procedural_labels: StrictBool = False
 
 
 class IngestOut(BaseModel):
@@ -149,7 +153,8 @@ class IngestOut(BaseModel):
     added: int
     already_present: int
     procedural_labels_added: int
-    problems: list[str]
+    problems: list[str] = Field(description="the first 50 files that were skipped, with the reason")
+    problems_total: int = Field(description="how many files were skipped in all")
 
 
 class AdminAnnotationOut(BaseModel):
@@ -178,12 +183,16 @@ class ReviewIn(Strict):
     action: Literal["exclude", "restore"]
     ids: list[Annotated[int, Field(ge=1, le=2**31 - 1)]] = Field(min_length=1, max_length=10_000)
     reason: str = Field(min_length=1, max_length=1000)
+    free_slot: StrictBool = Field(True, description="exclude: give the episode's slot back so that another "
+                                                    "annotator labels it (false: the episode keeps it)")
 
 
 class ReviewOut(BaseModel):
     action: str
     changed: int
     unchanged: int
+    slots_freed: int = Field(description="episodes offered to annotators again by this exclusion")
+    slots_retaken: int = Field(description="freed slots this restore took back")
 
 
 class ReviewRecord(BaseModel):
@@ -243,11 +252,16 @@ class AdminUserOut(UserOut):
     labels: int
 
 
+class RevokeOut(BaseModel):
+    revoked_tokens: int
+
+
 class StudyIn(Strict):
     name: str = Name
     platform: Literal["mturk", "prolific", "other"] = "prolific"
     dataset_id: int | None = Field(None, ge=1, le=2**31 - 1)
     episodes_per_worker: int = Field(10, ge=1, le=10_000)
+    max_participants: int = Field(100, ge=1, le=1_000_000, description="new worker ids beyond this are refused")
     completion_code: str | None = Field(None, min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_-]+$")
 
 
@@ -257,6 +271,8 @@ class StudyOut(BaseModel):
     platform: str
     dataset_id: int | None
     episodes_per_worker: int
+    max_participants: int
+    participants: int
     completion_code: str
     active: bool
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 from functools import lru_cache
 from pathlib import Path
 
@@ -35,6 +36,14 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535)
     public_url: str = Field("", description="base URL printed in sign-in links; default http://host:port")
     web_dir: Path = REPO_ROOT / "web"
+    # Sign-in tokens end after these; a crowd session is one sitting, a user link lasts a project's month.
+    user_token_days: float = Field(30.0, gt=0, le=3650)
+    crowd_token_hours: float = Field(24.0, gt=0, le=24 * 365)
+    # Crowd study links (docs/service.md): a new identity's first lease is short, and new sessions per client
+    # address are rate limited (per service process).
+    crowd_first_lease_seconds: float = Field(90.0, gt=0)
+    crowd_sessions_per_minute: float = Field(20.0, gt=0)
+    crowd_sessions_burst: int = Field(20, ge=1)
     migrate_on_start: bool = Field(False, description="upgrade the schema when the app starts (serve does it anyway)")
 
     @field_validator("nothing_phrases")
@@ -59,6 +68,14 @@ class Settings(BaseSettings):
     @property
     def cache_dir(self) -> Path:
         return self.data_dir / "cache"
+
+    @property
+    def user_token_lifetime(self) -> dt.timedelta:
+        return dt.timedelta(days=self.user_token_days)
+
+    @property
+    def crowd_token_lifetime(self) -> dt.timedelta:
+        return dt.timedelta(hours=self.crowd_token_hours)
 
     def base_url(self) -> str:
         if self.public_url:

@@ -2,19 +2,33 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
+import hmac
 import secrets
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from .models import PROCEDURAL_ANNOTATOR, ROLES, Annotator, Study, Token, utcnow
 
 TOKEN_PREFIX = "lorel_"
+SECRET_PREFIX = "crowd_"
+# The defaults of app.settings (user_token_days, crowd_token_hours), for callers without settings.
+USER_TOKEN_LIFETIME = dt.timedelta(days=30)
+CROWD_TOKEN_LIFETIME = dt.timedelta(hours=24)
 
 
 class UserError(ValueError):
     """Bad input about users (duplicate name, unknown role): shown to the caller as is."""
+
+
+class CrowdRefused(Exception):
+    """A study link visit that may not sign in: status code and a message for the worker."""
+
+    def __init__(self, status_code: int, message: str):
+        super().__init__(message)
+        self.status_code, self.message = status_code, message
 
 
 def hash_token(token: str) -> str:
@@ -26,16 +40,21 @@ def new_token() -> str:
     return TOKEN_PREFIX + secrets.token_urlsafe(32)
 
 
-def issue_token(s: Session, annotator: Annotator, note: str = "", study: Study | None = None) -> str:
+def issue_token(s: Session, annotator: Annotator, note: str = "", study: Study | None = None,
+                lifetime: dt.timedelta | None = None) -> str:
+    """A new token; it ends after `lifetime` (default: a crowd session's for a study, a user link's otherwise)."""
     token = new_token()
+    if lifetime is None:
+        lifetime = CROWD_TOKEN_LIFETIME if study is not None else USER_TOKEN_LIFETIME
+    now = utcnow()
     s.add(Token(annotator_id=annotator.id, token_hash=hash_token(token), note=note[:200],
-                study_id=study.id if study is not None else None))
+                study_id=study.id if study is not None else None, created_at=now, expires_at=now + lifetime))
     s.flush()
     return token
 
 
 def add_user(s: Session, name: str, role: str = "annotator", *, external_worker_id: str | None = None,
-             platform: str | None = None) -> tuple[Annotator, str]:
+             platform: str | None = None, lifetime: dt.timedelta | None = None) -> tuple[Annotator, str]:
     name = name.strip()
     if not name or len(name) > 200:
         raise UserError("a user name must have 1 to 200 characters")
@@ -50,15 +69,15 @@ def add_user(s: Session, name: str, role: str = "annotator", *, external_worker_
     a = Annotator(name=name, role=role, external_worker_id=external_worker_id, platform=platform)
     s.add(a)
     s.flush()
-    return a, issue_token(s, a, note="created")
+    return a, issue_token(s, a, note="created", lifetime=lifetime)
 
 
 def get_user(s: Session, name: str) -> Annotator | None:
     return s.scalar(select(Annotator).where(Annotator.name == name))
 
 
-def user_for_token(s: Session, token: str) -> tuple[Annotator, Study | None] | None:
-    """The token's user and, for a crowd session, its study; None for an unknown or revoked token."""
+def user_for_token(s: Session, token: str, now: dt.datetime | None = None) -> tuple[Annotator, Study | None] | None:
+    """The token's user and, for a crowd session, its study; None for an unknown, expired or revoked token."""
     if not token or len(token) > 200:
         return None
     row = s.execute(select(Annotator, Token).join(Token, Token.annotator_id == Annotator.id)
@@ -67,6 +86,8 @@ def user_for_token(s: Session, token: str) -> tuple[Annotator, Study | None] | N
         return None
     a, t = row
     if t.revoked_at is not None or not a.active:
+        return None
+    if t.expires_at is not None and t.expires_at <= (now or utcnow()):
         return None
     study = s.get(Study, t.study_id) if t.study_id is not None else None
     if study is not None and not study.active:
@@ -93,7 +114,7 @@ def revoke_tokens(s: Session, annotator: Annotator) -> int:
 
 
 def add_study(s: Session, name: str, platform: str, *, dataset_id: int | None, episodes_per_worker: int,
-              completion_code: str | None = None) -> tuple[Study, str]:
+              completion_code: str | None = None, max_participants: int = 100) -> tuple[Study, str]:
     name = name.strip()
     if not name or len(name) > 100:
         raise UserError("a study name must have 1 to 100 characters")
@@ -101,7 +122,7 @@ def add_study(s: Session, name: str, platform: str, *, dataset_id: int | None, e
         raise UserError(f"a study named {name!r} already exists")
     key = "study_" + secrets.token_urlsafe(16)
     st = Study(name=name, platform=platform, key_hash=hash_token(key), dataset_id=dataset_id,
-               episodes_per_worker=episodes_per_worker,
+               episodes_per_worker=episodes_per_worker, max_participants=max_participants,
                completion_code=completion_code or secrets.token_hex(4).upper())
     s.add(st)
     s.flush()
@@ -115,13 +136,45 @@ def study_for_key(s: Session, key: str) -> Study | None:
     return st if st is not None and st.active else None
 
 
-def crowd_annotator(s: Session, study: Study, worker_id: str) -> Annotator:
-    """The annotator of one platform worker, made on first visit; the same worker id is the same person."""
+def _secret_ok(given: str | None, stored: str) -> bool:
+    return bool(given) and len(given) <= 200 and hmac.compare_digest(hash_token(given), stored)
+
+
+def study_participants(s: Session, study: Study) -> int:
+    """Workers who have signed in to the study (one crowd session token each at least)."""
+    return s.scalar(select(func.count(func.distinct(Token.annotator_id))).where(Token.study_id == study.id)) or 0
+
+
+def crowd_annotator(s: Session, study: Study, worker_id: str, secret: str | None) -> tuple[Annotator, str | None]:
+    """The annotator of one platform worker and, at the first visit, the secret that binds later sessions to it.
+
+    A worker id alone signs in only once: the browser of that first visit keeps the secret, and every later
+    session of that id must show it (an admin's reset clears it). New ids beyond the study's participant cap
+    are refused. The study row is locked first so that two first visits cannot both take the last place.
+    """
+    s.execute(select(Study.id).where(Study.id == study.id).with_for_update())
     a = s.scalar(select(Annotator).where(Annotator.platform == study.platform,
                                          Annotator.external_worker_id == worker_id))
+    joined = a is not None and s.scalar(select(Token.id).where(Token.study_id == study.id,
+                                                               Token.annotator_id == a.id).limit(1)) is not None
+    if not joined and study_participants(s, study) >= study.max_participants:
+        raise CrowdRefused(403, "this study has all the participants it needs; thank you for your interest")
+    if a is not None and a.crowd_secret_hash is not None:
+        if not _secret_ok(secret, a.crowd_secret_hash):
+            raise CrowdRefused(401, "this worker ID has already started in another browser; continue there "
+                                    "(or ask the researcher to reset your session)")
+        return a, None
     if a is None:
         a = Annotator(name=f"{study.platform}:{worker_id}", role="annotator", external_worker_id=worker_id,
                       platform=study.platform, study_id=study.id)
         s.add(a)
-        s.flush()
-    return a
+    new_secret = SECRET_PREFIX + secrets.token_urlsafe(32)
+    a.crowd_secret_hash = hash_token(new_secret)
+    s.flush()
+    return a, new_secret
+
+
+def reset_crowd_secret(s: Session, annotator: Annotator) -> int:
+    """Forget a crowd worker's browser binding and end its sessions: the next visit of the id starts afresh."""
+    annotator.crowd_secret_hash = None
+    return revoke_tokens(s, annotator)

@@ -43,15 +43,7 @@ async function signIn() {
   if (crowd.study) {
     if (!crowd.worker) throw new ApiError(400, "this study link lacks a worker id");
     if (crowd.assignment === "ASSIGNMENT_ID_NOT_AVAILABLE") { show("preview"); return false; }
-    const key = `lorel.crowd.${crowd.study}.${crowd.worker}`;
-    let token = sessionStorage.getItem(key);
-    if (!token) {
-      const s = await api(null, "POST", "/api/crowd/session",
-        { study: crowd.study, worker_id: crowd.worker, assignment_id: crowd.assignment || null });
-      token = s.token;
-      sessionStorage.setItem(key, token);
-    }
-    state.token = token;
+    state.token = await crowdSession(false);
   } else {
     state.token = takeTokenFromUrl();
   }
@@ -59,14 +51,34 @@ async function signIn() {
   try {
     state.me = await api(state.token, "GET", "/api/me");
   } catch (e) {
-    if (e.status === 401) { clearToken(); show("signin"); toast(e.message, "error"); return false; }
-    throw e;
+    if (e.status !== 401) throw e;
+    if (crowd.study) {  // the session ended (expired): one new one, with this browser's secret
+      state.token = await crowdSession(true);
+      state.me = await api(state.token, "GET", "/api/me");
+    } else { clearToken(); show("signin"); toast(e.message, "error"); return false; }
   }
   state.maxChars = state.me.max_instruction_chars;
   $("#instruction").maxLength = state.maxChars;
   $("#who").textContent = `signed in as ${state.me.user.name}`;
   showProgress(state.me.progress);
   return true;
+}
+
+// A worker id signs in without a secret only once: the first visit's answer carries a secret that this browser
+// keeps (localStorage, across sessions) and shows at every later sign-in of that id.
+async function crowdSession(renew) {
+  const key = `lorel.crowd.${crowd.study}.${crowd.worker}`;
+  const secretKey = `lorel.crowd.secret.${crowd.worker}`;
+  let token = renew ? null : sessionStorage.getItem(key);
+  if (!token) {
+    const s = await api(null, "POST", "/api/crowd/session",
+      { study: crowd.study, worker_id: crowd.worker, assignment_id: crowd.assignment || null,
+        secret: localStorage.getItem(secretKey) });
+    if (s.secret) localStorage.setItem(secretKey, s.secret);
+    token = s.token;
+    sessionStorage.setItem(key, token);
+  }
+  return token;
 }
 
 async function nextTask() {

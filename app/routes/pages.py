@@ -7,26 +7,30 @@ from fastapi.responses import FileResponse, RedirectResponse
 
 router = APIRouter(include_in_schema=False)
 
+_CSP = ("default-src 'self'; img-src 'self' blob: data:; style-src 'self'; script-src 'self'; connect-src 'self'; "
+        "form-action *; frame-ancestors {}")
 # Pages carry no secrets; the token lives in the URL fragment / sessionStorage and goes out as a header.
 PAGE_HEADERS = {
     "Cache-Control": "no-cache",
-    "Content-Security-Policy": "default-src 'self'; img-src 'self' blob: data:; style-src 'self'; "
-                               "script-src 'self'; connect-src 'self'; form-action *; frame-ancestors *",
+    # Crowd platforms (an MTurk ExternalQuestion) show the annotator page in a frame.
+    "Content-Security-Policy": _CSP.format("*"),
     "X-Content-Type-Options": "nosniff",
     "Referrer-Policy": "no-referrer",
 }
+# The admin page acts on an admin's token: no other site may frame it (clickjacking).
+ADMIN_HEADERS = {**PAGE_HEADERS, "Content-Security-Policy": _CSP.format("'none'"), "X-Frame-Options": "DENY"}
 
 
-@router.get("/")
+@router.api_route("/", methods=["GET", "HEAD"])
 def root():
     return RedirectResponse("/annotate")
 
 
-@router.get("/annotate")
+@router.api_route("/annotate", methods=["GET", "HEAD"])
 def annotate_page(request: Request):
     return FileResponse(request.app.state.settings.web_dir / "annotate.html", headers=PAGE_HEADERS)
 
 
-@router.get("/admin")
+@router.api_route("/admin", methods=["GET", "HEAD"])
 def admin_page(request: Request):
-    return FileResponse(request.app.state.settings.web_dir / "admin.html", headers=PAGE_HEADERS)
+    return FileResponse(request.app.state.settings.web_dir / "admin.html", headers=ADMIN_HEADERS)

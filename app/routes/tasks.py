@@ -22,14 +22,19 @@ def next_task(caller: CallerDep, store: StoreDep, settings: SettingsDep,
     """Lease the next episode that still needs labels (or return the live lease this annotator holds)."""
     body = body or NextTaskIn()
     study = caller.study
-    dataset_id = study.dataset_id if study is not None and study.dataset_id else body.dataset_id
+    # A crowd session works on its study's dataset (all open ones when the study names none), whatever it asks.
+    dataset_id = study.dataset_id if study is not None else body.dataset_id
     target = settings.annotations_per_episode
+    lease = settings.lease_seconds
     with store.writing() as s:
         prog = queue.progress(s, caller.user, target=target, dataset_id=dataset_id, study=study)
         if prog.goal is not None and prog.done >= prog.goal:
             return NextTaskOut(task=None, progress=progress_out(prog),
                                message="You have labelled all the episodes this study asks for.")
-        task = queue.next_task(s, caller.user, target=target, lease_seconds=settings.lease_seconds,
+        if study is not None and prog.done == 0:
+            # An identity that has not submitted yet may be invented: it holds one episode, briefly.
+            lease = min(lease, settings.crowd_first_lease_seconds)
+        task = queue.next_task(s, caller.user, target=target, lease_seconds=lease,
                                dataset_id=dataset_id, study=study,
                                external_assignment_id=body.external_assignment_id)
         if task is None:

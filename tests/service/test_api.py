@@ -118,8 +118,12 @@ def test_bad_input_is_refused_and_changes_nothing(client, seeded, tmp_path):
         (sub, h, {"json": {"instruction": "ok", "admin": True}}, 422, "extra"),
         (sub, h, {"content": b'{"instruction": "open', "headers": {"content-type": "application/json"}}, 422, "JSON"),
         (sub, h, {"json": {"instruction": "x" * 70_000}}, 413, "Too Large"),
-        (sub, other, {"json": {"instruction": "not mine"}}, 403, "another annotator"),
-        ("/api/assignments/424242/submit", h, {"json": {"instruction": "hi"}}, 404, "no assignment"),
+        # Someone else's assignment answers exactly as a missing one (issue 12 item 11).
+        (sub, other, {"json": {"instruction": "not mine"}}, 404, f"no assignment {task['assignment_id']} for you"),
+        ("/api/assignments/424242/submit", h, {"json": {"instruction": "hi"}}, 404, "no assignment 424242 for you"),
+        (sub, h, {"json": {"instruction": "", "did_nothing": "yes"}}, 422, "valid boolean"),
+        (sub, h, {"json": {"instruction": "", "cant_tell": 1}}, 422, "valid boolean"),
+        (sub, h, {"json": {"instruction": "", "did_nothing": "true"}}, 422, "valid boolean"),
         ("/api/assignments/abc/submit", h, {"json": {"instruction": "hi"}}, 422, "integer"),
         ("/api/assignments/0/submit", h, {"json": {"instruction": "hi"}}, 422, "greater than"),
         ("/api/admin/datasets/1/ingest", admin, {"json": {"folder": "../.."}}, 422, ".."),
@@ -135,6 +139,8 @@ def test_bad_input_is_refused_and_changes_nothing(client, seeded, tmp_path):
         ("/api/admin/annotations/review", admin, {"json": {"action": "exclude", "ids": [1], "reason": ""}}, 422,
          "reason"),
         ("/api/admin/users", admin, {"json": {"name": "<b>x</b>"}}, 422, "pattern"),
+        ("/api/admin/annotations/review", admin,
+         {"json": {"action": "exclude", "ids": [1], "reason": "x", "free_slot": "no"}}, 422, "valid boolean"),
     ]
     for url, headers, kw, status, msg in cases:
         kw = dict(kw)
@@ -178,9 +184,14 @@ def test_crowd_study_sign_in_and_completion_code(client, seeded):
                                 "completion_code": "LOREL-OK"}
     r = client.post("/api/tasks/next", headers=bearer(tok)).json()
     assert r["task"] is None and r["progress"]["completion_code"] == "LOREL-OK"
-    # The same worker coming back is the same annotator; an unknown study is refused.
-    s2 = client.post("/api/crowd/session", json={"study": key, "worker_id": "A1B2C3"}).json()
-    assert s2["user"]["id"] == s1.json()["user"]["id"]
+    # The same worker coming back (with the secret of the first visit) is the same annotator; without the
+    # secret the worker id alone does not sign in; an unknown study is refused.
+    secret = s1.json()["secret"]
+    assert secret.startswith("crowd_")
+    s2 = client.post("/api/crowd/session", json={"study": key, "worker_id": "A1B2C3", "secret": secret}).json()
+    assert s2["user"]["id"] == s1.json()["user"]["id"] and s2["secret"] is None
+    r = client.post("/api/crowd/session", json={"study": key, "worker_id": "A1B2C3"})
+    assert r.status_code == 401 and "another browser" in r.json()["detail"]
     assert client.post("/api/crowd/session", json={"study": "study_nope", "worker_id": "W"}).status_code == 401
     assert client.post("/api/crowd/session", json={"study": key, "worker_id": "../../x"}).status_code == 422
     with seeded.store.read() as s:
@@ -220,7 +231,7 @@ def test_admin_filters_review_and_stats(client, seeded):
     ids += client.get("/api/admin/annotations/ids", headers=admin, params={"flag": "did_nothing"}).json()
     r = client.post("/api/admin/annotations/review", headers=admin,
                     json={"action": "exclude", "ids": ids, "reason": "robot did nothing"})
-    assert r.json() == {"action": "exclude", "changed": 2, "unchanged": 0}
+    assert r.json() == {"action": "exclude", "changed": 2, "unchanged": 0, "slots_freed": 2, "slots_retaken": 0}
     assert texts(excluded="exclude") == ["", "Open the drawer.", "open drawer", "open the drawer"]
     assert texts(excluded="only") == ["", "nothing happened"]
     hist = client.get(f"/api/admin/annotations/{ids[0]}/reviews", headers=admin).json()

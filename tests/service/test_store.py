@@ -206,7 +206,7 @@ def test_submit_rules(seeded):
                              ("bad\x00byte", {}, "control")]:
         with store.writing() as s, pytest.raises(queue.Invalid, match=msg):
             queue.submit(s, a, t.assignment.id, text, target=2, max_chars=1000, **flags)
-    with store.writing() as s, pytest.raises(queue.Forbidden):
+    with store.writing() as s, pytest.raises(queue.NotFound, match="no assignment"):
         queue.submit(s, b, t.assignment.id, "not mine", target=2, max_chars=1000)
     with store.writing() as s, pytest.raises(queue.NotFound):
         queue.submit(s, a, 999_999, "nope", target=2, max_chars=1000)

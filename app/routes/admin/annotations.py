@@ -8,9 +8,10 @@ from typing import Annotated, Literal
 from fastapi import Depends, HTTPException, Query
 from sqlalchemy import func, select
 
+from ... import queue
 from ...deps import AdminDep, SettingsDep, StoreDep
-from ...export import matches_nothing, nothing_clause
-from ...models import Annotation, Annotator, Episode, Review, utcnow
+from ...textnorm import matches_nothing, nothing_clause
+from ...models import Annotation, Annotator, Episode, Review
 from ...schemas import AdminAnnotationOut, AnnotationPage, ReviewIn, ReviewOut, ReviewRecord
 from .base import ERRORS, Id, OptId, admin_router
 
@@ -95,24 +96,16 @@ def annotation_ids(f: FilterDep, _: AdminDep, store: StoreDep, settings: Setting
 
 
 @router.post("/annotations/review", response_model=ReviewOut, responses=ERRORS)
-def review(body: ReviewIn, caller: AdminDep, store: StoreDep) -> ReviewOut:
-    """Exclude or restore annotations, with a reason; every change is kept in the reviews table."""
-    ids = sorted(set(body.ids))
-    want = body.action == "exclude"
+def review(body: ReviewIn, caller: AdminDep, store: StoreDep, settings: SettingsDep) -> ReviewOut:
+    """Exclude or restore annotations, with a reason; every change is kept in the reviews table.
+
+    An exclusion gives the episode's slot back, so the queue offers it to another annotator, unless
+    `free_slot` is false (the label was bad, but the episode has had its share of work)."""
     with store.writing() as s:
-        found = {a.id: a for a in s.scalars(select(Annotation).where(Annotation.id.in_(ids)).with_for_update())}
-        missing = [i for i in ids if i not in found]
-        if missing:
-            raise HTTPException(404, f"no annotations {missing[:10]}; nothing was changed")
-        changed = 0
-        now = utcnow()
-        for a in found.values():
-            if a.excluded != want:
-                a.excluded = want
-                s.add(Review(annotation_id=a.id, admin_id=caller.user.id, action=body.action, reason=body.reason,
-                             created_at=now))
-                changed += 1
-    return ReviewOut(action=body.action, changed=changed, unchanged=len(ids) - changed)
+        r = queue.review(s, body.ids, action=body.action, free_slot=body.free_slot, admin_id=caller.user.id,
+                         reason=body.reason, target=settings.annotations_per_episode)
+    return ReviewOut(action=body.action, changed=r.changed, unchanged=r.unchanged, slots_freed=r.slots_freed,
+                     slots_retaken=r.slots_retaken)
 
 
 @router.get("/annotations/{annotation_id}/reviews", response_model=list[ReviewRecord], responses=ERRORS)

@@ -16,6 +16,7 @@ from ...schemas import DatasetIn, DatasetOut, DatasetPatch, IngestIn, IngestOut
 from .base import ERRORS, Id, admin_router
 
 router = admin_router()
+PROBLEMS_SHOWN = 50  # a folder of 100,000 bad files must not make a 20 MB answer; `lorel ingest` lists them all
 
 
 def _dataset_out(s, ds: Dataset, target: int) -> DatasetOut:
@@ -84,6 +85,7 @@ def ingest(dataset_id: Id, body: IngestIn, _: AdminDep, store: StoreDep, setting
     except IngestError as exc:
         raise HTTPException(422, str(exc)) from exc
     data_root = str(settings.data_dir.resolve())
-    return IngestOut(**{**rep.as_dict(), "problems": [p.replace(data_root, "<data>") for p in rep.problems]})
+    shown = [p.replace(data_root, "<data>") for p in rep.problems[:PROBLEMS_SHOWN]]
+    return IngestOut(**{**rep.as_dict(), "problems": shown, "problems_total": len(rep.problems)})
 
 
