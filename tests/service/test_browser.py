@@ -237,5 +237,17 @@ def test_crowd_worker_gets_a_completion_code(live, browser, output_dir):
     users = httpx.get(f"{srv.url}/api/admin/users", headers=bearer(sd.admin_token)).json()
     worker = next(u for u in users if u["external_worker_id"] == "AWORKER7")
     assert (worker["platform"], worker["labels"]) == ("mturk", 2)
+    # A new tab of the same browser signs in again with the secret it kept; another browser with the same
+    # worker id (someone who knows it) is refused.
+    tab = ctx.new_page()
+    tab.goto(f"{srv.url}/annotate?{q}&assignmentId=ASG9")
+    tab.wait_for_selector("#done:not(.hidden)")
+    assert tab.inner_text("#done-code") == "THANKS42"
+    other = browser.new_context(bypass_csp=True).new_page()
+    other.goto(f"{srv.url}/annotate?{q}&assignmentId=ASG9")
+    other.wait_for_selector("#toast")
+    other.wait_for_function("document.querySelector('#toast').textContent.includes('another browser')")
+    assert other.locator("#views canvas").count() == 0
+    other.context.close()
     assert not errors, errors
     ctx.close()

@@ -100,26 +100,42 @@ def test_serve_no_upgrade_refuses_an_empty_database(tmp_path):
     assert p.returncode == 2 and "no lorel schema" in p.stderr and "lorel db upgrade" in p.stderr
 
 
-def test_serve_demo_on_a_fresh_data_dir(tmp_path):
-    """What README's first command does: upgrade, simulate + ingest a small dataset, print links, serve."""
-    port = free_port()
+def _start_demo(tmp_path, port):
+    """`lorel serve --demo` as a process; returns it with the sign-in links it printed."""
     env = {**os.environ, "LOREL_DATA_DIR": str(tmp_path / "data"), "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
     env.pop("LOREL_DATABASE_URL", None)
     proc = subprocess.Popen([LOREL, "serve", "--demo", "--demo-episodes", "6",
                              "--port", str(port), "--log-level", "warning"],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
     lines: list[str] = []
+    deadline = time.time() + 300
+    links = {}
+    while "admin" not in links:
+        assert time.time() < deadline, "no sign-in links printed:\n" + "".join(lines)
+        line = proc.stdout.readline()
+        assert line or proc.poll() is None, "serve exited:\n" + "".join(lines)
+        lines.append(line)
+        m = re.search(r"(annotator|admin) sign-in:\s+(\S+)", line)
+        if m:
+            links[m.group(1)] = m.group(2)
+    return proc, links
+
+
+def _stop(proc):
+    proc.send_signal(signal.SIGINT)
     try:
-        deadline = time.time() + 300
-        links = {}
-        while "admin" not in links:
-            assert time.time() < deadline, "no sign-in links printed:\n" + "".join(lines)
-            line = proc.stdout.readline()
-            assert line or proc.poll() is None, "serve exited:\n" + "".join(lines)
-            lines.append(line)
-            m = re.search(r"(annotator|admin) sign-in:\s+(\S+)", line)
-            if m:
-                links[m.group(1)] = m.group(2)
+        proc.wait(30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def test_serve_demo_on_a_fresh_data_dir(tmp_path):
+    """What README's first command does: upgrade, simulate + ingest a small dataset, print links, serve;
+    a restart prints the same links (the demo reuses its tokens instead of minting new ones)."""
+    port = free_port()
+    proc, links = _start_demo(tmp_path, port)
+    try:
         ann = links["annotator"].split("#token=")[1]
         adm = links["admin"].split("#token=")[1]
         assert links["annotator"].startswith(f"http://127.0.0.1:{port}/annotate#token=")
@@ -140,9 +156,99 @@ def test_serve_demo_on_a_fresh_data_dir(tmp_path):
         assert (tmp_path / "data" / "lorel.db").is_file()
         assert len(list((tmp_path / "data" / "episodes" / "demo").glob("*.mcap"))) == 6
     finally:
-        proc.send_signal(signal.SIGINT)
+        _stop(proc)
+    saved = tmp_path / "data" / "demo-tokens.json"
+    assert saved.stat().st_mode & 0o077 == 0  # the owner's only
+    proc, again = _start_demo(tmp_path, port)
+    try:
+        assert again == links
+    finally:
+        _stop(proc)
+    from app.db import Store
+    from app.models import Token
+    from app.settings import Settings
+    from sqlalchemy import func, select
+
+    st = Store(Settings(data_dir=tmp_path / "data"))
+    with st.read() as s:
+        assert s.scalar(select(func.count(Token.id))) == 2  # no new token at the second start
+    st.dispose()
+
+
+def test_ingest_on_a_data_dir_without_a_schema_leaves_nothing_behind(capsys, tmp_path, small_episode_dir):
+    fresh = tmp_path / "fresh"
+    rc, _, err = run(capsys, "ingest", str(small_episode_dir), "--data-dir", str(fresh))
+    assert rc == 2 and "does not exist" in err and "lorel db upgrade" in err
+    assert not fresh.exists()
+    fresh.mkdir()
+    rc, _, err = run(capsys, "users", "add", "x", "--data-dir", str(fresh))
+    assert rc == 2 and not (fresh / "lorel.db").exists()
+
+
+def _wait_serving(base: str, proc, lines: list[str] | None = None, timeout: float = 120) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        assert proc.poll() is None, f"serve exited with {proc.returncode}"
         try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+            if httpx.get(f"{base}/annotate", timeout=2).status_code == 200:
+                return
+        except httpx.HTTPError:
+            time.sleep(0.2)
+    raise AssertionError("the service did not answer")
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"  # a zombie has ended; only its exit status waits to be collected
+
+
+def test_serve_workers_end_with_their_parent_and_a_taken_port_is_named(tmp_path):
+    from app.db import upgrade
+
+    data = tmp_path / "data"
+    upgrade(f"sqlite:///{data / 'lorel.db'}")
+    port = free_port()
+    env = {**os.environ, "LOREL_DATA_DIR": str(data), "OMP_NUM_THREADS": "1"}
+    env.pop("LOREL_DATABASE_URL", None)
+    cmd = [LOREL, "serve", "--workers", "2", "--port", str(port), "--log-level", "warning"]
+    procs = []
+    try:
+        parent = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                  start_new_session=True)
+        procs.append(parent)
+        _wait_serving(f"http://127.0.0.1:{port}", parent)
+        # A second service on the same port says so, in one line, before doing anything else.
+        taken = subprocess.run([LOREL, "serve", "--port", str(port)], env=env, capture_output=True, text=True,
+                               timeout=60)
+        assert taken.returncode == 2 and f"port {port} on 127.0.0.1 is already in use" in taken.stderr
+        assert "Traceback" not in taken.stderr
+        workers = [c for c in _children(parent.pid) if "python" in Path(f"/proc/{c}/cmdline").read_text()]
+        assert len(workers) >= 2, workers
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+        deadline = time.time() + 30
+        while any(_alive(w) for w in workers) and time.time() < deadline:
+            time.sleep(0.2)
+        assert not any(_alive(w) for w in workers), "workers outlived their parent"
+        # The port is free again: the next start serves.
+        again = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                 start_new_session=True)
+        procs.append(again)
+        _wait_serving(f"http://127.0.0.1:{port}", again)
+    finally:
+        for p in procs:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait()

@@ -232,12 +232,12 @@ def test_tokens_expire_and_can_be_revoked(client, seeded):
 # --- smaller -------------------------------------------------------------------------------------------------
 
 def test_ingest_problems_are_capped_with_a_count(client, seeded):
-    folder = seeded.store.settings.data_dir / "junk"
+    folder = seeded.store.settings.data_dir / "episodes" / "junk"  # under the episodes root
     folder.mkdir(parents=True)
     for i in range(60):
         (folder / f"bad_{i:03d}.mcap").write_bytes(b"not an mcap file")
     r = client.post(f"/api/admin/datasets/{seeded.dataset_id}/ingest", headers=bearer(seeded.admin_token),
-                    json={"folder": "junk"})
+                    json={"folder": "episodes/junk"})
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["problems_total"] == 60 and len(body["problems"]) == 50 and body["added"] == 0
