@@ -7,6 +7,11 @@ twice on an episode, every acknowledged label stored).
 
     .venv/bin/python benchmarks/load_service.py --annotators 50 --seconds 20
     .venv/bin/python benchmarks/load_service.py --backend sqlite --seconds 10
+    .venv/bin/python benchmarks/load_service.py --capacity 100,300,1000 --think 10 --seconds 30
+
+Capacity mode: annotators who think (10 s a label by default) rather than hammer: how many one instance
+serves with p99 under 100 ms for next, frames and submit, and the server's CPU per label (the service
+process and, on PostgreSQL, the database's backends and writers), from /proc.
 
 Episodes: a few simulated episodes (collected once into --episode-cache) are ingested into several
 datasets, so there is more work than the annotators can finish in the time given.
@@ -41,18 +46,30 @@ def free_port() -> int:
 
 
 def prepare(url: str, data_dir: Path, episodes: Path, datasets: int, annotators: int) -> list[str]:
+    from sqlalchemy import insert, select
+
     from app.db import Store, upgrade
     from app.ingest import ingest_folder
+    from app.models import Dataset, Episode
     from app.settings import Settings
     from app.users import add_user
 
     upgrade(url)
     store = Store(Settings(database_url=url, data_dir=data_dir))
     try:
-        for k in range(datasets):
-            ingest_folder(store, episodes, dataset=f"bench{k:03d}", progress=False)
+        first = ingest_folder(store, episodes, dataset="bench000", progress=False)
+        # More work than the annotators can finish: copies of the first dataset's rows (the same files), made in
+        # SQL because ingesting the folder again would only hash the same files again.
+        cols = [c for c in Episode.__table__.columns if c.name not in ("id", "dataset_id")]
         with store.writing() as s:
-            return [add_user(s, f"bench{i:03d}")[1] for i in range(annotators)]
+            for k in range(1, datasets):
+                ds = Dataset(name=f"bench{k:03d}", description="")
+                s.add(ds)
+                s.flush()
+                rows = select(ds.id, *cols).where(Episode.dataset_id == first.dataset_id)
+                s.execute(insert(Episode).from_select(["dataset_id", *[c.name for c in cols]], rows))
+        with store.writing() as s:
+            return [add_user(s, f"bench{i:04d}")[1] for i in range(annotators)]
     finally:
         store.dispose()
 
@@ -74,7 +91,8 @@ def integrity(url: str, acked: set[int]) -> dict:
             ids = set(c.execute(select(Annotation.id)).scalars())
             drift = c.execute(select(func.count()).select_from(Episode).where(
                 Episode.human_labels != select(func.count(Annotation.id))
-                .where(Annotation.episode_id == Episode.id).scalar_subquery())).scalar()
+                .where(Annotation.episode_id == Episode.id, Annotation.source == "human",
+                       Annotation.slot_freed.is_(False)).scalar_subquery())).scalar()
     finally:
         eng.dispose()
     return {"labels": len(ids), "max_per_episode": max(per_ep.values(), default=0), "duplicate_pairs": pairs,
@@ -147,6 +165,178 @@ async def drive(base: str, tokens: list[str], seconds: float) -> tuple[dict, Cou
         await asyncio.gather(*(annotator(client, t, deadline, lat, codes, acked, lock) for t in tokens))
         elapsed = time.perf_counter() - t0
     return lat, codes, acked, elapsed
+
+
+# --- capacity: annotators who think ----------------------------------------------------------------------------
+
+def cpu_seconds(pids: list[int]) -> float:
+    """utime + stime of these processes (seconds); ended ones count 0."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        total += int(fields[11]) + int(fields[12])
+    return total / tick
+
+
+def process_tree(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        try:
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+        except FileNotFoundError:
+            pass
+    return out
+
+
+def postgres_pids(database: str) -> list[int]:
+    """This database's backends, and the server's WAL writer, checkpointer and background writer (shared with
+    other databases on the server, so their CPU is an upper bound of ours)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if cmd.startswith("postgres:") and (f" {database} " in cmd or any(
+                k in cmd for k in ("walwriter", "checkpointer", "background writer"))):
+            out.append(int(d.name))
+    return out
+
+
+async def thinker(client, token: str, think: float, start: float, until: float, t_measure: float, lat: dict,
+                  codes: Counter, acked: set, rng) -> None:
+    """One annotator: next episode, its frames, `think` seconds watching and typing, submit; again."""
+    import httpx
+
+    h = {"Authorization": f"Bearer {token}"}
+    await asyncio.sleep(max(0.0, start - time.perf_counter()))
+    n = 0
+
+    async def timed(name, coro):
+        t0 = time.perf_counter()
+        r = await coro
+        if t0 >= t_measure:
+            lat[name].append(time.perf_counter() - t0)
+            codes[(name, r.status_code)] += 1
+        return r
+
+    while time.perf_counter() < until:
+        try:
+            r = await timed("next", client.post("/api/tasks/next", headers=h))
+            task = r.json().get("task") if r.status_code == 200 else None
+            if task is None:
+                await asyncio.sleep(think)
+                continue
+            await timed("frames", client.get(task["episode"]["frames_url"], headers=h))
+            await asyncio.sleep(think * rng.uniform(0.5, 1.5))
+            n += 1
+            r = await timed("submit", client.post(f"/api/assignments/{task['assignment_id']}/submit", headers=h,
+                                                  json={"instruction": f"label {n} by {token[-6:]}"}))
+            if r.status_code in (200, 201):
+                acked.add(r.json()["annotation"]["id"])
+        except httpx.HTTPError as exc:
+            codes[("transport", type(exc).__name__)] += 1
+            await asyncio.sleep(1)
+
+
+async def capacity_step(base: str, tokens: list[str], think: float, seconds: float, cpu_pids, acked: set) -> dict:
+    """len(tokens) annotators, started evenly over one think time; measured after that ramp, for `seconds`."""
+    import random
+
+    import httpx
+
+    lat: dict[str, list[float]] = defaultdict(list)
+    codes: Counter = Counter()
+    rng = random.Random(len(tokens))
+    limits = httpx.Limits(max_connections=len(tokens), max_keepalive_connections=len(tokens))
+    async with httpx.AsyncClient(base_url=base, limits=limits, timeout=60) as client:
+        t0 = time.perf_counter()
+        t_measure, until = t0 + think, t0 + think + seconds
+        starts = [t0 + think * i / len(tokens) for i in range(len(tokens))]
+        tasks = [asyncio.create_task(thinker(client, t, think, st, until, t_measure, lat, codes, acked, rng))
+                 for t, st in zip(tokens, starts)]
+        await asyncio.sleep(max(0.0, t_measure - time.perf_counter()))
+        cpu0, load0 = cpu_seconds(cpu_pids()), os.getloadavg()[0]
+        labels0 = sum(n for (e, c), n in codes.items() if e == "submit" and c in (200, 201))
+        await asyncio.sleep(max(0.0, until - time.perf_counter()))
+        cpu1 = cpu_seconds(cpu_pids())
+        labels = sum(n for (e, c), n in codes.items() if e == "submit" and c in (200, 201)) - labels0
+        await asyncio.gather(*tasks)
+    return {"annotators": len(tokens), "lat": lat, "codes": codes, "seconds": seconds, "labels": labels,
+            "cpu_s": cpu1 - cpu0, "load": (load0 + os.getloadavg()[0]) / 2}
+
+
+def run_capacity(name: str, url: str, args, episodes: Path, work: Path, database: str | None) -> list[dict]:
+    levels = sorted(args.capacity)
+    data_dir = work / f"data-{name}"
+    data_dir.mkdir()
+    cache = work / "shared-cache"
+    cache.mkdir(exist_ok=True)
+    (data_dir / "cache").symlink_to(cache)
+    t0 = time.perf_counter()
+    tokens = prepare(url, data_dir, episodes, args.datasets, max(levels))
+    print(f"[{name}] prepared {args.datasets} datasets x {len(list(episodes.glob('*.mcap')))} episodes, "
+          f"{len(tokens)} annotators in {time.perf_counter() - t0:.1f}s", flush=True)
+    port = free_port()
+    proc = start_server(url, data_dir, port, args.workers)
+    base = f"http://127.0.0.1:{port}"
+
+    def pids():
+        return process_tree(proc.pid) + (postgres_pids(database) if database else [])
+
+    steps, acked = [], set()
+    used = 0
+    try:
+        for n in levels:
+            # Each level brings annotators who have not labelled yet, so no one runs out of episodes to label.
+            group = tokens[used:used + n] if used + n <= len(tokens) else tokens[:n]
+            used += n
+            r = asyncio.run(capacity_step(base, group, args.think, args.seconds, pids, acked))
+            p99 = {ep: pct(r["lat"][ep], .99) for ep in ENDPOINTS}
+            per_label = 1000 * r["cpu_s"] / max(1, r["labels"])
+            print(f"[{name}] {n:>5} annotators: {r['labels']:>5} labels in {r['seconds']:.0f}s, p99 ms "
+                  + " ".join(f"{ep} {p99[ep]:.0f}" for ep in ENDPOINTS)
+                  + f", server CPU {per_label:.1f} ms/label, load avg {r['load']:.1f}", flush=True)
+            steps.append({**r, "p99": p99, "cpu_ms_per_label": per_label})
+    finally:
+        stop_server(proc)
+    check = integrity(url, acked)
+    for st in steps:
+        st["check"] = check
+    return steps
+
+
+def report_capacity(results: dict[str, list[dict]], args) -> None:
+    print(f"\ncapacity: annotators with {args.think:.0f} s think time a label, {args.seconds:.0f} s measured per "
+          f"level after a {args.think:.0f} s ramp, {args.workers} service worker(s), loopback, "
+          f"{os.cpu_count()} CPU cores; goal p99 < {args.p99_ms:.0f} ms for next, frames and submit\n")
+    print(f"{'backend':<11}{'annot.':>7}{'labels/s':>9}{'next p99':>9}{'frames':>8}{'submit':>8}"
+          f"{'CPU ms/label':>13}{'load avg':>9}  errors")
+    for name, steps in results.items():
+        best = 0
+        for st in steps:
+            ok = all(st["p99"][ep] < args.p99_ms for ep in ENDPOINTS)
+            errs = {f"{e}:{c}": n for (e, c), n in st["codes"].items() if c not in (200, 201)}
+            if ok and not errs:
+                best = max(best, st["annotators"])
+            print(f"{name:<11}{st['annotators']:>7}{st['labels'] / st['seconds']:>9.1f}"
+                  f"{st['p99']['next']:>9.1f}{st['p99']['frames']:>8.1f}{st['p99']['submit']:>8.1f}"
+                  f"{st['cpu_ms_per_label']:>13.1f}{st['load']:>9.1f}  {errs or '-'}")
+        print(f"{name:<11}served with p99 < {args.p99_ms:.0f} ms: {best} simultaneous annotators (highest level "
+              f"tried that met it); integrity {steps[-1]['check'] if steps else '-'}")
+        cpu = [st["cpu_ms_per_label"] for st in steps if st["labels"]]
+        if cpu:
+            print(f"{'':<11}server CPU per label (service" + (" + PostgreSQL" if name == "postgresql" else "")
+                  + f"): {min(cpu):.1f}-{max(cpu):.1f} ms (goal <= 10 ms)")
 
 
 def start_server(url: str, data_dir: Path, port: int, workers: int) -> subprocess.Popen:
@@ -249,7 +439,15 @@ def main() -> int:
     p.add_argument("--datasets", type=int, default=60, help="copies of the episodes, so work does not run out")
     p.add_argument("--workers", type=int, default=1, help="service worker processes")
     p.add_argument("--episode-cache", default=str(REPO / "data" / "bench-episodes"))
+    p.add_argument("--capacity", type=lambda v: [int(x) for x in v.split(",")], default=None, metavar="N1,N2,...",
+                   help="capacity mode: these numbers of annotators who think --think s a label, one level after "
+                        "another; reports p99 per endpoint and server CPU per label")
+    p.add_argument("--think", type=float, default=10.0, help="capacity mode: seconds from frames to submit")
+    p.add_argument("--p99-ms", type=float, default=100.0)
     args = p.parse_args()
+    if args.capacity:
+        need = sum(args.capacity) * (args.seconds + args.think) / args.think * 1.2 / 2  # labels / 2 per episode
+        args.datasets = max(args.datasets, int(need / args.episodes) + 1)
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     from lorel.data.collect import CollectConfig, collect
@@ -273,19 +471,26 @@ def main() -> int:
                 print(f"PostgreSQL unavailable ({type(exc).__name__}: {str(exc).splitlines()[0]}); skipping it")
             else:
                 try:
-                    results["postgresql"] = run_backend(
-                        "postgresql", base.set(database=name).render_as_string(hide_password=False), args, episodes,
-                        work)
+                    pg = base.set(database=name).render_as_string(hide_password=False)
+                    results["postgresql"] = (run_capacity("postgresql", pg, args, episodes, work, name)
+                                             if args.capacity else run_backend("postgresql", pg, args, episodes,
+                                                                               work))
                 finally:
                     with admin.connect() as c:
                         c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
             admin.dispose()
         if args.backend in ("both", "sqlite"):
-            results["sqlite"] = run_backend("sqlite", f"sqlite:///{work / 'lorel.db'}", args, episodes, work)
-    report(results, args)
-    bad = [n for n, r in results.items()
-           if r["check"]["max_per_episode"] > 2 or r["check"]["duplicate_pairs"] or r["check"]["acked_missing"]
-           or r["check"]["counter_drift"]]
+            lite = f"sqlite:///{work / 'lorel.db'}"
+            results["sqlite"] = (run_capacity("sqlite", lite, args, episodes, work, None) if args.capacity
+                                 else run_backend("sqlite", lite, args, episodes, work))
+    if args.capacity:
+        report_capacity(results, args)
+        checks = {n: steps[-1]["check"] for n, steps in results.items() if steps}
+    else:
+        report(results, args)
+        checks = {n: r["check"] for n, r in results.items()}
+    bad = [n for n, c in checks.items()
+           if c["max_per_episode"] > 2 or c["duplicate_pairs"] or c["acked_missing"] or c["counter_drift"]]
     if bad:
         print(f"INTEGRITY FAILURE on {bad}")
         return 1
