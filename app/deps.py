@@ -42,8 +42,8 @@ def get_caller(store: StoreDep, cred: Annotated[HTTPAuthorizationCredentials | N
     if cred is None or not cred.credentials:
         raise HTTPException(401, "sign in first: send 'Authorization: Bearer <token>' (open your sign-in link)",
                             headers={"WWW-Authenticate": "Bearer"})
-    with store.reading() as s:
-        found = user_for_token(s, cred.credentials)
+    with store.engine.connect() as conn:  # a bare connection: this runs on every call, a session costs more
+        found = user_for_token(conn, cred.credentials)
     if found is None:
         raise HTTPException(401, "unknown, expired or revoked token; ask for a new sign-in link",
                             headers={"WWW-Authenticate": "Bearer"})

@@ -28,7 +28,7 @@ import functools
 import unicodedata
 from dataclasses import dataclass
 
-from sqlalchemy import and_, bindparam, exists, func, select
+from sqlalchemy import bindparam, exists, func, select
 from sqlalchemy.orm import Session
 
 from .models import Annotation, Annotator, Assignment, Dataset, Episode, Review, Study, UTCDateTime, utcnow
@@ -69,30 +69,34 @@ class Task:
 # running them (profiled with benchmarks/load_service.py).
 _ME, _NOW, _TARGET = bindparam("me"), bindparam("now", type_=UTCDateTime()), bindparam("target")
 
-_LOCK_ANNOTATOR = select(Annotator.id).where(Annotator.id == bindparam("me")).with_for_update()
+# Counts and locks that load no object use table columns (plain Core): the ORM's per-statement work was most of
+# their cost (benchmarks/load_service.py --capacity). Statements that load rows to change keep the ORM.
+_Ep, _As, _An, _Ds = Episode.__table__.c, Assignment.__table__.c, Annotation.__table__.c, Dataset.__table__.c
+
+_LOCK_ANNOTATOR = select(Annotator.__table__.c.id).where(Annotator.__table__.c.id == bindparam("me")).with_for_update()
 _LOCK_EPISODE = (select(Episode).where(Episode.id == bindparam("ep")).with_for_update()
                  .execution_options(populate_existing=True))
 
 
 def _live_leases_of_others(episode_id):
-    return (select(func.count(Assignment.id))
-            .where(Assignment.episode_id == episode_id, Assignment.annotator_id != _ME,
-                   Assignment.state == "leased", Assignment.lease_expires_at > _NOW)
+    return (select(func.count(_As.id))
+            .where(_As.episode_id == episode_id, _As.annotator_id != _ME, _As.state == "leased",
+                   _As.lease_expires_at > _NOW)
             .scalar_subquery())
 
 
-_LABELLED_BY_ME = exists().where(Annotation.episode_id == Episode.id, Annotation.annotator_id == _ME)
+_LABELLED_BY_ME = exists().where(_An.episode_id == _Ep.id, _An.annotator_id == _ME)
 _LIVE_OTHERS = select(_live_leases_of_others(bindparam("ep")))
-_LIVE_ALL = select(func.count(Assignment.id)).where(Assignment.episode_id == bindparam("ep"),
-                                                    Assignment.state == "leased", Assignment.lease_expires_at > _NOW)
+_LIVE_ALL = select(func.count(_As.id)).where(_As.episode_id == bindparam("ep"), _As.state == "leased",
+                                             _As.lease_expires_at > _NOW)
 _MY_ROW = select(Assignment).where(Assignment.episode_id == bindparam("ep"), Assignment.annotator_id == _ME)
 _MY_ANNOTATION = select(Annotation).where(Annotation.episode_id == bindparam("ep"), Annotation.annotator_id == _ME)
-_NEEDS_LABELS = (Dataset.open_for_labelling.is_(True), Episode.human_labels < _TARGET, ~_LABELLED_BY_ME)
+_NEEDS_LABELS = (_Ds.open_for_labelling.is_(True), _Ep.human_labels < _TARGET, ~_LABELLED_BY_ME)
 
 
 @functools.cache
 def _statements(by_dataset: bool) -> dict:
-    in_ds = (Episode.dataset_id == bindparam("ds"),) if by_dataset else ()
+    in_ds = (_Ep.dataset_id == bindparam("ds"),) if by_dataset else ()
     live = (select(Assignment).join(Episode, Episode.id == Assignment.episode_id)
             .where(Assignment.annotator_id == _ME, Assignment.state == "leased", Assignment.lease_expires_at > _NOW,
                    *in_ds).order_by(Assignment.id).limit(1))
@@ -103,7 +107,8 @@ def _statements(by_dataset: bool) -> dict:
                  .order_by(Episode.human_labels.desc(), Episode.id).limit(1)
                  .with_for_update(of=Episode, skip_locked=True).execution_options(populate_existing=True))
     # Progress ignores leases: "episodes that still need labels and that you have not labelled".
-    available = (select(func.count(Episode.id)).join(Dataset, Dataset.id == Episode.dataset_id)
+    available = (select(func.count(_Ep.id)).select_from(Episode.__table__.join(Dataset.__table__,
+                                                                               _Ds.id == _Ep.dataset_id))
                  .where(*_NEEDS_LABELS, *in_ds))
     return {"live": live, "candidate": candidate, "available": available}
 
@@ -275,9 +280,10 @@ class Progress:
     completion_code: str | None  # shown once done >= goal
 
 
-_DONE = select(func.count(Annotation.id)).where(Annotation.annotator_id == _ME, Annotation.source == "human")
-_DONE_IN_STUDY = (_DONE.join(Assignment, Assignment.id == Annotation.assignment_id)
-                  .where(Assignment.study_id == bindparam("study")))
+_DONE = select(func.count(_An.id)).where(_An.annotator_id == _ME, _An.source == "human")
+_DONE_IN_STUDY = (select(func.count(_An.id)).select_from(Annotation.__table__.join(Assignment.__table__,
+                                                                                   _As.id == _An.assignment_id))
+                  .where(_An.annotator_id == _ME, _An.source == "human", _As.study_id == bindparam("study")))
 
 
 def progress(s: Session, annotator: Annotator, *, target: int, dataset_id: int | None = None,
@@ -308,11 +314,3 @@ def episode_counts(s: Session, dataset_id: int, target: int) -> dict:
                              Assignment.lease_expires_at > utcnow()))
     return {"by_human_labels": by, "procedural_labels": procedural, "live_leases": leased,
             "episodes": sum(by.values()), "complete": by[str(target)]}
-
-
-def user_can_view_episode(s: Session, annotator: Annotator, episode_id: int) -> bool:
-    """Annotators see only episodes they were assigned; admins see all."""
-    if annotator.role == "admin":
-        return True
-    return s.scalar(select(exists().where(and_(Assignment.episode_id == episode_id,
-                                               Assignment.annotator_id == annotator.id)))) or False

@@ -7,7 +7,8 @@ import hashlib
 import hmac
 import secrets
 
-from sqlalchemy import func, select
+from sqlalchemy import bindparam, func, select
+from sqlalchemy.engine import Connection
 from sqlalchemy.orm import Session
 
 from .models import PROCEDURAL_ANNOTATOR, ROLES, Annotator, Study, Token, utcnow
@@ -76,22 +77,38 @@ def get_user(s: Session, name: str) -> Annotator | None:
     return s.scalar(select(Annotator).where(Annotator.name == name))
 
 
-def user_for_token(s: Session, token: str, now: dt.datetime | None = None) -> tuple[Annotator, Study | None] | None:
-    """The token's user and, for a crowd session, its study; None for an unknown, expired or revoked token."""
+_A, _T, _S = Annotator.__table__.c, Token.__table__.c, Study.__table__.c
+# One Core statement, compiled once: the token's row, its user and its study. This runs on every API call, and
+# ORM loading of three objects cost several times the query (benchmarks/load_service.py --capacity).
+_TOKEN_LOOKUP = (select(_A.id, _A.name, _A.role, _A.platform, _A.external_worker_id, _A.active, _T.revoked_at,
+                        _T.expires_at, _S.id, _S.name, _S.platform, _S.dataset_id, _S.episodes_per_worker,
+                        _S.completion_code, _S.active)
+                 .select_from(Token.__table__.join(Annotator.__table__, _A.id == _T.annotator_id)
+                              .outerjoin(Study.__table__, _S.id == _T.study_id))
+                 .where(_T.token_hash == bindparam("h")))
+
+
+def user_for_token(s: Session | Connection, token: str,
+                   now: dt.datetime | None = None) -> tuple[Annotator, Study | None] | None:
+    """The token's user and, for a crowd session, its study; None for an unknown, expired or revoked token.
+
+    The user and study come back detached (not in the session): callers read their fields and pass ids on."""
     if not token or len(token) > 200:
         return None
-    row = s.execute(select(Annotator, Token).join(Token, Token.annotator_id == Annotator.id)
-                    .where(Token.token_hash == hash_token(token))).first()
+    row = s.execute(_TOKEN_LOOKUP, {"h": hash_token(token)}).first()
     if row is None:
         return None
-    a, t = row
-    if t.revoked_at is not None or not a.active:
+    (aid, name, role, platform, ext, active, revoked, expires, sid, sname, splatform, sds, sper, scode,
+     sactive) = row
+    if revoked is not None or not active:
         return None
-    if t.expires_at is not None and t.expires_at <= (now or utcnow()):
+    if expires is not None and expires <= (now or utcnow()):
         return None
-    study = s.get(Study, t.study_id) if t.study_id is not None else None
-    if study is not None and not study.active:
+    if sid is not None and not sactive:
         return None
+    a = Annotator(id=aid, name=name, role=role, platform=platform, external_worker_id=ext, active=active)
+    study = None if sid is None else Study(id=sid, name=sname, platform=splatform, dataset_id=sds,
+                                           episodes_per_worker=sper, completion_code=scode, active=sactive)
     return a, study
 
 

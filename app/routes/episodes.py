@@ -6,13 +6,13 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Request
 from fastapi.responses import FileResponse, Response
+from sqlalchemy import bindparam, exists, select
 
 from lorel.data.episode import EpisodeFileError
 
 from ..deps import CallerDep, SettingsDep, StoreDep
 from ..media import ensure_sheet
-from ..models import Episode
-from ..queue import user_can_view_episode
+from ..models import Assignment, Episode
 from ..schemas import EpisodeOut, Message
 from .common import episode_out
 
@@ -21,13 +21,22 @@ EpisodeId = Annotated[int, Path(ge=1, le=2**31 - 1)]
 ERRORS = {401: {"model": Message}, 404: {"model": Message}}
 
 
-def _visible(store, caller, episode_id: int) -> Episode:
-    with store.reading() as s:
-        ep = s.get(Episode, episode_id)
-        # Annotators only see episodes they were given; an unknown id and someone else's look the same.
-        if ep is None or not user_can_view_episode(s, caller.user, episode_id):
-            raise HTTPException(404, f"no episode {episode_id} for you")
-        return ep
+_E = Episode.__table__.c
+_EPISODE = select(_E.id, _E.dataset_id, _E.key, _E.path, _E.cameras, _E.num_frames, _E.num_steps, _E.frame_width,
+                  _E.frame_height, _E.fps, _E.content_hash).where(_E.id == bindparam("ep"))
+# Annotators only see episodes they were given: one statement, compiled once (frames are fetched per label).
+_GIVEN = _EPISODE.where(exists().where(Assignment.__table__.c.episode_id == _E.id,
+                                       Assignment.__table__.c.annotator_id == bindparam("me")))
+
+
+def _visible(store, caller, episode_id: int):
+    """The episode's row (fields as attributes); 404 alike for an unknown id and someone else's."""
+    with store.engine.connect() as conn:
+        stmt = _EPISODE if caller.is_admin else _GIVEN
+        ep = conn.execute(stmt, {"ep": episode_id, "me": caller.user.id}).first()
+    if ep is None:
+        raise HTTPException(404, f"no episode {episode_id} for you")
+    return ep
 
 
 @router.get("/{episode_id}", response_model=EpisodeOut, responses=ERRORS)
