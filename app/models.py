@@ -68,7 +68,10 @@ class Dataset(Base):
 
 class Episode(Base):
     __tablename__ = "episodes"
-    __table_args__ = (UniqueConstraint("dataset_id", "key"), Index(None, "dataset_id", "human_labels"))
+    # The queue's candidate search walks episodes in its order (most labels first, then newest) and stops at
+    # the first that fits; these indexes, read backwards, give it that order over all datasets or within one.
+    __table_args__ = (UniqueConstraint("dataset_id", "key"), Index(None, "human_labels", "id"),
+                      Index(None, "dataset_id", "human_labels", "id"))
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"))
     key: Mapped[str] = mapped_column(String(200))  # file stem, e.g. ep_00001000

@@ -265,14 +265,14 @@ async def capacity_step(base: str, tokens: list[str], think: float, seconds: flo
         tasks = [asyncio.create_task(thinker(client, t, think, st, until, t_measure, lat, codes, acked, rng))
                  for t, st in zip(tokens, starts)]
         await asyncio.sleep(max(0.0, t_measure - time.perf_counter()))
-        cpu0, load0 = cpu_seconds(cpu_pids()), os.getloadavg()[0]
+        cpu0, svc0, load0 = cpu_seconds(cpu_pids()), cpu_seconds(cpu_pids(service=True)), os.getloadavg()[0]
         labels0 = sum(n for (e, c), n in codes.items() if e == "submit" and c in (200, 201))
         await asyncio.sleep(max(0.0, until - time.perf_counter()))
-        cpu1 = cpu_seconds(cpu_pids())
+        cpu1, svc1 = cpu_seconds(cpu_pids()), cpu_seconds(cpu_pids(service=True))
         labels = sum(n for (e, c), n in codes.items() if e == "submit" and c in (200, 201)) - labels0
         await asyncio.gather(*tasks)
     return {"annotators": len(tokens), "lat": lat, "codes": codes, "seconds": seconds, "labels": labels,
-            "cpu_s": cpu1 - cpu0, "load": (load0 + os.getloadavg()[0]) / 2}
+            "cpu_s": cpu1 - cpu0, "service_cpu_s": svc1 - svc0, "load": (load0 + os.getloadavg()[0]) / 2}
 
 
 def run_capacity(name: str, url: str, args, episodes: Path, work: Path, database: str | None) -> list[dict]:
@@ -290,8 +290,8 @@ def run_capacity(name: str, url: str, args, episodes: Path, work: Path, database
     proc = start_server(url, data_dir, port, args.workers)
     base = f"http://127.0.0.1:{port}"
 
-    def pids():
-        return process_tree(proc.pid) + (postgres_pids(database) if database else [])
+    def pids(service: bool = False):
+        return process_tree(proc.pid) + (postgres_pids(database) if database and not service else [])
 
     steps, acked = [], set()
     used = 0
@@ -303,10 +303,12 @@ def run_capacity(name: str, url: str, args, episodes: Path, work: Path, database
             r = asyncio.run(capacity_step(base, group, args.think, args.seconds, pids, acked))
             p99 = {ep: pct(r["lat"][ep], .99) for ep in ENDPOINTS}
             per_label = 1000 * r["cpu_s"] / max(1, r["labels"])
+            svc_label = 1000 * r["service_cpu_s"] / max(1, r["labels"])
             print(f"[{name}] {n:>5} annotators: {r['labels']:>5} labels in {r['seconds']:.0f}s, p99 ms "
                   + " ".join(f"{ep} {p99[ep]:.0f}" for ep in ENDPOINTS)
-                  + f", server CPU {per_label:.1f} ms/label, load avg {r['load']:.1f}", flush=True)
-            steps.append({**r, "p99": p99, "cpu_ms_per_label": per_label})
+                  + f", server CPU {per_label:.1f} ms/label (service {svc_label:.1f}), load avg {r['load']:.1f}",
+                  flush=True)
+            steps.append({**r, "p99": p99, "cpu_ms_per_label": per_label, "service_ms_per_label": svc_label})
     finally:
         stop_server(proc)
     check = integrity(url, acked)
@@ -320,7 +322,7 @@ def report_capacity(results: dict[str, list[dict]], args) -> None:
           f"level after a {args.think:.0f} s ramp, {args.workers} service worker(s), loopback, "
           f"{os.cpu_count()} CPU cores; goal p99 < {args.p99_ms:.0f} ms for next, frames and submit\n")
     print(f"{'backend':<11}{'annot.':>7}{'labels/s':>9}{'next p99':>9}{'frames':>8}{'submit':>8}"
-          f"{'CPU ms/label':>13}{'load avg':>9}  errors")
+          f"{'CPU ms/label':>13}{'service':>8}{'load avg':>9}  errors")
     for name, steps in results.items():
         best = 0
         for st in steps:
@@ -330,7 +332,7 @@ def report_capacity(results: dict[str, list[dict]], args) -> None:
                 best = max(best, st["annotators"])
             print(f"{name:<11}{st['annotators']:>7}{st['labels'] / st['seconds']:>9.1f}"
                   f"{st['p99']['next']:>9.1f}{st['p99']['frames']:>8.1f}{st['p99']['submit']:>8.1f}"
-                  f"{st['cpu_ms_per_label']:>13.1f}{st['load']:>9.1f}  {errs or '-'}")
+                  f"{st['cpu_ms_per_label']:>13.1f}{st['service_ms_per_label']:>8.1f}{st['load']:>9.1f}  {errs or '-'}")
         print(f"{name:<11}served with p99 < {args.p99_ms:.0f} ms: {best} simultaneous annotators (highest level "
               f"tried that met it); integrity {steps[-1]['check'] if steps else '-'}")
         cpu = [st["cpu_ms_per_label"] for st in steps if st["labels"]]

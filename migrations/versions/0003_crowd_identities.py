@@ -1,5 +1,6 @@
 """Crowd identities and label review: study participant caps, per-worker session secrets, token expiry,
-normalised label text for the "nothing" filter, and exclusions that free their episode's slot.
+normalised label text for the "nothing" filter, exclusions that free their episode's slot, and indexes for
+the queue's order (its candidate search stops at the first episode that fits instead of sorting them all).
 
 Revision ID: 0003
 Revises: 0002
@@ -33,6 +34,10 @@ def upgrade() -> None:
         b.add_column(sa.Column("text_norm", sa.Text(), nullable=False, server_default=""))
         b.add_column(sa.Column("slot_freed", sa.Boolean(), nullable=False, server_default=sa.false()))
 
+    op.drop_index("ix_episodes_dataset_id_human_labels", table_name="episodes")
+    op.create_index("ix_episodes_human_labels_id", "episodes", ["human_labels", "id"])
+    op.create_index("ix_episodes_dataset_id_human_labels_id", "episodes", ["dataset_id", "human_labels", "id"])
+
     conn = op.get_bind()
     tokens = sa.table("tokens", sa.column("id", sa.Integer()), sa.column("study_id", sa.Integer()),
                       sa.column("created_at", UTCDateTime()), sa.column("expires_at", UTCDateTime()))
@@ -49,6 +54,9 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
+    op.drop_index("ix_episodes_dataset_id_human_labels_id", table_name="episodes")
+    op.drop_index("ix_episodes_human_labels_id", table_name="episodes")
+    op.create_index("ix_episodes_dataset_id_human_labels", "episodes", ["dataset_id", "human_labels"])
     with op.batch_alter_table("annotations") as b:
         b.drop_column("slot_freed")
         b.drop_column("text_norm")
