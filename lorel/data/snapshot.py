@@ -6,22 +6,26 @@ Layout (``lorel-snapshot/1``)::
     frames.npy      uint8   (N, V, T, H, W, 3)   memory-mappable
     actions.npy     float32 (N, T-1, A)
     states.npy      float32 (N, T, S)
-    episodes.csv    index, episode_id, path, sha256
+    episodes.csv    index, episode_id, path, sha256   (path as the writer named it: relative for store exports)
     labels.csv      episode_index, episode_id, instruction, annotator, source, did_nothing, cant_tell
 
 One row of labels.csv per (episode, instruction); an episode can have several
 (two annotators) or none. The content hash covers every file but the manifest.
-A snapshot is written to a temporary folder and renamed into place, so a
-folder with a manifest is always complete.
+A snapshot is written to a temporary folder ``.NAME.tmp-PID`` and renamed into
+place, so a folder with a manifest is always complete. The writer holds an
+advisory lock on ``.NAME.tmp-PID.lock`` while it works, so a later writer can
+tell the leftovers of a killed one (lock free) from a live one and removes them.
 """
 
 from __future__ import annotations
 
 import csv
 import datetime as dt
+import fcntl
 import hashlib
 import json
 import os
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,8 +48,14 @@ class SnapshotError(ValueError):
 
 @dataclass(frozen=True)
 class EpisodeRef:
+    """One episode to snapshot. ``path`` is read; ``name`` (default: path) is what episodes.csv records, so a
+    store export can record a path relative to its dataset instead of the server's layout. With ``sha256``
+    the file must still have that content (the one its labels were made on)."""
+
     episode_id: str
     path: str
+    sha256: str | None = None
+    name: str | None = None
 
 
 @dataclass(frozen=True)
@@ -64,6 +74,62 @@ def _hash_files(folder: Path) -> str:
         h.update(name.encode())
         h.update(file_sha256(folder / name).encode())
     return h.hexdigest()
+
+
+_TMP_RE = re.compile(r"^\.(?P<name>.+)\.tmp-(?P<pid>\d+)$")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def _lock_free(lock: Path) -> bool | None:
+    """True when nobody holds the writer lock (its writer is gone), None when there is no lock file."""
+    try:
+        fd = os.open(lock, os.O_RDWR)
+    except FileNotFoundError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    finally:
+        os.close(fd)  # closing drops a lock we took
+    return True
+
+
+def clean_stale_temps(parent: str | os.PathLike, name: str | None = None) -> list[Path]:
+    """Remove the temporary folders (and lock files) that killed writers left in ``parent``; only those of
+    snapshot ``name`` when given. A folder whose writer still runs is left alone. Returns what was removed."""
+    parent = Path(parent)
+    if not parent.is_dir():
+        return []
+    removed = []
+    for entry in sorted(parent.iterdir()):
+        base = entry.name[:-len(".lock")] if entry.name.endswith(".lock") else entry.name
+        m = _TMP_RE.match(base)
+        if m is None or (name is not None and m["name"] != name):
+            continue
+        if entry.name.endswith(".lock"):
+            if not (parent / base).exists() and _lock_free(entry):
+                entry.unlink(missing_ok=True)
+                removed.append(entry)
+            continue
+        if not entry.is_dir():
+            continue
+        free = _lock_free(parent / f"{base}.lock")
+        if free is False or (free is None and _pid_alive(int(m["pid"])) and int(m["pid"]) != os.getpid()):
+            continue
+        shutil.rmtree(entry, ignore_errors=True)
+        (parent / f"{base}.lock").unlink(missing_ok=True)
+        removed.append(entry)
+    return removed
 
 
 def write_snapshot(
@@ -92,7 +158,16 @@ def write_snapshot(
     h, w = first.frames[cams[0]].shape[1:3]
     adim, sdim = first.actions.shape[1], first.states.shape[1]
 
+    out.parent.mkdir(parents=True, exist_ok=True)
+    clean_stale_temps(out.parent, out.name)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    lock = tmp.with_name(tmp.name + ".lock")
+    lock_fd = os.open(lock, os.O_CREAT | os.O_RDWR, 0o644)
+    try:
+        fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(lock_fd)
+        raise SnapshotError(f"{out}: another writer in this process is writing it") from None
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
@@ -100,8 +175,19 @@ def write_snapshot(
         frames = np.lib.format.open_memmap(tmp / "frames.npy", "w+", np.uint8, (len(episodes), len(cams), nf, h, w, 3))
         actions = np.lib.format.open_memmap(tmp / "actions.npy", "w+", np.float32, (len(episodes), ns, adim))
         states = np.lib.format.open_memmap(tmp / "states.npy", "w+", np.float32, (len(episodes), nf, sdim))
-        hashes = []
+        hashes, changed = [], []
         for i, ref in enumerate(tqdm(episodes, desc="snapshot", unit="ep", disable=not progress)):
+            try:
+                digest = file_sha256(ref.path)
+            except OSError as exc:
+                raise SnapshotError(f"{ref.path}: cannot read episode {ref.episode_id} ({exc})") from exc
+            hashes.append(digest)
+            if ref.sha256 is not None and digest != ref.sha256:
+                changed.append(f"{ref.path} (episode {ref.episode_id}: sha256 {ref.sha256[:12]} when registered, "
+                               f"now {digest[:12]})")
+                continue
+            if changed:
+                continue  # the snapshot is refused anyway; only look for more changed files
             with EpisodeReader(ref.path) as r:
                 if r.cameras != cams or r.num_frames != nf or r.num_steps != ns:
                     raise SnapshotError(f"{ref.path}: cameras/length {r.cameras}/{r.num_frames} differ from "
@@ -110,14 +196,17 @@ def write_snapshot(
             frames[i] = ep.stacked_frames()
             actions[i] = ep.actions
             states[i] = ep.states
-            hashes.append(file_sha256(ref.path))
+        if changed:
+            raise SnapshotError(f"{len(changed)} episode file(s) changed on disk since they were registered, so "
+                                f"their labels may not describe them: " + "; ".join(changed[:10])
+                                + (f"; and {len(changed) - 10} more" if len(changed) > 10 else ""))
         frames.flush(), actions.flush(), states.flush()
         del frames, actions, states
         with open(tmp / "episodes.csv", "w", newline="") as f:
             wr = csv.writer(f)
             wr.writerow(["index", "episode_id", "path", "sha256"])
             for i, (ref, hs) in enumerate(zip(episodes, hashes)):
-                wr.writerow([i, ref.episode_id, ref.path, hs])
+                wr.writerow([i, ref.episode_id, ref.path if ref.name is None else ref.name, hs])
         with open(tmp / "labels.csv", "w", newline="") as f:
             wr = csv.writer(f)
             wr.writerow(LABEL_FIELDS)
@@ -147,13 +236,15 @@ def write_snapshot(
         }
         with open(tmp / "manifest.json", "w") as f:
             json.dump(manifest, f, indent=2)
-        out.parent.mkdir(parents=True, exist_ok=True)
         if out.exists():
             out.rmdir()  # only an empty folder may be replaced
         os.replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        lock.unlink(missing_ok=True)
+        os.close(lock_fd)
     return out
 
 
@@ -226,7 +317,7 @@ def procedural_rows(episode_dir: str | os.PathLike, *, progress: bool = False) -
             problems.append(str(exc))
             continue
         eid = p.stem
-        refs.append(EpisodeRef(eid, str(p.resolve())))
+        refs.append(EpisodeRef(eid, str(p.resolve()), name=p.name))  # recorded relative to the folder
         if label is not None:
             rows.append(LabelRow(eid, label, did_nothing=(label == DO_NOTHING)))
     return refs, rows, problems
@@ -244,5 +335,5 @@ def snapshot_from_folder(episode_dir, out, *, drop_do_nothing: bool = False, pro
     return path, problems
 
 
-__all__ = ["EpisodeRef", "LabelRow", "Snapshot", "SnapshotError", "write_snapshot", "snapshot_from_folder",
-           "procedural_rows"]
+__all__ = ["EpisodeRef", "LabelRow", "Snapshot", "SnapshotError", "clean_stale_temps", "write_snapshot",
+           "snapshot_from_folder", "procedural_rows"]
