@@ -3,6 +3,11 @@
 Each file is read completely before it is registered, so a catalogued episode is known to be
 playable; its frame sheet is written to the cache on the way. Files are committed in small
 batches, so an interrupted ingest keeps what it finished and a rerun adds only the rest.
+
+A dataset holds each file content once (a unique index on dataset and sha256): a copy of a known
+file under another name, e.g. the data dir ingested again from a folder above it, is reported and
+skipped. Folders must lie under the episodes root (settings.ingest_root), so a slip of the path
+cannot register the data dir, the cache or the exports (docs/service-integrity.md).
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 from tqdm import tqdm
 
 from lorel.data.episode import EpisodeFileError, EpisodeReader, file_sha256
@@ -58,9 +64,8 @@ def get_or_create_dataset(store: Store, name: str, *, source_dir: str | None = N
         return ds.id
 
 
-def _read(path: Path, cache_dir: Path) -> tuple[dict, str]:
+def _read(path: Path, digest: str, cache_dir: Path) -> tuple[dict, str]:
     """Everything the catalogue stores about one file; raises EpisodeFileError when it is unusable."""
-    digest = file_sha256(path)
     with EpisodeReader(path) as r:
         ep = r.read()
     cam0 = ep.frames[r.cameras[0]]
@@ -75,10 +80,9 @@ def _read(path: Path, cache_dir: Path) -> tuple[dict, str]:
 _ROW_FIELDS = ("cameras", "num_frames", "num_steps", "fps", "frame_height", "frame_width", "source", "meta")
 
 
-def _known(store: Store, path: Path, cache_dir: Path) -> tuple[dict, str | None] | None:
+def _known(store: Store, path: Path, digest: str, cache_dir: Path) -> tuple[dict, str | None] | None:
     """The catalogue row of an identical file (same sha256) already read in full, if its frame sheet is cached:
     the same file ingested into another dataset need not be decoded again."""
-    digest = file_sha256(path)
     if not cache_path(cache_dir, digest).is_file():
         return None
     with store.reading() as s:
@@ -95,6 +99,10 @@ def ingest_folder(store: Store, folder: str | Path, *, dataset: str | None = Non
     folder = Path(folder)
     if not folder.is_dir():
         raise IngestError(f"{folder}: not a folder")
+    root = store.settings.ingest_root
+    if folder.resolve() != root and root not in folder.resolve().parents:
+        raise IngestError(f"{folder}: not under the episodes root {root}; move or link the episodes there, or set "
+                          f"LOREL_EPISODES_ROOT")
     files = episode_files(folder)
     name = dataset or folder.resolve().name
     if not name or len(name) > 100:
@@ -108,6 +116,7 @@ def ingest_folder(store: Store, folder: str | Path, *, dataset: str | None = Non
     with store.reading() as s:
         known = {k: h for k, h in s.execute(select(Episode.key, Episode.content_hash)
                                             .where(Episode.dataset_id == ds_id))}
+    key_of_hash = {h: k for k, h in known.items()}
     cache = store.settings.cache_dir
     bar = tqdm(total=len(files), desc="ingest", unit="ep", disable=not progress)
     for start in range(0, len(files), BATCH):
@@ -115,8 +124,12 @@ def ingest_folder(store: Store, folder: str | Path, *, dataset: str | None = Non
         for path in files[start:start + BATCH]:
             key = path.relative_to(folder).with_suffix("").as_posix()
             bar.update()
-            if key in known:
+            try:
                 digest = file_sha256(path)
+            except OSError as exc:
+                rep.problems.append(f"{path}: {exc}")
+                continue
+            if key in known:
                 if digest != known[key]:
                     rep.problems.append(f"{path}: differs from the file ingested under the same name "
                                         f"(sha256 {known[key][:12]}, now {digest[:12]}); left as it was")
@@ -125,14 +138,23 @@ def ingest_folder(store: Store, folder: str | Path, *, dataset: str | None = Non
                 if procedural_labels:
                     batch.append((key, None, _label_of(path, rep)))
                 continue
+            if digest in key_of_hash:
+                rep.problems.append(f"{path}: the same file as episode {key_of_hash[digest]!r} of dataset {name!r} "
+                                    f"(sha256 {digest[:12]}); not added twice")
+                continue
             try:
-                row, label = _known(store, path, cache) or _read(path, cache)
+                row, label = _known(store, path, digest, cache) or _read(path, digest, cache)
             except (EpisodeFileError, OSError) as exc:
                 rep.problems.append(str(exc) if isinstance(exc, EpisodeFileError) else f"{path}: {exc}")
                 continue
+            key_of_hash[digest] = key
             batch.append((key, row, label if procedural_labels else None))
         if batch:
-            _commit(store, ds_id, batch, rep)
+            try:
+                _commit(store, ds_id, batch, rep)
+            except IntegrityError as exc:  # another ingest into this dataset committed the same files first
+                raise IngestError(f"dataset {name!r}: another ingest added some of these files at the same time; "
+                                  f"run this one again (it resumes where it stopped)") from exc
     bar.close()
     return rep
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import datetime as dt
 
-from sqlalchemy import (JSON, Boolean, CheckConstraint, DateTime, Float, ForeignKey, Index, Integer, MetaData,
-                        String, Text, TypeDecorator, UniqueConstraint)
+from sqlalchemy import (JSON, Boolean, CheckConstraint, DateTime, Float, ForeignKey, Index, Integer, LargeBinary,
+                        MetaData, String, Text, TypeDecorator, UniqueConstraint)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 ROLES = ("annotator", "admin", "planner")  # planner: robot/plan clients, POST /api/plan only
@@ -66,7 +66,10 @@ class Dataset(Base):
 
 class Episode(Base):
     __tablename__ = "episodes"
-    __table_args__ = (UniqueConstraint("dataset_id", "key"), Index(None, "dataset_id", "human_labels"))
+    # One episode per file content in a dataset (docs/service-integrity.md): a copy under another name is
+    # the same video, and labelling it twice would double its weight.
+    __table_args__ = (UniqueConstraint("dataset_id", "key"), Index(None, "dataset_id", "human_labels"),
+                      Index(None, "dataset_id", "content_hash", unique=True))
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"))
     key: Mapped[str] = mapped_column(String(200))  # file stem, e.g. ep_00001000
@@ -198,3 +201,23 @@ class Export(Base):
     filters: Mapped[dict] = mapped_column(JSON)
     counts: Mapped[dict] = mapped_column(JSON)
     content_hash: Mapped[str] = mapped_column(String(64))
+
+
+class ServiceSecret(Base):
+    """Per-deployment secrets made on first use, e.g. the key of the pseudonymous annotator ids in exports."""
+
+    __tablename__ = "service_secrets"
+    name: Mapped[str] = mapped_column(String(50), primary_key=True)
+    value: Mapped[str] = mapped_column(String(128))
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class TextEmbedding(Base):
+    """Sentence embeddings of label texts for the agreement view, per text encoder (model key) and text hash."""
+
+    __tablename__ = "text_embeddings"
+    model: Mapped[str] = mapped_column(String(200), primary_key=True)
+    text_sha256: Mapped[str] = mapped_column(String(64), primary_key=True)
+    dim: Mapped[int] = mapped_column(Integer)
+    vec: Mapped[bytes] = mapped_column(LargeBinary)  # float32, unit length
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -23,6 +24,11 @@ class Settings(BaseSettings):
 
     data_dir: Path = Path("data")
     database_url: str = Field("", description="SQLAlchemy URL; empty means a SQLite file data_dir/lorel.db")
+    episodes_root: Path | None = Field(None, description="ingested folders must lie under it; default "
+                                                         "data_dir/episodes")
+    sqlite_synchronous: Literal["FULL", "EXTRA", "NORMAL"] = Field(
+        "FULL", description="SQLite PRAGMA synchronous: FULL makes an acknowledged label survive power loss; "
+                            "NORMAL only a process kill (docs/service-integrity.md)")
     annotations_per_episode: int = Field(2, ge=1, le=100)
     lease_seconds: float = Field(300.0, gt=0)
     nothing_phrases: list[str] = Field(default_factory=lambda: list(DEFAULT_NOTHING_PHRASES))
@@ -59,6 +65,10 @@ class Settings(BaseSettings):
     @property
     def cache_dir(self) -> Path:
         return self.data_dir / "cache"
+
+    @property
+    def ingest_root(self) -> Path:
+        return (self.episodes_root or self.data_dir / "episodes").resolve()
 
     def base_url(self) -> str:
         if self.public_url:
