@@ -17,7 +17,16 @@ import numpy as np
 from PIL import Image
 
 from lorel.data.episode import Episode as EpisodeData
-from lorel.data.episode import EpisodeReader
+from lorel.data.episode import EpisodeFileError, EpisodeReader, file_sha256
+
+
+class EpisodeChangedError(EpisodeFileError):
+    """The file on disk is no longer the one registered (its labels and cached sheet describe the old one)."""
+
+    def __init__(self, path, expected: str, actual: str):
+        super().__init__(path, f"changed on disk since it was registered (sha256 {expected[:12]} then, "
+                               f"{actual[:12]} now); re-ingest it as a new episode")
+        self.expected, self.actual = expected, actual
 
 
 def sheet_array(ep: EpisodeData) -> np.ndarray:
@@ -55,10 +64,19 @@ def write_sheet(cache_dir: Path, content_hash: str, ep: EpisodeData) -> Path:
 
 
 def ensure_sheet(cache_dir: Path, content_hash: str, mcap_path: str) -> Path:
-    """The cached sheet, made from the MCAP file on first use (raises EpisodeFileError if the file is bad)."""
+    """The cached sheet, made from the MCAP file on first use. Raises EpisodeFileError if the file is bad and
+    EpisodeChangedError if its content is not ``content_hash``: a sheet is cached and served as immutable under
+    that hash, so it must show exactly those bytes."""
     out = cache_path(cache_dir, content_hash)
     if out.is_file():
         return out
     with EpisodeReader(mcap_path) as r:
         ep = r.read()
+    # Hashed after decoding: a file swapped in before the reader opened it shows here as well.
+    try:
+        actual = file_sha256(mcap_path)
+    except OSError as exc:
+        raise EpisodeFileError(mcap_path, f"cannot be read ({exc.strerror or exc})") from exc
+    if actual != content_hash:
+        raise EpisodeChangedError(mcap_path, content_hash, actual)
     return write_sheet(cache_dir, content_hash, ep)

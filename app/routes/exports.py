@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException
 from sqlalchemy import select
 
 from ..deps import AdminDep, SettingsDep, StoreDep
-from ..export import ExportError, export_dataset
+from ..export import ExportError, export_dataset, reconcile_exports
 from ..models import Dataset, Export
 from ..schemas import ExportIn, ExportOut, Message
 
@@ -23,6 +23,7 @@ def _out(e: Export) -> ExportOut:
 
 @router.get("", response_model=list[ExportOut], responses=ERRORS)
 def list_exports(_: AdminDep, store: StoreDep) -> list[ExportOut]:
+    reconcile_exports(store)  # a snapshot whose writer died before recording it is listed, not lost
     with store.reading() as s:
         return [_out(e) for e in s.scalars(select(Export).order_by(Export.id.desc()))]
 

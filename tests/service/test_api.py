@@ -267,7 +267,13 @@ def test_export_api_writes_a_recorded_snapshot(client, seeded):
     rec = r.json()
     snap = Snapshot(rec["path"])
     snap.verify()
-    rows = sorted((lab["instruction"], lab["annotator"], lab["did_nothing"], lab["cant_tell"]) for lab in snap.labels)
+    from app.export import export_names
+
+    # Annotators appear under their pseudonyms (tests/service/test_integrity.py checks those in detail).
+    alias = export_names(seeded.store, dict(zip(seeded.annotator_ids, ["annotator0", "annotator1", "annotator2"])))
+    name_of = {alias[i]: f"annotator{k}" for k, i in enumerate(seeded.annotator_ids)}
+    rows = sorted((lab["instruction"], name_of[lab["annotator"]], lab["did_nothing"], lab["cant_tell"])
+                  for lab in snap.labels)
     assert rows == [("Open the drawer.", "annotator2", False, False), ("do nothing", "annotator0", True, False),
                     ("open drawer", "annotator1", False, False), ("open the drawer", "annotator0", False, False)]
     assert snap.manifest["filters"]["drop_cant_tell"] and snap.manifest["filters"]["excluded"] == "left out"
