@@ -3,15 +3,22 @@
 SQLite serialises writers: write transactions start with ``BEGIN IMMEDIATE`` (the database's write
 lock is taken up front, so two queue operations can never interleave), reads stay ``DEFERRED`` and,
 in WAL mode, run beside a writer. PostgreSQL uses row locks in app.queue instead.
+
+Durability: SQLite runs WAL with ``synchronous=FULL`` by default, so a commit (an acknowledged label)
+is on disk before the client hears of it, power loss included; PostgreSQL does that with its default
+``synchronous_commit=on``. docs/service-integrity.md states what is promised and what FULL costs.
 """
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import os
+import secrets
 from contextlib import contextmanager
 from pathlib import Path
 
-from sqlalchemy import create_engine, event, inspect
+from sqlalchemy import create_engine, event, inspect, select
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import sessionmaker
 
@@ -24,7 +31,12 @@ class SchemaError(RuntimeError):
     """The database schema is not the one this code needs."""
 
 
-def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20) -> Engine:
+SYNCHRONOUS = ("FULL", "EXTRA", "NORMAL")
+
+
+def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20, synchronous: str = "FULL") -> Engine:
+    if synchronous not in SYNCHRONOUS:
+        raise ValueError(f"SQLite synchronous must be one of {', '.join(SYNCHRONOUS)}, not {synchronous!r}")
     u = make_url(url)
     if u.get_backend_name() == "sqlite":
         if u.database and u.database != ":memory:":
@@ -39,7 +51,7 @@ def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20) -> Eng
             cur.execute("PRAGMA journal_mode=WAL")
             cur.execute("PRAGMA foreign_keys=ON")
             cur.execute("PRAGMA busy_timeout=60000")
-            cur.execute("PRAGMA synchronous=NORMAL")
+            cur.execute(f"PRAGMA synchronous={synchronous}")
             cur.close()
 
         @event.listens_for(engine, "begin")
@@ -56,7 +68,8 @@ class Store:
 
     def __init__(self, settings: Settings, *, pool_size: int = 10, max_overflow: int = 20):
         self.settings = settings
-        self.engine = make_engine(settings.database_url, pool_size=pool_size, max_overflow=max_overflow)
+        self.engine = make_engine(settings.database_url, pool_size=pool_size, max_overflow=max_overflow,
+                                  synchronous=settings.sqlite_synchronous)
         self.is_sqlite = self.engine.dialect.name == "sqlite"
         self.read = sessionmaker(self.engine, expire_on_commit=False)
         self.write = sessionmaker(self.engine.execution_options(lorel_write=True), expire_on_commit=False)
@@ -74,6 +87,34 @@ class Store:
 
     def dispose(self):
         self.engine.dispose()
+
+    def secret(self, name: str) -> bytes:
+        """A per-deployment secret kept in the store, made on first use (the same for every worker and host)."""
+        from .models import ServiceSecret
+
+        with self.reading() as s:
+            value = s.scalar(select(ServiceSecret.value).where(ServiceSecret.name == name))
+        if value is None:
+            with self.writing() as s:
+                insert_ignore(s, ServiceSecret, [dict(name=name, value=secrets.token_hex(32))])
+            with self.reading() as s:  # whoever inserted first decided it
+                value = s.scalar(select(ServiceSecret.value).where(ServiceSecret.name == name))
+        return bytes.fromhex(value)
+
+
+def insert_ignore(session, model, rows: list[dict]) -> None:
+    """INSERT rows, skipping those whose primary key exists (a concurrent writer's copy is as good as ours)."""
+    if not rows:
+        return
+    if session.get_bind().dialect.name == "sqlite":
+        from sqlalchemy.dialects.sqlite import insert
+    else:
+        from sqlalchemy.dialects.postgresql import insert
+    session.execute(insert(model).on_conflict_do_nothing(), rows)  # column defaults (created_at) apply
+
+
+def keyed_digest(key: bytes, message: str) -> str:
+    return hmac.new(key, message.encode(), hashlib.sha256).hexdigest()
 
 
 # --- schema version (Alembic) -------------------------------------------------------------------------------
