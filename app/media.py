@@ -55,7 +55,10 @@ def write_sheet(cache_dir: Path, content_hash: str, ep: EpisodeData) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.{id(ep)}.tmp")
     try:
-        tmp.write_bytes(sheet_png_bytes(ep))
+        with open(tmp, "wb") as f:
+            f.write(sheet_png_bytes(ep))
+            f.flush()
+            os.fsync(f.fileno())  # a sheet is served as immutable: never a name over bytes not yet on disk
         os.replace(tmp, out)
     finally:
         if tmp.exists():

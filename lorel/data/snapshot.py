@@ -76,6 +76,21 @@ def _hash_files(folder: Path) -> str:
     return h.hexdigest()
 
 
+def _fsync_path(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_folder(folder: Path) -> None:
+    for f in folder.iterdir():
+        if f.is_file():
+            _fsync_path(f)
+    _fsync_path(folder)
+
+
 _TMP_RE = re.compile(r"^\.(?P<name>.+)\.tmp-(?P<pid>\d+)$")
 
 
@@ -236,9 +251,11 @@ def write_snapshot(
         }
         with open(tmp / "manifest.json", "w") as f:
             json.dump(manifest, f, indent=2)
+        _fsync_folder(tmp)  # the data is on disk before the name says "complete", power cuts included
         if out.exists():
             out.rmdir()  # only an empty folder may be replaced
         os.replace(tmp, out)
+        _fsync_path(out.parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
