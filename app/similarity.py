@@ -84,7 +84,10 @@ def embed(store: Store, texts: list[str]) -> np.ndarray:
     else:
         with _lock:
             local = {d: _mem[(model, d)] for d in set(digests)}
-    return np.stack([local[d] for d in digests])
+    out = np.empty((len(digests), next(iter(local.values())).size), np.float32)
+    for i, d in enumerate(digests):  # cheaper than np.stack over thousands of small arrays
+        out[i] = local[d]
+    return out
 
 
 def normalise(text: str) -> str:
@@ -122,15 +125,22 @@ def episode_agreement(store: Store, *, dataset_id: int | None = None, source: st
     groups = {e: rows for e, rows in by_ep.items() if len(rows) >= 2}
     if not groups:
         return []
-    texts = sorted({label_text(r.text, r.did_nothing, r.cant_tell) for rows in groups.values() for r in rows})
-    vec = dict(zip(texts, embed(store, texts)))
-    scored = []
-    for e, rows in groups.items():
-        v = np.stack([vec[label_text(r.text, r.did_nothing, r.cant_tell)] for r in rows])
-        sim = v @ v.T
-        iu = np.triu_indices(len(rows), 1)
-        scored.append((float(sim[iu].mean()), e))
-    scored.sort()
+    said = {r.id: label_text(r.text, r.did_nothing, r.cant_tell) for rows in groups.values() for r in rows}
+    texts = sorted(set(said.values()))
+    index = {t: i for i, t in enumerate(texts)}
+    vecs = embed(store, texts)
+    # Mean pairwise cosine of k unit vectors, all episodes at once: (|v1 + ... + vk|^2 - k) / (k (k - 1)).
+    order = list(groups)
+    sizes = np.array([len(groups[e]) for e in order])
+    rows_idx = np.array([index[said[r.id]] for e in order for r in groups[e]])
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    v = vecs[rows_idx]
+    cum = np.concatenate([np.zeros((1, v.shape[1])), np.cumsum(v, axis=0, dtype=np.float64)])  # group sums
+    ends = starts + sizes
+    sums = cum[ends] - cum[starts]
+    cum_own = np.concatenate([[0.0], np.cumsum((v * v).sum(1))])
+    sims = ((sums * sums).sum(1) - (cum_own[ends] - cum_own[starts])) / (sizes * (sizes - 1))
+    scored = sorted(zip(sims.tolist(), order))
     return [dict(episode_id=e, episode_key=keys[e], similarity=round(sim, 4),
                  labels=[dict(annotation_id=r.id, annotator=r.name, instruction=r.text, did_nothing=r.did_nothing,
                               cant_tell=r.cant_tell) for r in groups[e]])
