@@ -11,6 +11,7 @@ the labels that are new since.
 from __future__ import annotations
 
 import collections
+import gc
 import hashlib
 import re
 import threading
@@ -35,6 +36,9 @@ def encoder():
         from lorel.text import load_text_encoder
 
         _encoder = load_text_encoder(disk_cache=False)  # the store is this service's cache
+        # torch and transformers leave millions of long-lived objects; without this, a full garbage
+        # collection set off by a call's allocations scans them all (most of a cached call's time, measured).
+        gc.freeze()
     return _encoder
 
 
