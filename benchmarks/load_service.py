@@ -47,7 +47,7 @@ def prepare(url: str, data_dir: Path, episodes: Path, datasets: int, annotators:
     from app.users import add_user
 
     upgrade(url)
-    store = Store(Settings(database_url=url, data_dir=data_dir))
+    store = Store(Settings(database_url=url, data_dir=data_dir, episodes_root=episodes))  # the cache is the root
     try:
         for k in range(datasets):
             ingest_folder(store, episodes, dataset=f"bench{k:03d}", progress=False)
