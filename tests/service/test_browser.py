@@ -192,8 +192,12 @@ def test_annotate_then_review_and_export(live, browser, output_dir):
 
     snap = Snapshot(path)
     snap.verify()
+    from app.export import export_names
+
+    alias = export_names(sd.store, {i: f"annotator{k}" for k, i in enumerate(sd.annotator_ids)})  # pseudonyms
     rows = sorted((lab["instruction"], lab["annotator"], lab["did_nothing"]) for lab in snap.labels)
-    assert rows == sorted([("open the drawer", "annotator0", False), (SCRIPT_LABEL, "annotator1", False)])
+    assert rows == sorted([("open the drawer", alias[sd.annotator_ids[0]], False),
+                           (SCRIPT_LABEL, alias[sd.annotator_ids[1]], False)])
     # Episodes that already have a label are handed out first, so both kept labels are on one episode; the
     # 'did nothing' episode has no kept label left and is not in an export of labelled episodes.
     assert len(snap) == 1 and snap.manifest["store"]["exported_by"] == "boss"
