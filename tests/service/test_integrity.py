@@ -126,6 +126,23 @@ def test_ingest_folders_must_lie_under_the_episodes_root(store, small_episode_di
     assert ingest_folder(store, root / "ok", progress=False).added == 2
 
 
+def test_admin_ingest_of_the_data_dir_itself_is_refused(client, store, small_episode_dir):
+    from app.models import Episode
+
+    data = store.settings.data_dir
+    _copy_episodes(small_episode_dir, data / "episodes" / "sim", 3)
+    store.settings.episodes_root = data / "episodes"
+    seeded = seed(store, data / "episodes" / "sim")
+    admin = bearer(seeded.admin_token)
+    for folder in (".", "./", "cache"):  # the data dir (which holds the episodes again), a folder beside the root
+        r = client.post(f"/api/admin/datasets/{seeded.dataset_id}/ingest", headers=admin, json={"folder": folder})
+        assert r.status_code == 422 and "not under the episodes root" in r.json()["detail"], r.text
+    r = client.post(f"/api/admin/datasets/{seeded.dataset_id}/ingest", headers=admin, json={"folder": "episodes"})
+    assert r.status_code == 200 and r.json()["added"] == 0 and len(r.json()["problems"]) == 3
+    with store.reading() as s:
+        assert s.scalar(select(func.count(Episode.id))) == 3
+
+
 def test_migration_0004_separates_existing_duplicates_with_their_labels(db_url):
     from app.db import downgrade, upgrade
 
