@@ -15,12 +15,13 @@ its record is adopted (folder and record reconciled), and a killed writer's temp
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
 import re
 from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
-from sqlalchemy import or_, select
+from sqlalchemy import or_, select, text
 from sqlalchemy.orm import Session
 
 from lorel.data.episode import EpisodeFileError
@@ -139,14 +140,26 @@ def adopt_snapshot(store: Store, out: Path) -> Export | None:
         created = dt.datetime.fromisoformat(snap.manifest["created"])
     except (KeyError, TypeError, ValueError):
         created = dt.datetime.now(dt.timezone.utc)
-    with store.writing() as s:
-        rec = s.scalar(select(Export).where(Export.path == str(out.resolve())).limit(1))
-        if rec is None:  # checked again under the write lock: a concurrent reconcile may have won
-            by_id = mine.get("exported_by_id")
-            rec = Export(dataset_id=ds.id, created_by=str(mine.get("exported_by", "unknown"))[:200],
-                         created_by_id=by_id if isinstance(by_id, int) and s.get(Annotator, by_id) else None,
-                         created_at=created, path=str(out.resolve()), filters=snap.manifest.get("filters", {}),
-                         counts=snap.manifest["counts"], content_hash=snap.content_hash)
+    by_id = mine.get("exported_by_id")
+    return _record(store, out, snap, lambda s: Export(
+        dataset_id=ds.id, created_by=str(mine.get("exported_by", "unknown"))[:200],
+        created_by_id=by_id if isinstance(by_id, int) and s.get(Annotator, by_id) else None, created_at=created,
+        path=str(out.resolve()), filters=snap.manifest.get("filters", {}), counts=snap.manifest["counts"],
+        content_hash=snap.content_hash))
+
+
+def _record(store: Store, out: Path, snap: Snapshot, make) -> Export:
+    """Insert the record of a snapshot unless it has one: the writer and a reconcile that found the folder
+    first may both try, and the folder must end with one record."""
+    path = str(out.resolve())
+    with store.writing() as s:  # SQLite: the write lock serialises this; PostgreSQL: a lock on the path
+        if not store.is_sqlite:
+            s.execute(text("SELECT pg_advisory_xact_lock(:k)"),
+                      {"k": int.from_bytes(hashlib.sha256(path.encode()).digest()[:8], "big", signed=True)})
+        rec = s.scalar(select(Export).where(Export.path == path, Export.content_hash == snap.content_hash)
+                       .order_by(Export.id).limit(1))
+        if rec is None:
+            rec = make(s)
             s.add(rec)
             s.flush()
         return rec
@@ -233,9 +246,6 @@ def export_dataset(store: Store, dataset: str | int, out: str | Path, filters: E
     except OSError as exc:
         raise ExportError(f"{out}: cannot write the snapshot ({exc})") from exc
     snap = Snapshot(out)
-    with store.writing() as s:
-        rec = Export(dataset_id=ds.id, created_by_id=created_by_id, created_by=created_by, path=str(out.resolve()),
-                     filters=recorded, counts=snap.manifest["counts"], content_hash=snap.content_hash)
-        s.add(rec)
-        s.flush()
-        return rec
+    return _record(store, out, snap, lambda s: Export(
+        dataset_id=ds.id, created_by_id=created_by_id, created_by=created_by, path=str(out.resolve()),
+        filters=recorded, counts=snap.manifest["counts"], content_hash=snap.content_hash))
