@@ -55,7 +55,7 @@ def prepare(url: str, data_dir: Path, episodes: Path, datasets: int, annotators:
     from app.users import add_user
 
     upgrade(url)
-    store = Store(Settings(database_url=url, data_dir=data_dir))
+    store = Store(Settings(database_url=url, data_dir=data_dir, episodes_root=episodes))  # the cache is the root
     try:
         first = ingest_folder(store, episodes, dataset="bench000", progress=False)
         # More work than the annotators can finish: copies of the first dataset's rows (the same files), made in

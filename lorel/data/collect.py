@@ -5,7 +5,6 @@ from __future__ import annotations
 import collections
 import csv
 import multiprocessing as mp
-import os
 from dataclasses import dataclass
 from pathlib import Path
 

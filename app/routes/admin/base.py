@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 from typing import Annotated
 
 from fastapi import APIRouter, Query
@@ -19,5 +18,3 @@ def admin_router() -> APIRouter:
     return APIRouter(prefix="/api/admin", tags=["admin"])
 
 
-def normalise(text: str) -> str:
-    return re.sub(r"\s+", " ", text.strip().lower()).rstrip(".!")

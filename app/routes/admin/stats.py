@@ -13,7 +13,8 @@ from ...deps import AdminDep, StoreDep
 from ...export import label_instruction
 from ...models import Annotation, Annotator, Episode
 from ...schemas import AnnotatorStats, InstructionCount
-from .base import ERRORS, OptId, admin_router, normalise
+from ...similarity import normalise
+from .base import ERRORS, OptId, admin_router
 
 router = admin_router()
 
