@@ -135,6 +135,16 @@ def _ingest(args) -> int:
     from .ingest import IngestError, ingest_folder
 
     settings = _settings(args)
+    if args.format == "ros2":  # bags become episode files first (lorel/data/ros2.py), then ingest as usual
+        from lorel.data.ros2 import Ros2BagError, convert_bags, options_from_args
+
+        name = args.dataset or Path(args.dir).resolve().name
+        out = args.episodes_out or str(settings.data_dir / "ros2" / name)
+        try:
+            convert_bags(args.dir, out, options_from_args(args))
+        except Ros2BagError as exc:
+            raise CLIError(str(exc)) from exc
+        args.dir, args.dataset = out, name
     store = _store(settings)
     try:
         rep = ingest_folder(store, args.dir, dataset=args.dataset, procedural_labels=args.procedural_labels,
@@ -283,6 +293,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="store each episode's simulator label as an annotation by the 'procedural' annotator")
     p.add_argument("--closed", action="store_true", help="do not offer these episodes to annotators")
     p.add_argument("--description", default="")
+    p.add_argument("--format", choices=["lorel", "ros2"], default="lorel",
+                   help="ros2: DIR holds ROS 2 bags, converted to episode files first (see the ROS 2 options)")
+    p.add_argument("--episodes-out", help="with --format ros2: folder for the converted episode files "
+                                          "(default: DATA_DIR/ros2/DATASET)")
+    from lorel.data.ros2 import add_arguments as ros2_arguments
+
+    ros2_arguments(p)
     p.set_defaults(func=_ingest)
 
     p = sub.add_parser("export", help="write a dataset snapshot from the store, with filters (recorded)")

@@ -1,4 +1,4 @@
-"""Data subcommands: collect, snapshot, import-hdf5, export-hdf5, episode-info."""
+"""Data subcommands: collect, snapshot, import-hdf5, export-hdf5, episode-info, convert-ros2."""
 
 from __future__ import annotations
 
@@ -57,6 +57,17 @@ def _info(args) -> int:
     return 0
 
 
+def _convert_ros2(args) -> int:
+    from ..cli import CLIError, print_json
+    from .ros2 import Ros2BagError, convert_bags, options_from_args
+
+    try:
+        print_json(convert_bags(args.bags, args.out, options_from_args(args)))
+    except Ros2BagError as exc:
+        raise CLIError(str(exc)) from exc
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("collect", help="random-policy episodes to MCAP files (resumable, shardable by seed)")
     p.add_argument("--episodes", type=int, default=200)
@@ -91,3 +102,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("episode-info", help="print an episode file's cameras, length and metadata")
     p.add_argument("file")
     p.set_defaults(func=_info)
+
+    from .ros2 import add_arguments as ros2_arguments
+
+    p = sub.add_parser("convert-ros2", help="ROS 2 bags (MCAP storage) -> episode files, sampled at a control rate")
+    p.add_argument("bags", help="a bag folder, an .mcap file, or a folder of bags")
+    p.add_argument("--out", required=True, help="folder for the episode files")
+    ros2_arguments(p)
+    p.set_defaults(func=_convert_ros2)

@@ -5,6 +5,9 @@ Layout (``lorel-episode/1``), every message JSON-encoded with a JSON schema:
 - ``/camera/<name>/image``  ``foxglove.CompressedImage`` (PNG), one per frame;
 - ``/state``   ``lorel.State``  ``{"step": int, "timestamp": {...}, "qpos": [float]}``, one per frame;
 - ``/action``  ``lorel.Action`` ``{"step": int, "timestamp": {...}, "action": [float]}``, one per step;
+- optional ``/camera/<name>/source``  ``foxglove.CompressedImage`` (JPEG or PNG), one per frame: the
+  recording's own resolution (robot logs), for annotators; metadata ``source_resolution`` maps camera ->
+  [width, height]. Training never reads these;
 - metadata record ``lorel.episode``: format, source, env_id, seed, cameras (JSON list),
   frames, steps, fps, state_names (JSON list), plus any extra string fields.
 
@@ -48,6 +51,10 @@ def image_topic(camera: str) -> str:
     return f"/camera/{camera}/image"
 
 
+def source_topic(camera: str) -> str:
+    return f"/camera/{camera}/source"
+
+
 _TIME_SCHEMA = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
 COMPRESSED_IMAGE_SCHEMA = {
     "title": "foxglove.CompressedImage",
@@ -82,6 +89,8 @@ class Episode:
     actions: np.ndarray  # (T_a, A) float32
     states: np.ndarray  # (T, S) float32
     metadata: dict = field(default_factory=dict)
+    # camera -> one encoded image per frame, (format "jpeg"/"png", bytes), at the source resolution
+    source_frames: dict[str, list[tuple[str, bytes]]] | None = None
 
     @property
     def cameras(self) -> list[str]:
@@ -116,6 +125,10 @@ def write_episode(path: str | os.PathLike, episode: Episode, fps: float = 80.0) 
             raise ValueError(f"camera {c}: frames {f.shape} do not match {n} states of (H, W, 3)")
     if len(episode.actions) > n:
         raise ValueError("more actions than frames")
+    source = episode.source_frames or {}
+    for c, imgs in source.items():
+        if c not in frames or len(imgs) != n:
+            raise ValueError(f"source frames of camera {c}: {len(imgs)} for {n} frames of cameras {list(frames)}")
     meta = {k: (v if isinstance(v, str) else json.dumps(v)) for k, v in episode.metadata.items()}
     meta.update(format=FORMAT, cameras=json.dumps(list(frames)), frames=str(n),
                 steps=str(len(episode.actions)), fps=str(fps))
@@ -129,6 +142,7 @@ def write_episode(path: str | os.PathLike, episode: Episode, fps: float = 80.0) 
             js = lambda s: json.dumps(s).encode()  # noqa: E731
             img_schema = w.register_schema("foxglove.CompressedImage", "jsonschema", js(COMPRESSED_IMAGE_SCHEMA))
             chans = {c: w.register_channel(image_topic(c), "json", img_schema) for c in frames}
+            src_chans = {c: w.register_channel(source_topic(c), "json", img_schema) for c in source}
             st = w.register_channel(STATE_TOPIC, "json", w.register_schema("lorel.State", "jsonschema",
                                                                              js(STATE_SCHEMA)))
             ac = w.register_channel(ACTION_TOPIC, "json", w.register_schema("lorel.Action", "jsonschema",
@@ -140,6 +154,12 @@ def write_episode(path: str | os.PathLike, episode: Episode, fps: float = 80.0) 
                     msg = {"timestamp": _stamp(ts), "frame_id": c, "format": "png",
                            "data": base64.b64encode(_png(f[t])).decode()}
                     w.add_message(chans[c], ts, json.dumps(msg).encode(), ts, seq)
+                    seq += 1
+                for c, imgs in source.items():
+                    fmt, data = imgs[t]
+                    msg = {"timestamp": _stamp(ts), "frame_id": c, "format": fmt,
+                           "data": base64.b64encode(data).decode()}
+                    w.add_message(src_chans[c], ts, json.dumps(msg).encode(), ts, seq)
                     seq += 1
                 w.add_message(st, ts, json.dumps({"step": t, "timestamp": _stamp(ts),
                                                   "qpos": [float(x) for x in episode.states[t]]}).encode(), ts, seq)
@@ -233,6 +253,22 @@ class EpisodeReader:
         for _, msg in self._messages([image_topic(camera)], t, t + 1):
             return _decode_png(msg["data"])
         raise EpisodeFileError(self.path, f"frame {index} of camera {camera} missing")
+
+    @property
+    def source_resolution(self) -> dict[str, list[int]]:
+        """camera -> [width, height] of the recorded images, for the cameras that kept them."""
+        return dict(self.metadata.get("source_resolution") or {})
+
+    def source_frame(self, camera: str, index: int) -> tuple[str, bytes]:
+        """One recorded image as stored, (format, encoded bytes); raises KeyError without a source."""
+        if camera not in self.source_resolution:
+            raise KeyError(f"{self.path}: camera {camera!r} kept no source images")
+        if not 0 <= index < self.num_frames:
+            raise IndexError(f"{self.path}: frame {index} out of range 0..{self.num_frames - 1}")
+        t = index * self._dt
+        for _, msg in self._messages([source_topic(camera)], t, t + 1):
+            return msg["format"], base64.b64decode(msg["data"])
+        raise EpisodeFileError(self.path, f"source frame {index} of camera {camera} missing")
 
     def read(self) -> Episode:
         frames = {c: [None] * self.num_frames for c in self.cameras}
