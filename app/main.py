@@ -22,6 +22,7 @@ ROUTE_MODULES = [
     "app.routes.me",
     "app.routes.tasks",
     "app.routes.episodes",
+    "app.routes.video",
     "app.routes.crowd",
     "app.routes.admin",
     "app.routes.exports",

@@ -55,6 +55,10 @@ class EpisodeOut(BaseModel):
     fps: float = Field(description="recording rate of the episode file")
     playback_fps: float = Field(description="frames per second at 1x speed in the player")
     frames_url: str = Field(description="PNG sheet: one row per camera, one column per frame")
+    source_resolution: dict[str, list[int]] | None = Field(
+        None, description="camera -> [width, height] of the recorded images, where the episode kept them")
+    source_url: str | None = Field(None, description="one recorded image: fill in {camera} and {frame}")
+    video_url: str = Field(description="the episode as a WebM (VP9) video, cameras tiled")
 
 
 class TaskOut(BaseModel):

@@ -14,7 +14,72 @@ const crowd = {
 };
 
 const state = { token: null, me: null, task: null, busy: false, maxChars: 1000, progress: null };
-const player = new Player($("#views"), { onFrame: showFrame });
+
+// Robot episodes keep their recorded images (EpisodeOut.source_resolution): annotators watch those, every
+// camera on the same frame clock as the sheet player, one decoded image per frame so stepping stays exact.
+// Without them, or with "model view" ticked, the base player shows what the models see.
+class SourcePlayer extends Player {
+  async load(token, episode, maxWidth) {
+    this.images = null;
+    this.lastArgs = [token, episode, maxWidth];
+    const res = episode.source_resolution;
+    const useSource = res && episode.cameras.every((c) => res[c]) && !$("#model-view").checked;
+    $("#view-toggle").classList.toggle("hidden", !res);
+    if (!useSource) {
+      await super.load(token, episode, maxWidth);
+      this.container.dataset.resolution = "model";
+      return;
+    }
+    this.stop();
+    this.episode = episode;
+    this.fps = episode.playback_fps;
+    const urls = episode.cameras.map((cam) => [...Array(episode.num_frames).keys()].map((i) =>
+      episode.source_url.replace("{camera}", encodeURIComponent(cam)).replace("{frame}", String(i))));
+    this.images = await loadAll(token, urls.flat(), 6);
+    const n = episode.cameras.length, cols = n > 1 ? 2 : 1;
+    const room = Math.floor((maxWidth - 12 * (cols - 1)) / cols);
+    this.container.replaceChildren();
+    this.canvases = episode.cameras.map((cam) => {
+      const [w, h] = res[cam];
+      const c = el("canvas", { width: w, height: h, class: "source", "aria-label": `camera ${cam}`,
+                               "data-source": `${w}x${h}` });
+      c.style.width = `${Math.min(w, room)}px`;
+      this.container.append(el("div", { class: "view" }, c, el("span", { class: "cam", text: `${cam} · ${w}×${h}` })));
+      return c;
+    });
+    this.container.dataset.resolution = "source";
+    this.seek(0);
+  }
+
+  draw() {
+    if (!this.images) { super.draw(); return; }
+    const nf = this.numFrames;
+    this.canvases.forEach((c, v) => c.getContext("2d").drawImage(this.images[v * nf + this.frame], 0, 0));
+    this.container.dataset.frame = String(this.frame);
+    this.onFrame(this.frame, this);
+  }
+}
+
+// Fetches (with the token) and decodes every image before playing, a few requests at a time.
+async function loadAll(token, urls, parallel) {
+  const out = new Array(urls.length);
+  let next = 0;
+  async function worker() {
+    while (next < urls.length) {
+      const i = next++;
+      const res = await fetch(urls[i], { headers: { Authorization: `Bearer ${token}` } });
+      if (!res.ok) throw new ApiError(res.status, `could not load the video (${res.status})`);
+      const img = new Image();
+      img.src = URL.createObjectURL(await res.blob());
+      await img.decode();
+      out[i] = img;
+    }
+  }
+  await Promise.all(Array.from({ length: parallel }, worker));
+  return out;
+}
+
+const player = new SourcePlayer($("#views"), { onFrame: showFrame });
 
 function show(id) {
   for (const s of ["signin", "preview", "work", "done"]) $(`#${s}`).classList.toggle("hidden", s !== id);
@@ -183,6 +248,12 @@ function wire() {
   $("#scrub").addEventListener("input", (e) => { player.pause(); player.seek(Number(e.target.value)); });
   $("#speed").addEventListener("change", (e) => player.setSpeed(Number(e.target.value)));
   $("#loop").addEventListener("change", (e) => { player.loop = e.target.checked; });
+  $("#model-view").addEventListener("change", async () => {
+    if (!player.lastArgs) return;
+    const at = player.frame;
+    await player.load(...player.lastArgs);
+    player.seek(at);
+  });
   $("#b-submit").addEventListener("click", () => submit("text"));
   $("#b-nothing").addEventListener("click", () => submit("nothing"));
   $("#b-canttell").addEventListener("click", () => submit("canttell"));

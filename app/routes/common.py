@@ -20,7 +20,11 @@ def episode_out(ep: Episode, settings: Settings) -> EpisodeOut:
     return EpisodeOut(id=ep.id, dataset_id=ep.dataset_id, key=ep.key, cameras=list(ep.cameras),
                       num_frames=ep.num_frames, num_steps=ep.num_steps, frame_width=ep.frame_width,
                       frame_height=ep.frame_height, fps=ep.fps, playback_fps=settings.playback_fps,
-                      frames_url=f"/api/episodes/{ep.id}/frames.png")
+                      frames_url=f"/api/episodes/{ep.id}/frames.png",
+                      source_resolution=(ep.meta or {}).get("source_resolution") or None,
+                      source_url=f"/api/episodes/{ep.id}/source/{{camera}}/{{frame}}"
+                      if (ep.meta or {}).get("source_resolution") else None,
+                      video_url=f"/api/episodes/{ep.id}/video")
 
 
 def annotation_out(a: Annotation, duplicate: bool = False) -> AnnotationOut:
