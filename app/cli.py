@@ -175,8 +175,16 @@ def _export(args) -> int:
         raise CLIError(str(exc)) from exc
     finally:
         store.dispose()
-    print_json({"export_id": rec.id, "path": rec.path, "counts": rec.counts, "content_hash": rec.content_hash,
-                "filters": rec.filters})
+    out = {"export_id": rec.id, "path": rec.path, "counts": rec.counts, "content_hash": rec.content_hash,
+           "filters": rec.filters}
+    if args.format == "lerobot":  # the snapshot stays the record of the export; LeRobot's layout is made from it
+        from lorel.data.lerobot import LeRobotError, export_lerobot
+
+        try:
+            out["lerobot"] = export_lerobot(rec.path, args.lerobot_out or f"{rec.path}-lerobot")
+        except LeRobotError as exc:
+            raise CLIError(str(exc)) from exc
+    print_json(out)
     return 0
 
 
@@ -311,6 +319,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--drop-cant-tell", action="store_true")
     p.add_argument("--drop-nothing-phrases", action="store_true", help="drop labels containing a 'nothing' phrase")
     p.add_argument("--episodes", choices=["all", "labelled", "complete"], default="all")
+    p.add_argument("--format", choices=["snapshot", "lerobot"], default="snapshot",
+                   help="lerobot: also write a LeRobot v3 dataset from the snapshot (each label's instruction as "
+                        "its episode's task)")
+    p.add_argument("--lerobot-out", help="with --format lerobot: the dataset folder (default: OUT-lerobot)")
     p.set_defaults(func=_export)
 
     p = sub.add_parser("users", help="annotators and admins: add, link (new sign-in link), list")

@@ -1,4 +1,5 @@
-"""Data subcommands: collect, snapshot, import-hdf5, export-hdf5, episode-info, convert-ros2."""
+"""Data subcommands: collect, snapshot, import-hdf5, export-hdf5, episode-info, convert-ros2, import-lerobot,
+export-lerobot."""
 
 from __future__ import annotations
 
@@ -68,6 +69,32 @@ def _convert_ros2(args) -> int:
     return 0
 
 
+def _import_lerobot(args) -> int:
+    from ..cli import CLIError, print_json
+    from .lerobot import LeRobotError, import_lerobot
+    from .ros2 import Ros2BagError, parse_size
+
+    try:
+        print_json(import_lerobot(args.root, args.out, image_size=parse_size(args.image_size),
+                                  keep_source=not args.no_source))
+    except (LeRobotError, Ros2BagError) as exc:
+        raise CLIError(str(exc)) from exc
+    return 0
+
+
+def _export_lerobot(args) -> int:
+    from ..cli import CLIError, print_json
+    from .lerobot import LeRobotError, export_lerobot
+    from .snapshot import SnapshotError
+
+    try:
+        print_json(export_lerobot(args.snapshot, args.out, fps=args.fps, keep_flagged=args.keep_flagged,
+                                  robot_type=args.robot_type))
+    except (LeRobotError, SnapshotError) as exc:
+        raise CLIError(str(exc)) from exc
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("collect", help="random-policy episodes to MCAP files (resumable, shardable by seed)")
     p.add_argument("--episodes", type=int, default=200)
@@ -110,3 +137,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="folder for the episode files")
     ros2_arguments(p)
     p.set_defaults(func=_convert_ros2)
+
+    p = sub.add_parser("import-lerobot", help="a LeRobot v3 dataset folder -> episode files (for annotation)")
+    p.add_argument("root", help="the dataset folder (meta/info.json, data/, videos/)")
+    p.add_argument("--out", required=True, help="folder for the episode files")
+    p.add_argument("--image-size", default="64", help="model resolution, N or WxH (default 64)")
+    p.add_argument("--no-source", action="store_true", help="do not keep the decoded video frames for annotators")
+    p.set_defaults(func=_import_lerobot)
+
+    p = sub.add_parser("export-lerobot", help="a labelled snapshot -> a LeRobot v3 dataset, instructions as tasks")
+    p.add_argument("snapshot")
+    p.add_argument("--out", required=True, help="new dataset folder")
+    p.add_argument("--fps", type=int, help="default: the episodes' recording rate")
+    p.add_argument("--keep-flagged", action="store_true", help="also export 'did nothing' / 'can't tell' labels")
+    p.add_argument("--robot-type", help="info.json robot_type, e.g. franka")
+    p.set_defaults(func=_export_lerobot)
