@@ -95,6 +95,17 @@ def _export_lerobot(args) -> int:
     return 0
 
 
+def _robot_bags(args) -> int:
+    from ..cli import print_json
+    from .robotsim import RobotSimConfig, simulate_robot_bags
+
+    cfg = RobotSimConfig(out=args.out, episodes=args.episodes, seed=args.seed, steps=args.steps,
+                         image_size=args.image_size, rate=args.rate)
+    bags = simulate_robot_bags(cfg)
+    print_json({"bags": len(bags), "out": args.out, "steps": cfg.steps, "cameras": list(cfg.cameras)})
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("collect", help="random-policy episodes to MCAP files (resumable, shardable by seed)")
     p.add_argument("--episodes", type=int, default=200)
@@ -152,3 +163,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--keep-flagged", action="store_true", help="also export 'did nothing' / 'can't tell' labels")
     p.add_argument("--robot-type", help="info.json robot_type, e.g. franka")
     p.set_defaults(func=_export_lerobot)
+
+    p = sub.add_parser("simulate-robot-bags", help="the paper's robot setting in simulation (4 cameras, 50 steps, "
+                                                   "delta end-effector actions) as ROS 2 bags")
+    p.add_argument("--out", required=True)
+    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--image-size", type=int, default=96, help="source resolution of the cameras")
+    p.add_argument("--rate", type=float, default=10.0, help="control rate, Hz")
+    p.set_defaults(func=_robot_bags)

@@ -308,9 +308,12 @@ def bag_episodes(bag: str, files: list[Path], opt: Ros2Options) -> list[Episode]
                 raise Ros2BagError(f"bag {seg}: no messages on topic {n} between {_fmt_t(a, t0)} and "
                                    f"{_fmt_t(b, t0)}")
             starts.append(int(inside[0]))
-            ends.append(int(inside[-1]))
+            # The last frame needs no action after it: an action topic may end one period before the others.
+            ends.append(int(inside[-1]) + (period if n in opt.action_topics else 0))
         start, end = max(starts), min(ends)
-        n_ticks = (end - start) // period + 1 if end >= start else 0
+        # A last tick up to half a period past the end still has a nearest message (recorders' lags of a few ms
+        # must not cost the last frame); the gap check below holds every tick to the tolerance.
+        n_ticks = (end - start + period // 2) // period + 1 if end >= start else 0
         if opt.steps is not None:
             if n_ticks < opt.steps + 1:
                 raise Ros2BagError(f"bag {seg}: {n_ticks} control ticks at {opt.rate:g} Hz from {_fmt_t(start, t0)}"

@@ -83,6 +83,8 @@ def scene_xml() -> str:
                 xyaxes="{_look_at_xyaxes(CAMERA_POS, CAMERA_TARGET)}" fovy="{CAMERA_FOVY}"/>
         <camera name="lorel_top" mode="fixed" pos="0 0.65 1.1" xyaxes="1 0 0 0 1 0" fovy="45"/>
         <camera name="lorel_side" mode="fixed" pos="0.75 0.6 0.45" xyaxes="0 1 0 -0.45 0 0.9" fovy="50"/>
+        <camera name="lorel_right" mode="fixed" pos="0.45 0.95 0.45"
+                xyaxes="{_look_at_xyaxes(np.array([0.45, 0.95, 0.45]), np.array([0.1, 0.6, 0.0]))}" fovy="45"/>
         {_mug_body("white")}
         {_mug_body("black")}
         <body name="faucetBase" pos="{' '.join(map(str, FAUCET_POS))}">

@@ -25,12 +25,12 @@ def test_bag_becomes_one_episode_sampled_at_the_control_rate(tmp_path):
         ep = r.read()
         assert r.cameras == ["front", "wrist"]
         assert r.fps == 10.0
-        # Control messages start 5 ms after the cameras: the first tick is the last topic's first message,
-        # the last tick is within every topic's span (cameras end at 2.967 s).
+        # Control messages start 5 ms after the cameras: the first tick is the last topic's first message;
+        # the last tick may pass the cameras' end (2.967 s) by up to half a period (3.005 s).
         start = info["ctrl_t"][0]
         assert r.metadata["start_stamp_ns"] == start
-        n = (info["front_t"][-1] - start) // (NS // 10) + 1
-        assert r.num_frames == n == 30 and r.num_steps == n - 1
+        n = (info["front_t"][-1] - start + NS // 20) // (NS // 10) + 1
+        assert r.num_frames == n == 31 and r.num_steps == n - 1
         assert ep.frames["front"].shape == (n, 64, 64, 3)
         assert r.source_resolution == {"front": [640, 480], "wrist": [320, 240]}
         for k in (0, 7, n - 1):
