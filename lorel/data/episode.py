@@ -247,12 +247,15 @@ class EpisodeReader:
     def frame(self, camera: str, index: int) -> np.ndarray:
         if camera not in self.cameras:
             raise KeyError(f"{self.path}: no camera {camera!r} (has {self.cameras})")
+        return _decode_png(self._image_message(image_topic(camera), index)["data"])
+
+    def _image_message(self, topic: str, index: int) -> dict:
         if not 0 <= index < self.num_frames:
             raise IndexError(f"{self.path}: frame {index} out of range 0..{self.num_frames - 1}")
         t = index * self._dt
-        for _, msg in self._messages([image_topic(camera)], t, t + 1):
-            return _decode_png(msg["data"])
-        raise EpisodeFileError(self.path, f"frame {index} of camera {camera} missing")
+        for _, msg in self._messages([topic], t, t + 1):
+            return msg
+        raise EpisodeFileError(self.path, f"frame {index} missing on {topic}")
 
     @property
     def source_resolution(self) -> dict[str, list[int]]:
@@ -263,12 +266,8 @@ class EpisodeReader:
         """One recorded image as stored, (format, encoded bytes); raises KeyError without a source."""
         if camera not in self.source_resolution:
             raise KeyError(f"{self.path}: camera {camera!r} kept no source images")
-        if not 0 <= index < self.num_frames:
-            raise IndexError(f"{self.path}: frame {index} out of range 0..{self.num_frames - 1}")
-        t = index * self._dt
-        for _, msg in self._messages([source_topic(camera)], t, t + 1):
-            return msg["format"], base64.b64decode(msg["data"])
-        raise EpisodeFileError(self.path, f"source frame {index} of camera {camera} missing")
+        msg = self._image_message(source_topic(camera), index)
+        return msg["format"], base64.b64decode(msg["data"])
 
     def read(self) -> Episode:
         frames = {c: [None] * self.num_frames for c in self.cameras}
