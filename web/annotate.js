@@ -20,6 +20,7 @@ const state = { token: null, me: null, task: null, busy: false, maxChars: 1000, 
 // Without them, or with "model view" ticked, the base player shows what the models see.
 class SourcePlayer extends Player {
   async load(token, episode, maxWidth) {
+    for (const img of this.images || []) URL.revokeObjectURL(img.src);  // the last episode's images
     this.images = null;
     this.lastArgs = [token, episode, maxWidth];
     const res = episode.source_resolution;
@@ -248,7 +249,8 @@ function wire() {
   $("#scrub").addEventListener("input", (e) => { player.pause(); player.seek(Number(e.target.value)); });
   $("#speed").addEventListener("change", (e) => player.setSpeed(Number(e.target.value)));
   $("#loop").addEventListener("change", (e) => { player.loop = e.target.checked; });
-  $("#model-view").addEventListener("change", async () => {
+  $("#model-view").addEventListener("change", async (e) => {
+    e.target.blur();  // keep Space for play / pause
     if (!player.lastArgs) return;
     const at = player.frame;
     await player.load(...player.lastArgs);
