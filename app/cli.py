@@ -141,9 +141,11 @@ def _ingest(args) -> int:
         name = args.dataset or Path(args.dir).resolve().name
         out = args.episodes_out or str(settings.data_dir / "ros2" / name)
         try:
-            convert_bags(args.dir, out, options_from_args(args))
+            conv = convert_bags(args.dir, out, options_from_args(args), skip_bad=args.skip_bad)
         except Ros2BagError as exc:
             raise CLIError(str(exc)) from exc
+        for p in conv["problems"]:
+            print(f"skipped: {p}", file=sys.stderr)
         args.dir, args.dataset = out, name
     store = _store(settings)
     try:

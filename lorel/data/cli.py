@@ -4,6 +4,7 @@ export-lerobot."""
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -63,10 +64,13 @@ def _convert_ros2(args) -> int:
     from .ros2 import Ros2BagError, convert_bags, options_from_args
 
     try:
-        print_json(convert_bags(args.bags, args.out, options_from_args(args)))
+        rep = convert_bags(args.bags, args.out, options_from_args(args), skip_bad=args.skip_bad)
     except Ros2BagError as exc:
         raise CLIError(str(exc)) from exc
-    return 0
+    for p in rep["problems"]:
+        print(f"skipped: {p}", file=sys.stderr)
+    print_json(rep)
+    return 1 if rep["problems"] and not rep["files"] else 0
 
 
 def _import_lerobot(args) -> int:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -383,21 +384,29 @@ def _key(seg: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", seg.replace("#", "_seg"))
 
 
-def convert_bags(path: str | Path, out: str | Path, opt: Ros2Options, *, progress: bool = True) -> dict:
+def convert_bags(path: str | Path, out: str | Path, opt: Ros2Options, *, skip_bad: bool = False,
+                 progress: bool = True) -> dict:
     """Write one episode file per bag (or per segment) into ``out``; resumable: files already written with the
-    same options are kept. A bad bag raises Ros2BagError before anything of it is written."""
+    same options are kept. A bad bag raises Ros2BagError before anything of it is written, or, with
+    ``skip_bad``, is listed under "problems" and the other bags go on."""
     bags = find_bags(path)
     if not bags:
         raise Ros2BagError(f"{path}: no .mcap bags found")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    written, kept = [], []
+    written, kept, problems = [], [], []
     for bag, files in tqdm(bags, desc="ros2 bags", unit="bag", disable=not progress):
         mark = out / f".{_key(bag)}.done"
         if mark.is_file() and json.loads(mark.read_text()).get("options") == opt.fingerprint():
             kept += json.loads(mark.read_text())["episodes"]
             continue
-        eps = bag_episodes(bag, files, opt)
+        try:
+            eps = bag_episodes(bag, files, opt)
+        except Ros2BagError as exc:
+            if not skip_bad:
+                raise
+            problems.append(str(exc))
+            continue
         names = []
         for ep in eps:
             target = out / f"{_key(ep.metadata['bag'])}.mcap"
@@ -409,10 +418,12 @@ def convert_bags(path: str | Path, out: str | Path, opt: Ros2Options, *, progres
             else:
                 write_episode(target, ep, fps=opt.rate)
             names.append(target.name)
-        mark.write_text(json.dumps({"options": opt.fingerprint(), "episodes": names}))
+        tmp = mark.with_name(mark.name + ".tmp")
+        tmp.write_text(json.dumps({"options": opt.fingerprint(), "episodes": names}))
+        os.replace(tmp, mark)
         written += names
     return {"bags": len(bags), "episodes_written": len(written), "episodes_kept": len(kept), "out": str(out),
-            "files": sorted(written + kept)}
+            "files": sorted(written + kept), "problems": problems}
 
 
 def parse_camera(spec: str) -> tuple[str, str]:
@@ -561,6 +572,7 @@ def add_arguments(p) -> None:
     g.add_argument("--split-gap", type=float, help="start a new episode where the first camera pauses this long (s)")
     g.add_argument("--steps", type=int, help="keep exactly this many steps from each episode's start")
     g.add_argument("--no-source", action="store_true", help="do not keep the recorded images for annotators")
+    g.add_argument("--skip-bad", action="store_true", help="report a bad bag and go on with the others")
 
 
 def options_from_args(args) -> Ros2Options:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from pathlib import Path
 from typing import Sequence
 
@@ -44,7 +45,7 @@ def write_webm(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
     scale = max(1, MIN_SIDE // max(1, min(h, w)))
     h2, w2 = h * scale + (h * scale) % 2, w * scale + (w * scale) % 2  # the encoder wants even sides
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.webm")
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.webm")  # concurrent requests
     wr = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"VP90"), float(fps), (w2, h2))
     try:
         if not wr.isOpened():

@@ -168,3 +168,15 @@ def test_cli_ingest_ros2_into_the_store(tmp_path):
     assert bad.returncode == 2 and "no messages on topic /nope" in bad.stderr and "run1" in bad.stderr
     usage = subprocess.run(base[:9], capture_output=True, text=True)
     assert usage.returncode == 2 and "--camera NAME=/image/topic" in usage.stderr
+
+
+def test_skip_bad_reports_the_bad_bag_and_converts_the_rest(tmp_path):
+    write_bag(tmp_path / "bags" / "good")
+    write_bag(tmp_path / "bags" / "broken", BagSpec(gap=(1.0, 2.0)))
+    rep = convert_bags(tmp_path / "bags", tmp_path / "eps", options(), skip_bad=True, progress=False)
+    assert rep["files"] == ["good.mcap"] and len(rep["problems"]) == 1 and "broken" in rep["problems"][0]
+    r = subprocess.run([sys.executable, "-m", "lorel", "convert-ros2", str(tmp_path / "bags"), "--out",
+                        str(tmp_path / "cli"), "--rate", "10", "--camera", "front=/camera/front/image_raw/compressed",
+                        "--skip-bad"], capture_output=True, text=True)
+    assert r.returncode == 0 and "skipped: bag" in r.stderr and "broken" in r.stderr
+    assert json.loads(r.stdout)["files"] == ["good.mcap"]
