@@ -10,8 +10,9 @@ router = APIRouter(include_in_schema=False)
 # Pages carry no secrets; the token lives in the URL fragment / sessionStorage and goes out as a header.
 PAGE_HEADERS = {
     "Cache-Control": "no-cache",
-    "Content-Security-Policy": "default-src 'self'; img-src 'self' blob: data:; media-src 'self' blob:; style-src 'self'; "
-                               "script-src 'self'; connect-src 'self'; form-action *; frame-ancestors *",
+    "Content-Security-Policy": "default-src 'self'; img-src 'self' blob: data:; media-src 'self' blob:; "
+                               "style-src 'self'; script-src 'self'; connect-src 'self'; form-action *; "
+                               "frame-ancestors *",
     "X-Content-Type-Options": "nosniff",
     "Referrer-Policy": "no-referrer",
 }
