@@ -84,3 +84,28 @@ def test_video_route(app_client):
     assert c.get(f"/api/episodes/{rid}/video?camera=nope", headers=admin).status_code == 422
     assert c.get(f"/api/episodes/{rid}/video?fps=0", headers=admin).status_code == 422
     assert c.get(f"/api/episodes/{rid}/video?resolution=4k", headers=admin).status_code == 422
+
+
+def test_video_frames_are_the_episode_cameras_tiled(tmp_path, app_client):
+    import cv2
+    import numpy as np
+
+    c, admin, _, _, mcap = app_client
+    rid = _ids(c, admin)["run1"]
+    (tmp_path / "v.webm").write_bytes(c.get(f"/api/episodes/{rid}/video", headers=admin).content)
+    cap = cv2.VideoCapture(str(tmp_path / "v.webm"))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+    with EpisodeReader(mcap) as r:
+        assert len(frames) == r.num_frames and frames[0].shape == (480, 1280, 3)
+        for k in (0, r.num_frames - 1):
+            front = cv2.cvtColor(cv2.imdecode(np.frombuffer(r.source_frame("front", k)[1], np.uint8),
+                                              cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            wrist = cv2.imdecode(np.frombuffer(r.source_frame("wrist", k)[1], np.uint8), cv2.IMREAD_COLOR)
+            # Left tile: the front camera; right tile: the wrist camera scaled up to 640x480 (uniform grey).
+            assert np.abs(frames[k][:, :640].astype(int) - front).mean() < 6
+            assert abs(frames[k][:, 640:].astype(int).mean() - wrist.mean()) < 4
