@@ -1,9 +1,10 @@
 """Episodes as video files that browsers play: WebM with VP9, written by OpenCV.
 
 Why this codec and writer: Debian's Chromium plays VP8/VP9 WebM; it refuses OpenCV's other encodable formats
-(MPEG-4 part 2 'mp4v', MJPEG AVI: MediaError 4 in tests/robot/test_video.py), and the pip OpenCV build has no
+(MPEG-4 part 2 'mp4v', MJPEG AVI: MediaError 4 when tried there), and the pip OpenCV build has no
 H.264 encoder. PyAV could write H.264 too, but WebM/VP9 plays where it matters here, so OpenCV (already needed
-for robot images) writes it and PyAV stays out. All cameras are tiled into one picture so they stay in sync.
+for robot images) writes it; PyAV is used only for LeRobot's AV1 videos (lorel/data/lerobot.py). All cameras
+are tiled into one picture so they stay in sync.
 """
 
 from __future__ import annotations
