@@ -189,6 +189,18 @@ def _ingest(args) -> int:
     from .ingest import IngestError, ingest_folder
 
     settings = _settings(args)
+    if args.format == "ros2":  # bags become episode files first (lorel/data/ros2.py), then ingest as usual
+        from lorel.data.ros2 import Ros2BagError, convert_bags, options_from_args
+
+        name = args.dataset or Path(args.dir).resolve().name
+        out = args.episodes_out or str(settings.data_dir / "ros2" / name)
+        try:
+            conv = convert_bags(args.dir, out, options_from_args(args), skip_bad=args.skip_bad)
+        except Ros2BagError as exc:
+            raise CLIError(str(exc)) from exc
+        for p in conv["problems"]:
+            print(f"skipped: {p}", file=sys.stderr)
+        args.dir, args.dataset = out, name
     store = _store(settings)
     try:
         rep = ingest_folder(store, args.dir, dataset=args.dataset, procedural_labels=args.procedural_labels,
@@ -219,8 +231,16 @@ def _export(args) -> int:
         raise CLIError(str(exc)) from exc
     finally:
         store.dispose()
-    print_json({"export_id": rec.id, "path": rec.path, "counts": rec.counts, "content_hash": rec.content_hash,
-                "filters": rec.filters})
+    out = {"export_id": rec.id, "path": rec.path, "counts": rec.counts, "content_hash": rec.content_hash,
+           "filters": rec.filters}
+    if args.format == "lerobot":  # the snapshot stays the record of the export; LeRobot's layout is made from it
+        from lorel.data.lerobot import LeRobotError, export_lerobot
+
+        try:
+            out["lerobot"] = export_lerobot(rec.path, args.lerobot_out or f"{rec.path}-lerobot")
+        except LeRobotError as exc:
+            raise CLIError(str(exc)) from exc
+    print_json(out)
     return 0
 
 
@@ -347,6 +367,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="store each episode's simulator label as an annotation by the 'procedural' annotator")
     p.add_argument("--closed", action="store_true", help="do not offer these episodes to annotators")
     p.add_argument("--description", default="")
+    p.add_argument("--format", choices=["lorel", "ros2"], default="lorel",
+                   help="ros2: DIR holds ROS 2 bags, converted to episode files first (see the ROS 2 options)")
+    p.add_argument("--episodes-out", help="with --format ros2: folder for the converted episode files "
+                                          "(default: DATA_DIR/ros2/DATASET)")
+    from lorel.data.ros2 import add_arguments as ros2_arguments
+
+    ros2_arguments(p)
     p.set_defaults(func=_ingest)
 
     p = sub.add_parser("export", help="write a dataset snapshot from the store, with filters (recorded)")
@@ -358,6 +385,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--drop-cant-tell", action="store_true")
     p.add_argument("--drop-nothing-phrases", action="store_true", help="drop labels containing a 'nothing' phrase")
     p.add_argument("--episodes", choices=["all", "labelled", "complete"], default="all")
+    p.add_argument("--format", choices=["snapshot", "lerobot"], default="snapshot",
+                   help="lerobot: also write a LeRobot v3 dataset from the snapshot (each label's instruction as "
+                        "its episode's task)")
+    p.add_argument("--lerobot-out", help="with --format lerobot: the dataset folder (default: OUT-lerobot)")
     p.set_defaults(func=_export)
 
     p = sub.add_parser("users", help="annotators and admins: add, link (new sign-in link), revoke, list")

@@ -7,8 +7,9 @@ from fastapi.responses import FileResponse, RedirectResponse
 
 router = APIRouter(include_in_schema=False)
 
-_CSP = ("default-src 'self'; img-src 'self' blob: data:; style-src 'self'; script-src 'self'; connect-src 'self'; "
-        "form-action *; frame-ancestors {}")
+# media-src blob: lets the annotator page play episode videos.
+_CSP = ("default-src 'self'; img-src 'self' blob: data:; media-src 'self' blob:; style-src 'self'; "
+        "script-src 'self'; connect-src 'self'; form-action *; frame-ancestors {}")
 # Pages carry no secrets; the token lives in the URL fragment / sessionStorage and goes out as a header.
 PAGE_HEADERS = {
     "Cache-Control": "no-cache",
