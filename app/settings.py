@@ -37,7 +37,7 @@ class Settings(BaseSettings):
     plan_max_horizon: int = Field(30, ge=1, le=200, description="actions per candidate (H)")
     plan_max_iterations: int = Field(5, ge=1, le=50)
     plan_threads: int | None = Field(None, ge=1, le=256, description="torch threads of the planner (default: torch's)")
-    plan_nice: int = Field(10, ge=0, le=19, description="niceness of the planner process (annotators go first)")
+    plan_nice: int = Field(19, ge=0, le=19, description="niceness of the planner process (annotators go first)")
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     public_url: str = Field("", description="base URL printed in sign-in links; default http://host:port")
