@@ -1,4 +1,4 @@
-"""Cross-entropy method over action sequences (FACTS.md, "Dynamics model and planner").
+"""Cross-entropy method over action sequences (docs/protocol.md, "Planner").
 
 Candidates are the first tensor dimension: one call of ``score`` rates all M
 sequences, elites come from ``topk``; the only Python loop is over the (three)
