@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import datetime as dt
 
-from sqlalchemy import (JSON, Boolean, CheckConstraint, DateTime, Float, ForeignKey, Index, Integer, MetaData,
-                        String, Text, TypeDecorator, UniqueConstraint)
+from sqlalchemy import (JSON, Boolean, CheckConstraint, DateTime, Float, ForeignKey, Index, Integer, LargeBinary,
+                        MetaData, String, Text, TypeDecorator, UniqueConstraint, false)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+from .textnorm import normalise_text
 
 ROLES = ("annotator", "admin", "planner")  # planner: robot/plan clients, POST /api/plan only
 SOURCES = ("human", "procedural")
@@ -66,7 +68,12 @@ class Dataset(Base):
 
 class Episode(Base):
     __tablename__ = "episodes"
-    __table_args__ = (UniqueConstraint("dataset_id", "key"), Index(None, "dataset_id", "human_labels"))
+    # The queue's candidate search walks episodes in its order (most labels first, then newest) and stops at
+    # the first that fits; these indexes, read backwards, give it that order over all datasets or within one.
+    __table_args__ = (UniqueConstraint("dataset_id", "key"), Index(None, "human_labels", "id"),
+                      Index(None, "dataset_id", "human_labels", "id"),
+                      # one episode per file content in a dataset (docs/service-integrity.md)
+                      Index(None, "dataset_id", "content_hash", unique=True))
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"))
     key: Mapped[str] = mapped_column(String(200))  # file stem, e.g. ep_00001000
@@ -80,7 +87,8 @@ class Episode(Base):
     source: Mapped[str] = mapped_column(String(50), default="")
     content_hash: Mapped[str] = mapped_column(String(64), index=True)
     meta: Mapped[dict] = mapped_column(JSON, default=dict)
-    # Submitted human annotations; only changed while the episode row is locked (see app.queue).
+    # Human annotations holding a slot (submitted, minus exclusions that freed theirs); only changed while
+    # the episode row is locked (see app.queue).
     human_labels: Mapped[int] = mapped_column(Integer, default=0)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
 
@@ -99,6 +107,8 @@ class Study(Base):
     dataset_id: Mapped[int | None] = mapped_column(ForeignKey("datasets.id", ondelete="SET NULL"))
     episodes_per_worker: Mapped[int] = mapped_column(Integer, default=10)
     completion_code: Mapped[str] = mapped_column(String(100))
+    # New worker ids beyond this many are refused (docs/service.md: what a study link trusts).
+    max_participants: Mapped[int] = mapped_column(Integer, default=100, server_default="100")
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
 
@@ -113,6 +123,8 @@ class Annotator(Base):
     external_worker_id: Mapped[str | None] = mapped_column(String(200))
     platform: Mapped[str | None] = mapped_column(String(20))
     study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="SET NULL"))
+    # Crowd workers: hash of the secret their browser got at the first visit; later sessions must show it.
+    crowd_secret_hash: Mapped[str | None] = mapped_column(String(64))
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
 
@@ -128,6 +140,7 @@ class Token(Base):
     note: Mapped[str] = mapped_column(String(200), default="")
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
     revoked_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+    expires_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)  # None: never (set at issue, see app.users)
 
     annotator: Mapped[Annotator] = relationship()
 
@@ -163,11 +176,16 @@ class Annotation(Base):
     assignment_id: Mapped[int | None] = mapped_column(ForeignKey("assignments.id", ondelete="SET NULL"),
                                                       unique=True)
     text: Mapped[str] = mapped_column(Text)  # exactly as typed
+    # What the "nothing" filter matches (app.textnorm); filled from text on insert.
+    text_norm: Mapped[str] = mapped_column(Text, server_default="", default=lambda ctx: normalise_text(
+        ctx.get_current_parameters()["text"]))
     did_nothing: Mapped[bool] = mapped_column(Boolean, default=False)
     cant_tell: Mapped[bool] = mapped_column(Boolean, default=False)
     source: Mapped[str] = mapped_column(String(20), default="human")
     time_spent_ms: Mapped[int | None] = mapped_column(Integer)
     excluded: Mapped[bool] = mapped_column(Boolean, default=False, index=True)  # current state; history in reviews
+    # An exclusion that gave the episode's slot back (episodes.human_labels no longer counts this label).
+    slot_freed: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
 
     episode: Mapped[Episode] = relationship()
@@ -198,3 +216,23 @@ class Export(Base):
     filters: Mapped[dict] = mapped_column(JSON)
     counts: Mapped[dict] = mapped_column(JSON)
     content_hash: Mapped[str] = mapped_column(String(64))
+
+
+class ServiceSecret(Base):
+    """Per-deployment secrets made on first use, e.g. the key of the pseudonymous annotator ids in exports."""
+
+    __tablename__ = "service_secrets"
+    name: Mapped[str] = mapped_column(String(50), primary_key=True)
+    value: Mapped[str] = mapped_column(String(128))
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class TextEmbedding(Base):
+    """Sentence embeddings of label texts for the agreement view, per text encoder (model key) and text hash."""
+
+    __tablename__ = "text_embeddings"
+    model: Mapped[str] = mapped_column(String(200), primary_key=True)
+    text_sha256: Mapped[str] = mapped_column(String(64), primary_key=True)
+    dim: Mapped[int] = mapped_column(Integer)
+    vec: Mapped[bytes] = mapped_column(LargeBinary)  # float32, unit length
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)

@@ -12,7 +12,9 @@ episode, so two transactions cannot deadlock. On SQLite the write transaction is
 Slots: an episode's taken slots are its submitted human labels plus live (unexpired) leases of other
 annotators. Expired leases simply stop counting, so their episodes go back to the pool without a
 sweeper; a late submit on an expired lease is still accepted if the episode has room.
-Procedural labels (simulation) do not take slots: they are not the crowd's work.
+Procedural labels (simulation) do not take slots: they are not the crowd's work. An admin's exclusion
+gives the label's slot back unless the admin keeps it (``review``): ``episodes.human_labels`` counts the
+human labels that hold a slot.
 
 Time: the clock is read after the locks are taken, so lease decisions follow the lock order (reading
 it before a lock wait let a lease that expired during the wait count as live; the 50-annotator test
@@ -26,10 +28,10 @@ import functools
 import unicodedata
 from dataclasses import dataclass
 
-from sqlalchemy import and_, bindparam, exists, func, select
+from sqlalchemy import bindparam, exists, func, select
 from sqlalchemy.orm import Session
 
-from .models import Annotation, Annotator, Assignment, Dataset, Episode, Study, UTCDateTime, utcnow
+from .models import Annotation, Annotator, Assignment, Dataset, Episode, Review, Study, UTCDateTime, utcnow
 
 
 class QueueError(Exception):
@@ -67,41 +69,65 @@ class Task:
 # running them (profiled with benchmarks/load_service.py).
 _ME, _NOW, _TARGET = bindparam("me"), bindparam("now", type_=UTCDateTime()), bindparam("target")
 
-_LOCK_ANNOTATOR = select(Annotator.id).where(Annotator.id == bindparam("me")).with_for_update()
+# Counts and locks that load no object use table columns (plain Core): the ORM's per-statement work was most of
+# their cost (benchmarks/load_service.py --capacity). Statements that load rows to change keep the ORM.
+_Ep, _As, _An, _Ds = Episode.__table__.c, Assignment.__table__.c, Annotation.__table__.c, Dataset.__table__.c
+
+_LOCK_ANNOTATOR = select(Annotator.__table__.c.id).where(Annotator.__table__.c.id == bindparam("me")).with_for_update()
 _LOCK_EPISODE = (select(Episode).where(Episode.id == bindparam("ep")).with_for_update()
                  .execution_options(populate_existing=True))
 
 
 def _live_leases_of_others(episode_id):
-    return (select(func.count(Assignment.id))
-            .where(Assignment.episode_id == episode_id, Assignment.annotator_id != _ME,
-                   Assignment.state == "leased", Assignment.lease_expires_at > _NOW)
+    return (select(func.count(_As.id))
+            .where(_As.episode_id == episode_id, _As.annotator_id != _ME, _As.state == "leased",
+                   _As.lease_expires_at > _NOW)
             .scalar_subquery())
 
 
-_LABELLED_BY_ME = exists().where(Annotation.episode_id == Episode.id, Annotation.annotator_id == _ME)
+_LABELLED_BY_ME = exists().where(_An.episode_id == _Ep.id, _An.annotator_id == _ME)
 _LIVE_OTHERS = select(_live_leases_of_others(bindparam("ep")))
+_LIVE_ALL = select(func.count(_As.id)).where(_As.episode_id == bindparam("ep"), _As.state == "leased",
+                                             _As.lease_expires_at > _NOW)
 _MY_ROW = select(Assignment).where(Assignment.episode_id == bindparam("ep"), Assignment.annotator_id == _ME)
 _MY_ANNOTATION = select(Annotation).where(Annotation.episode_id == bindparam("ep"), Annotation.annotator_id == _ME)
-_NEEDS_LABELS = (Dataset.open_for_labelling.is_(True), Episode.human_labels < _TARGET, ~_LABELLED_BY_ME)
+_NEEDS_LABELS = (_Ds.open_for_labelling.is_(True), _Ep.human_labels < _TARGET, ~_LABELLED_BY_ME)
+
+
+_DONE = select(func.count(_An.id)).where(_An.annotator_id == _ME, _An.source == "human")
+_DONE_IN_STUDY = (select(func.count(_An.id)).select_from(Annotation.__table__.join(Assignment.__table__,
+                                                                                   _As.id == _An.assignment_id))
+                  .where(_An.annotator_id == _ME, _An.source == "human", _As.study_id == bindparam("study")))
+
 
 
 @functools.cache
 def _statements(by_dataset: bool) -> dict:
-    in_ds = (Episode.dataset_id == bindparam("ds"),) if by_dataset else ()
+    in_ds = (_Ep.dataset_id == bindparam("ds"),) if by_dataset else ()
     live = (select(Assignment).join(Episode, Episode.id == Assignment.episode_id)
             .where(Assignment.annotator_id == _ME, Assignment.state == "leased", Assignment.lease_expires_at > _NOW,
                    *in_ds).order_by(Assignment.id).limit(1))
-    # Finish episodes that already have labels first, so complete pairs appear early.
+    # Finish episodes that already have labels first, so complete pairs appear early; among equals the newest.
+    # That order is an index read backwards (app.models), so the search stops at the first episode that fits
+    # rather than testing and sorting every one (21 ms a call at 4,800 episodes on PostgreSQL, 2 ms now).
     candidate = (select(Episode).join(Dataset, Dataset.id == Episode.dataset_id)
                  .where(*_NEEDS_LABELS, Episode.human_labels + _live_leases_of_others(Episode.id) < _TARGET,
                         Episode.id.not_in(bindparam("tried", expanding=True)), *in_ds)
-                 .order_by(Episode.human_labels.desc(), Episode.id).limit(1)
+                 .order_by(Episode.human_labels.desc(), Episode.id.desc()).limit(1)
                  .with_for_update(of=Episode, skip_locked=True).execution_options(populate_existing=True))
-    # Progress ignores leases: "episodes that still need labels and that you have not labelled".
-    available = (select(func.count(Episode.id)).join(Dataset, Dataset.id == Episode.dataset_id)
-                 .where(*_NEEDS_LABELS, *in_ds))
-    return {"live": live, "candidate": candidate, "available": available}
+    # Progress ignores leases: "episodes that still need labels and that you have not labelled", counted as
+    # (episodes that need labels) - (my labels on them): exact, since one annotator labels an episode once, and
+    # without the per-episode NOT EXISTS that made the count cost as much as the rest of a label.
+    needs = (_Ds.open_for_labelling.is_(True), _Ep.human_labels < _TARGET, *in_ds)
+    open_eps = Episode.__table__.join(Dataset.__table__, _Ds.id == _Ep.dataset_id)
+    need = select(func.count(_Ep.id)).select_from(open_eps).where(*needs).scalar_subquery()
+    mine = (select(func.count(_An.id)).select_from(Annotation.__table__.join(open_eps, _Ep.id == _An.episode_id))
+            .where(_An.annotator_id == _ME, *needs).scalar_subquery())
+    available = need - mine
+    # Progress in one round trip: labels done (overall, or in a study) and episodes available.
+    progress = select(_DONE.scalar_subquery(), available)
+    progress_in_study = select(_DONE_IN_STUDY.scalar_subquery(), available)
+    return {"live": live, "candidate": candidate, "progress": progress, "progress_in_study": progress_in_study}
 
 
 def _lock_annotator(s: Session, annotator_id: int) -> None:
@@ -175,10 +201,8 @@ def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, d
     me = annotator.id
     _lock_annotator(s, me)
     a = s.get(Assignment, assignment_id, populate_existing=True)
-    if a is None:
-        raise NotFound(f"no assignment {assignment_id}")
-    if a.annotator_id != me:
-        raise Forbidden(f"assignment {assignment_id} belongs to another annotator")
+    if a is None or a.annotator_id != me:  # someone else's looks like a missing one: ids reveal nothing
+        raise NotFound(f"no assignment {assignment_id} for you")
     ep = _lock_episode(s, a.episode_id)
     # The clock is read once both locks are held: whoever held the episode before us has committed, so
     # "my lease is still live" and "others took my slot" cannot both be true.
@@ -208,6 +232,64 @@ def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, d
 
 
 @dataclass
+class ReviewResult:
+    changed: int
+    unchanged: int
+    slots_freed: int  # episodes reopened by this exclusion
+    slots_retaken: int  # by this restore
+
+
+def review(s: Session, ids: list[int], *, action: str, free_slot: bool, admin_id: int, reason: str,
+           target: int, now: dt.datetime | None = None) -> ReviewResult:
+    """Exclude or restore annotations. An exclusion frees the episode's slot (the queue offers the episode
+    again) unless free_slot is false; restoring a label whose slot was freed takes the slot back, and is
+    refused when that would put the episode over its target (counting live leases), with nothing changed.
+
+    Locks: the episodes (in id order), then the annotations; the queue takes annotator then episode and never
+    an annotation row, so neither can wait on the other in a cycle.
+    """
+    ids = sorted(set(ids))
+    want = action == "exclude"
+    ep_ids = sorted(set(s.scalars(select(Annotation.episode_id).where(Annotation.id.in_(ids)))))
+    eps = {e: _lock_episode(s, e) for e in ep_ids}
+    found = {a.id: a for a in s.scalars(select(Annotation).where(Annotation.id.in_(ids)).with_for_update()
+                                        .execution_options(populate_existing=True))}
+    missing = [i for i in ids if i not in found]
+    if missing:
+        raise NotFound(f"no annotations {missing[:10]}; nothing was changed")
+    now = now or utcnow()
+    todo = [a for a in found.values() if a.excluded != want]
+    if not want:
+        back: dict[int, int] = {}
+        for a in todo:
+            if a.slot_freed:
+                back[a.episode_id] = back.get(a.episode_id, 0) + 1
+        full = [e for e, n in back.items()
+                if eps[e].human_labels + s.scalar(_LIVE_ALL, {"ep": e, "now": now}) + n > target]
+        if full:
+            raise Conflict(f"episodes {full[:10]} were labelled again after the exclusion; restoring would put "
+                           f"them over {target} labels (exclude another of their labels first). Nothing was changed")
+    freed = retaken = 0
+    for a in todo:
+        ep = eps[a.episode_id]
+        if want:
+            a.excluded = True
+            if free_slot and a.source == "human":
+                a.slot_freed = True
+                ep.human_labels -= 1
+                freed += 1
+        else:
+            a.excluded = False
+            if a.slot_freed:
+                a.slot_freed = False
+                ep.human_labels += 1
+                retaken += 1
+        s.add(Review(annotation_id=a.id, admin_id=admin_id, action=action, reason=reason, created_at=now))
+    s.flush()
+    return ReviewResult(changed=len(todo), unchanged=len(ids) - len(todo), slots_freed=freed, slots_retaken=retaken)
+
+
+@dataclass
 class Progress:
     done: int  # this annotator's human labels (in the study, if one)
     goal: int | None  # the study's episodes per worker
@@ -215,20 +297,11 @@ class Progress:
     completion_code: str | None  # shown once done >= goal
 
 
-_DONE = select(func.count(Annotation.id)).where(Annotation.annotator_id == _ME, Annotation.source == "human")
-_DONE_IN_STUDY = (_DONE.join(Assignment, Assignment.id == Annotation.assignment_id)
-                  .where(Assignment.study_id == bindparam("study")))
-
-
 def progress(s: Session, annotator: Annotator, *, target: int, dataset_id: int | None = None,
              study: Study | None = None) -> Progress:
-    me = annotator.id
-    if study is not None:
-        done = s.scalar(_DONE_IN_STUDY, {"me": me, "study": study.id})
-    else:
-        done = s.scalar(_DONE, {"me": me})
-    available = s.scalar(_statements(dataset_id is not None)["available"],
-                         {"me": me, "target": target, "ds": dataset_id})
+    st = _statements(dataset_id is not None)
+    params = {"me": annotator.id, "target": target, "ds": dataset_id, "study": study.id if study else None}
+    done, available = s.execute(st["progress_in_study" if study is not None else "progress"], params).one()
     goal = study.episodes_per_worker if study is not None else None
     code = study.completion_code if study is not None and done >= goal else None
     return Progress(done=done, goal=goal, available=available, completion_code=code)
@@ -248,11 +321,3 @@ def episode_counts(s: Session, dataset_id: int, target: int) -> dict:
                              Assignment.lease_expires_at > utcnow()))
     return {"by_human_labels": by, "procedural_labels": procedural, "live_leases": leased,
             "episodes": sum(by.values()), "complete": by[str(target)]}
-
-
-def user_can_view_episode(s: Session, annotator: Annotator, episode_id: int) -> bool:
-    """Annotators see only episodes they were assigned; admins see all."""
-    if annotator.role == "admin":
-        return True
-    return s.scalar(select(exists().where(and_(Assignment.episode_id == episode_id,
-                                               Assignment.annotator_id == annotator.id)))) or False

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import datetime as dt
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -23,6 +25,11 @@ class Settings(BaseSettings):
 
     data_dir: Path = Path("data")
     database_url: str = Field("", description="SQLAlchemy URL; empty means a SQLite file data_dir/lorel.db")
+    episodes_root: Path | None = Field(None, description="ingested folders must lie under it; default "
+                                                         "data_dir/episodes")
+    sqlite_synchronous: Literal["FULL", "EXTRA", "NORMAL"] = Field(
+        "FULL", description="SQLite PRAGMA synchronous: FULL makes an acknowledged label survive power loss; "
+                            "NORMAL only a process kill (docs/service-integrity.md)")
     annotations_per_episode: int = Field(2, ge=1, le=100)
     lease_seconds: float = Field(300.0, gt=0)
     nothing_phrases: list[str] = Field(default_factory=lambda: list(DEFAULT_NOTHING_PHRASES))
@@ -31,10 +38,25 @@ class Settings(BaseSettings):
     playback_fps: float = Field(8.0, gt=0, description="frames per second at 1x in the annotator player")
     reward_checkpoint: Path | None = None
     dynamics_checkpoint: Path | None = None
+    # POST /api/plan: plans queued or running at once (more get 429), and the largest plan a caller may ask for
+    plan_queue_size: int = Field(4, ge=1, le=1000)
+    plan_max_samples: int = Field(400, ge=2, le=100_000, description="CEM candidates per iteration (M)")
+    plan_max_horizon: int = Field(30, ge=1, le=200, description="actions per candidate (H)")
+    plan_max_iterations: int = Field(5, ge=1, le=50)
+    plan_threads: int | None = Field(None, ge=1, le=256, description="torch threads of the planner (default: torch's)")
+    plan_nice: int = Field(19, ge=0, le=19, description="niceness of the planner process (annotators go first)")
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     public_url: str = Field("", description="base URL printed in sign-in links; default http://host:port")
     web_dir: Path = REPO_ROOT / "web"
+    # Sign-in tokens end after these; a crowd session is one sitting, a user link lasts a project's month.
+    user_token_days: float = Field(30.0, gt=0, le=3650)
+    crowd_token_hours: float = Field(24.0, gt=0, le=24 * 365)
+    # Crowd study links (docs/service.md): a new identity's first lease is short, and new sessions per client
+    # address are rate limited (per service process).
+    crowd_first_lease_seconds: float = Field(90.0, gt=0)
+    crowd_sessions_per_minute: float = Field(20.0, gt=0)
+    crowd_sessions_burst: int = Field(20, ge=1)
     migrate_on_start: bool = Field(False, description="upgrade the schema when the app starts (serve does it anyway)")
 
     @field_validator("nothing_phrases")
@@ -59,6 +81,18 @@ class Settings(BaseSettings):
     @property
     def cache_dir(self) -> Path:
         return self.data_dir / "cache"
+
+    @property
+    def user_token_lifetime(self) -> dt.timedelta:
+        return dt.timedelta(days=self.user_token_days)
+
+    @property
+    def crowd_token_lifetime(self) -> dt.timedelta:
+        return dt.timedelta(hours=self.crowd_token_hours)
+
+    @property
+    def ingest_root(self) -> Path:
+        return (self.episodes_root or self.data_dir / "episodes").resolve()
 
     def base_url(self) -> str:
         if self.public_url:

@@ -5,6 +5,9 @@ Layout (``lorel-episode/1``), every message JSON-encoded with a JSON schema:
 - ``/camera/<name>/image``  ``foxglove.CompressedImage`` (PNG), one per frame;
 - ``/state``   ``lorel.State``  ``{"step": int, "timestamp": {...}, "qpos": [float]}``, one per frame;
 - ``/action``  ``lorel.Action`` ``{"step": int, "timestamp": {...}, "action": [float]}``, one per step;
+- optional ``/camera/<name>/source``  ``foxglove.CompressedImage`` (JPEG or PNG), one per frame: the
+  recording's own resolution (robot logs), for annotators; metadata ``source_resolution`` maps camera ->
+  [width, height]. Training never reads these;
 - metadata record ``lorel.episode``: format, source, env_id, seed, cameras (JSON list),
   frames, steps, fps, state_names (JSON list), plus any extra string fields.
 
@@ -50,6 +53,10 @@ def image_topic(camera: str) -> str:
     return f"/camera/{camera}/image"
 
 
+def source_topic(camera: str) -> str:
+    return f"/camera/{camera}/source"
+
+
 _TIME_SCHEMA = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
 COMPRESSED_IMAGE_SCHEMA = {
     "title": "foxglove.CompressedImage",
@@ -84,6 +91,8 @@ class Episode:
     actions: np.ndarray  # (T_a, A) float32
     states: np.ndarray  # (T, S) float32
     metadata: dict = field(default_factory=dict)
+    # camera -> one encoded image per frame, (format "jpeg"/"png", bytes), at the source resolution
+    source_frames: dict[str, list[tuple[str, bytes]]] | None = None
 
     @property
     def cameras(self) -> list[str]:
@@ -118,6 +127,10 @@ def write_episode(path: str | os.PathLike, episode: Episode, fps: float = 80.0) 
             raise ValueError(f"camera {c}: frames {f.shape} do not match {n} states of (H, W, 3)")
     if len(episode.actions) > n:
         raise ValueError("more actions than frames")
+    source = episode.source_frames or {}
+    for c, imgs in source.items():
+        if c not in frames or len(imgs) != n:
+            raise ValueError(f"source frames of camera {c}: {len(imgs)} for {n} frames of cameras {list(frames)}")
     meta = {k: (v if isinstance(v, str) else json.dumps(v)) for k, v in episode.metadata.items()}
     meta.update(format=FORMAT, cameras=json.dumps(list(frames)), frames=str(n),
                 steps=str(len(episode.actions)), fps=str(fps))
@@ -130,6 +143,7 @@ def write_episode(path: str | os.PathLike, episode: Episode, fps: float = 80.0) 
             js = lambda s: json.dumps(s).encode()  # noqa: E731
             img_schema = w.register_schema("foxglove.CompressedImage", "jsonschema", js(COMPRESSED_IMAGE_SCHEMA))
             chans = {c: w.register_channel(image_topic(c), "json", img_schema) for c in frames}
+            src_chans = {c: w.register_channel(source_topic(c), "json", img_schema) for c in source}
             st = w.register_channel(STATE_TOPIC, "json", w.register_schema("lorel.State", "jsonschema",
                                                                              js(STATE_SCHEMA)))
             ac = w.register_channel(ACTION_TOPIC, "json", w.register_schema("lorel.Action", "jsonschema",
@@ -141,6 +155,12 @@ def write_episode(path: str | os.PathLike, episode: Episode, fps: float = 80.0) 
                     msg = {"timestamp": _stamp(ts), "frame_id": c, "format": "png",
                            "data": base64.b64encode(_png(f[t])).decode()}
                     w.add_message(chans[c], ts, json.dumps(msg).encode(), ts, seq)
+                    seq += 1
+                for c, imgs in source.items():
+                    fmt, data = imgs[t]
+                    msg = {"timestamp": _stamp(ts), "frame_id": c, "format": fmt,
+                           "data": base64.b64encode(data).decode()}
+                    w.add_message(src_chans[c], ts, json.dumps(msg).encode(), ts, seq)
                     seq += 1
                 w.add_message(st, ts, json.dumps({"step": t, "timestamp": _stamp(ts),
                                                   "qpos": [float(x) for x in episode.states[t]]}).encode(), ts, seq)
@@ -224,12 +244,27 @@ class EpisodeReader:
     def frame(self, camera: str, index: int) -> np.ndarray:
         if camera not in self.cameras:
             raise KeyError(f"{self.path}: no camera {camera!r} (has {self.cameras})")
+        return _decode_png(self._image_message(image_topic(camera), index)["data"])
+
+    def _image_message(self, topic: str, index: int) -> dict:
         if not 0 <= index < self.num_frames:
             raise IndexError(f"{self.path}: frame {index} out of range 0..{self.num_frames - 1}")
         t = index * self._dt
-        for _, msg in self._messages([image_topic(camera)], t, t + 1):
-            return _decode_png(msg["data"])
-        raise EpisodeFileError(self.path, f"frame {index} of camera {camera} missing")
+        for _, msg in self._messages([topic], t, t + 1):
+            return msg
+        raise EpisodeFileError(self.path, f"frame {index} missing on {topic}")
+
+    @property
+    def source_resolution(self) -> dict[str, list[int]]:
+        """camera -> [width, height] of the recorded images, for the cameras that kept them."""
+        return dict(self.metadata.get("source_resolution") or {})
+
+    def source_frame(self, camera: str, index: int) -> tuple[str, bytes]:
+        """One recorded image as stored, (format, encoded bytes); raises KeyError without a source."""
+        if camera not in self.source_resolution:
+            raise KeyError(f"{self.path}: camera {camera!r} kept no source images")
+        msg = self._image_message(source_topic(camera), index)
+        return msg["format"], base64.b64decode(msg["data"])
 
     def read(self) -> Episode:
         frames = {c: [None] * self.num_frames for c in self.cameras}

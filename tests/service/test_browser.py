@@ -192,8 +192,12 @@ def test_annotate_then_review_and_export(live, browser, output_dir):
 
     snap = Snapshot(path)
     snap.verify()
+    from app.export import export_names
+
+    alias = export_names(sd.store, {i: f"annotator{k}" for k, i in enumerate(sd.annotator_ids)})  # pseudonyms
     rows = sorted((lab["instruction"], lab["annotator"], lab["did_nothing"]) for lab in snap.labels)
-    assert rows == sorted([("open the drawer", "annotator0", False), (SCRIPT_LABEL, "annotator1", False)])
+    assert rows == sorted([("open the drawer", alias[sd.annotator_ids[0]], False),
+                           (SCRIPT_LABEL, alias[sd.annotator_ids[1]], False)])
     # Episodes that already have a label are handed out first, so both kept labels are on one episode; the
     # 'did nothing' episode has no kept label left and is not in an export of labelled episodes.
     assert len(snap) == 1 and snap.manifest["store"]["exported_by"] == "boss"
@@ -237,5 +241,17 @@ def test_crowd_worker_gets_a_completion_code(live, browser, output_dir):
     users = httpx.get(f"{srv.url}/api/admin/users", headers=bearer(sd.admin_token)).json()
     worker = next(u for u in users if u["external_worker_id"] == "AWORKER7")
     assert (worker["platform"], worker["labels"]) == ("mturk", 2)
+    # A new tab of the same browser signs in again with the secret it kept; another browser with the same
+    # worker id (someone who knows it) is refused.
+    tab = ctx.new_page()
+    tab.goto(f"{srv.url}/annotate?{q}&assignmentId=ASG9")
+    tab.wait_for_selector("#done:not(.hidden)")
+    assert tab.inner_text("#done-code") == "THANKS42"
+    other = browser.new_context(bypass_csp=True).new_page()
+    other.goto(f"{srv.url}/annotate?{q}&assignmentId=ASG9")
+    other.wait_for_selector("#toast")
+    other.wait_for_function("document.querySelector('#toast').textContent.includes('another browser')")
+    assert other.locator("#views canvas").count() == 0
+    other.context.close()
     assert not errors, errors
     ctx.close()
