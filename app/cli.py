@@ -193,7 +193,7 @@ def _ingest(args) -> int:
         from lorel.data.ros2 import Ros2BagError, convert_bags, options_from_args
 
         name = args.dataset or Path(args.dir).resolve().name
-        out = args.episodes_out or str(settings.data_dir / "ros2" / name)
+        out = args.episodes_out or str(settings.ingest_root / "ros2" / name)
         try:
             conv = convert_bags(args.dir, out, options_from_args(args), skip_bad=args.skip_bad)
         except Ros2BagError as exc:
@@ -370,7 +370,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--format", choices=["lorel", "ros2"], default="lorel",
                    help="ros2: DIR holds ROS 2 bags, converted to episode files first (see the ROS 2 options)")
     p.add_argument("--episodes-out", help="with --format ros2: folder for the converted episode files "
-                                          "(default: DATA_DIR/ros2/DATASET)")
+                                          "(default: EPISODES_ROOT/ros2/DATASET, so that ingest accepts it)")
     from lorel.data.ros2 import add_arguments as ros2_arguments
 
     ros2_arguments(p)

@@ -14,6 +14,20 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 SIM_EPISODES = 48
 
 
+@pytest.fixture(scope="session", autouse=True)
+def episodes_root(tmp_path_factory) -> Path:
+    """Ingest only takes folders under the episodes root: the tests' folders all lie under pytest's base temp
+    (set in the environment, so `lorel` subprocesses see it too)."""
+    root = tmp_path_factory.getbasetemp()
+    old = os.environ.get("LOREL_EPISODES_ROOT")
+    os.environ["LOREL_EPISODES_ROOT"] = str(root)
+    yield root
+    if old is None:
+        os.environ.pop("LOREL_EPISODES_ROOT", None)
+    else:
+        os.environ["LOREL_EPISODES_ROOT"] = old
+
+
 @pytest.fixture(scope="session")
 def sim_episode_dir(tmp_path_factory) -> Path:
     """48 random-policy episodes (seeds 1000..1047) as MCAP files, with procedural labels."""

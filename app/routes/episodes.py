@@ -23,7 +23,7 @@ ERRORS = {401: {"model": Message}, 404: {"model": Message}}
 
 _E = Episode.__table__.c
 _EPISODE = select(_E.id, _E.dataset_id, _E.key, _E.path, _E.cameras, _E.num_frames, _E.num_steps, _E.frame_width,
-                  _E.frame_height, _E.fps, _E.content_hash).where(_E.id == bindparam("ep"))
+                  _E.frame_height, _E.fps, _E.content_hash, _E.meta).where(_E.id == bindparam("ep"))
 # Annotators only see episodes they were given: one statement, compiled once (frames are fetched per label).
 _GIVEN = _EPISODE.where(exists().where(Assignment.__table__.c.episode_id == _E.id,
                                        Assignment.__table__.c.annotator_id == bindparam("me")))

@@ -110,7 +110,7 @@ def test_robot_chain(tmp_path, sqlite_template):
                                       eval_rows=8, threads=1, device="cpu", test_fraction=0.25, progress=False,
                                       cache_dir=str(tmp_path / "text-cache")))
             scorer = load_reward(rw, cache_dir=tmp_path / "text-cache")
-            assert scorer.views == 4 and scorer.config["hyperparameters"]["alpha"] == 0.25
+            assert scorer.views == 4 and scorer.config["train"]["alpha"] == 0.25
             convs = [m for m in scorer.model.modules() if isinstance(m, torch.nn.Conv2d)]
             assert convs and all(m.groups == 4 for m in convs)  # one group per camera, as the paper's robot model
 

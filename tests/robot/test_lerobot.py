@@ -203,7 +203,9 @@ def test_import_annotate_export_reads_back_like_lerobot(tmp_path, sqlite_templat
     assert sorted(e["task"] for e in back["episodes"]) == sorted(v for v in said.values() if v)
     for e in back["episodes"]:
         src = read_episode(tmp_path / "eps" / f"{e['meta']['lorel/episode_id']}.mcap")
-        assert e["task"] == said[(int(e["meta"]["lorel/annotator"][1:]), e["meta"]["lorel/episode_id"])]
+        # exports name annotators by pseudonym only; each instruction text names its writer and episode
+        assert e["meta"]["lorel/annotator"].startswith("a-")
+        assert e["task"] in {said.get((i, e["meta"]["lorel/episode_id"])) for i in range(2)}
         np.testing.assert_array_equal(e["action"][:-1], src.actions)
         assert not e["action"][-1].any()  # the last frame's action is zeros
         np.testing.assert_array_equal(e["state"], src.states)

@@ -4,6 +4,7 @@ splits, and errors that name the bag, the topic and the time."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -159,12 +160,14 @@ def test_cli_ingest_ros2_into_the_store(tmp_path):
             "--action-topic", "/cmd_vel", "--action-topic", "/gripper", "--state-topic", "/joint_states"]
     subprocess.run([sys.executable, "-m", "lorel", "db", "upgrade", "--data-dir", str(tmp_path / "data")],
                    check=True, capture_output=True)
-    r = subprocess.run(base, capture_output=True, text=True)
+    env = {k: v for k, v in os.environ.items() if k != "LOREL_EPISODES_ROOT"}  # the default root: DATA/episodes
+    r = subprocess.run(base, capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout)
     assert rep["added"] == 2 and rep["dataset"] == "robot" and not rep["problems"]
-    assert sorted(p.name for p in (tmp_path / "data" / "ros2" / "robot").glob("*.mcap")) == ["run1.mcap", "run2.mcap"]
-    bad = subprocess.run(base[:-2] + ["--state-topic", "/nope"], capture_output=True, text=True)
+    converted = tmp_path / "data" / "episodes" / "ros2" / "robot"
+    assert sorted(p.name for p in converted.glob("*.mcap")) == ["run1.mcap", "run2.mcap"]
+    bad = subprocess.run(base[:-2] + ["--state-topic", "/nope"], capture_output=True, text=True, env=env)
     assert bad.returncode == 2 and "no messages on topic /nope" in bad.stderr and "run1" in bad.stderr
     usage = subprocess.run(base[:9], capture_output=True, text=True)
     assert usage.returncode == 2 and "--camera NAME=/image/topic" in usage.stderr

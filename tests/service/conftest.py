@@ -27,20 +27,6 @@ def _pg_base_url() -> str:
     return os.environ.get("LOREL_TEST_POSTGRES_URL", DEFAULT_PG)
 
 
-@pytest.fixture(scope="session", autouse=True)
-def episodes_root(tmp_path_factory) -> Path:
-    """Ingest only takes folders under the episodes root: the tests' folders all lie under pytest's base temp
-    (set in the environment, so `lorel` subprocesses see it too)."""
-    root = tmp_path_factory.getbasetemp()
-    old = os.environ.get("LOREL_EPISODES_ROOT")
-    os.environ["LOREL_EPISODES_ROOT"] = str(root)
-    yield root
-    if old is None:
-        os.environ.pop("LOREL_EPISODES_ROOT", None)
-    else:
-        os.environ["LOREL_EPISODES_ROOT"] = old
-
-
 @pytest.fixture(scope="session")
 def pg_database(request):
     """A fresh PostgreSQL database for this run, upgraded to head; (url, None) or (None, reason)."""
