@@ -10,7 +10,6 @@ frame, with wall-clock stamps. No labels go into the bags: annotators provide th
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,7 +49,6 @@ def ingest_options(cfg: RobotSimConfig, image_size: int = 64):
 
 def simulate_robot_bags(cfg: RobotSimConfig, progress: bool = True) -> list[Path]:
     """One bag folder per episode (seed cfg.seed + i); bags already written are kept, so a rerun resumes."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from ..envs.tabletop import STATE_NAMES, LorelTabletopEnv
     from .collect import rollout_random
 
