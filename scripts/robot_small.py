@@ -161,4 +161,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")  # an entry point: the library leaves the GL backend to its caller
     sys.exit(main())
