@@ -16,11 +16,12 @@ from .users import user_for_token
 bearer = HTTPBearer(auto_error=False, description="a per-annotator token (from a sign-in link or a crowd session)")
 
 
-def get_store(request: Request) -> Store:
+# async: FastAPI runs a plain `def` dependency in its thread pool, a hand-off per call for what is an attribute read.
+async def get_store(request: Request) -> Store:
     return request.app.state.store
 
 
-def get_settings_dep(request: Request) -> Settings:
+async def get_settings_dep(request: Request) -> Settings:
     return request.app.state.settings
 
 
@@ -50,13 +51,13 @@ def get_caller(store: StoreDep, cred: Annotated[HTTPAuthorizationCredentials | N
     return Caller(*found)
 
 
-def get_admin(caller: Annotated[Caller, Depends(get_caller)]) -> Caller:
+async def get_admin(caller: Annotated[Caller, Depends(get_caller)]) -> Caller:
     if not caller.is_admin:
         raise HTTPException(403, "this needs an admin; annotators cannot use admin routes")
     return caller
 
 
-def get_planner(caller: Annotated[Caller, Depends(get_caller)]) -> Caller:
+async def get_planner(caller: Annotated[Caller, Depends(get_caller)]) -> Caller:
     if caller.user.role not in ("planner", "admin"):
         raise HTTPException(403, "planning needs a planner token (`lorel users add NAME --role planner`) or an admin")
     return caller

@@ -80,6 +80,8 @@ def integrity(url: str, acked: set[int]) -> dict:
     from app.db import make_engine
     from app.models import Annotation, Episode
 
+    # Labels hold slots unless an exclusion freed theirs (migration 0003; before it, every human label did).
+    holds_slot = (Annotation.slot_freed.is_(False),) if hasattr(Annotation, "slot_freed") else ()
     eng = make_engine(url)
     try:
         with eng.connect() as c:
@@ -92,7 +94,7 @@ def integrity(url: str, acked: set[int]) -> dict:
             drift = c.execute(select(func.count()).select_from(Episode).where(
                 Episode.human_labels != select(func.count(Annotation.id))
                 .where(Annotation.episode_id == Episode.id, Annotation.source == "human",
-                       Annotation.slot_freed.is_(False)).scalar_subquery())).scalar()
+                       *holds_slot).scalar_subquery())).scalar()
     finally:
         eng.dispose()
     return {"labels": len(ids), "max_per_episode": max(per_ep.values(), default=0), "duplicate_pairs": pairs,
@@ -169,17 +171,41 @@ async def drive(base: str, tokens: list[str], seconds: float) -> tuple[dict, Cou
 
 # --- capacity: annotators who think ----------------------------------------------------------------------------
 
-def cpu_seconds(pids: list[int]) -> float:
-    """utime + stime of these processes (seconds); ended ones count 0."""
+def cpu_seconds(pids: list[int]) -> dict[int, float]:
+    """utime + stime of each of these processes that still runs (seconds)."""
     tick = os.sysconf("SC_CLK_TCK")
-    total = 0
+    out = {}
     for pid in pids:
         try:
             fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
         except (FileNotFoundError, ProcessLookupError):
             continue
-        total += int(fields[11]) + int(fields[12])
-    return total / tick
+        out[pid] = (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+class CpuMeter:
+    """CPU used by a changing set of processes (database backends come and go with pooled connections):
+    sampled every `every` s, each process counted from its first to its last sample."""
+
+    def __init__(self, pids, every: float = 0.25):
+        self.pids, self.every = pids, every
+        self.first: dict[int, float] = {}
+        self.last: dict[int, float] = {}
+
+    def sample(self) -> None:
+        for pid, cpu in cpu_seconds(self.pids()).items():
+            self.first.setdefault(pid, cpu)
+            self.last[pid] = cpu
+
+    async def run(self, until: float) -> None:
+        self.sample()
+        while time.perf_counter() < until:
+            await asyncio.sleep(self.every)
+            self.sample()
+
+    def used(self) -> float:
+        return sum(self.last[p] - self.first[p] for p in self.last)
 
 
 def process_tree(pid: int) -> list[int]:
@@ -265,27 +291,19 @@ async def capacity_step(base: str, tokens: list[str], think: float, seconds: flo
         tasks = [asyncio.create_task(thinker(client, t, think, st, until, t_measure, lat, codes, acked, rng))
                  for t, st in zip(tokens, starts)]
         await asyncio.sleep(max(0.0, t_measure - time.perf_counter()))
-        cpu0, svc0, load0 = cpu_seconds(cpu_pids()), cpu_seconds(cpu_pids(service=True)), os.getloadavg()[0]
+        meter, service = CpuMeter(cpu_pids), CpuMeter(lambda: cpu_pids(service=True))
+        load0 = os.getloadavg()[0]
         labels0 = sum(n for (e, c), n in codes.items() if e == "submit" and c in (200, 201))
-        await asyncio.sleep(max(0.0, until - time.perf_counter()))
-        cpu1, svc1 = cpu_seconds(cpu_pids()), cpu_seconds(cpu_pids(service=True))
+        await asyncio.gather(meter.run(until), service.run(until))
         labels = sum(n for (e, c), n in codes.items() if e == "submit" and c in (200, 201)) - labels0
         await asyncio.gather(*tasks)
     return {"annotators": len(tokens), "lat": lat, "codes": codes, "seconds": seconds, "labels": labels,
-            "cpu_s": cpu1 - cpu0, "service_cpu_s": svc1 - svc0, "load": (load0 + os.getloadavg()[0]) / 2}
+            "cpu_s": meter.used(), "service_cpu_s": service.used(), "load": (load0 + os.getloadavg()[0]) / 2}
 
 
 def run_capacity(name: str, url: str, args, episodes: Path, work: Path, database: str | None) -> list[dict]:
     levels = sorted(args.capacity)
-    data_dir = work / f"data-{name}"
-    data_dir.mkdir()
-    cache = work / "shared-cache"
-    cache.mkdir(exist_ok=True)
-    (data_dir / "cache").symlink_to(cache)
-    t0 = time.perf_counter()
-    tokens = prepare(url, data_dir, episodes, args.datasets, max(levels))
-    print(f"[{name}] prepared {args.datasets} datasets x {len(list(episodes.glob('*.mcap')))} episodes, "
-          f"{len(tokens)} annotators in {time.perf_counter() - t0:.1f}s", flush=True)
+    data_dir, tokens = setup_backend(name, url, args, episodes, work, max(levels))
     port = free_port()
     proc = start_server(url, data_dir, port, args.workers)
     base = f"http://127.0.0.1:{port}"
@@ -376,7 +394,7 @@ def pct(xs: list[float], q: float) -> float:
     return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))] * 1000
 
 
-def run_backend(name: str, url: str, args, episodes: Path, work: Path) -> dict:
+def setup_backend(name: str, url: str, args, episodes: Path, work: Path, annotators: int) -> tuple[Path, list[str]]:
     data_dir = work / f"data-{name}"
     data_dir.mkdir()
     # The frame-sheet cache is shared so each backend's ingest decodes the episode files once.
@@ -384,9 +402,14 @@ def run_backend(name: str, url: str, args, episodes: Path, work: Path) -> dict:
     cache.mkdir(exist_ok=True)
     (data_dir / "cache").symlink_to(cache)
     t0 = time.perf_counter()
-    tokens = prepare(url, data_dir, episodes, args.datasets, args.annotators)
+    tokens = prepare(url, data_dir, episodes, args.datasets, annotators)
     print(f"[{name}] prepared {args.datasets} datasets x {len(list(episodes.glob('*.mcap')))} episodes, "
           f"{len(tokens)} annotators in {time.perf_counter() - t0:.1f}s", flush=True)
+    return data_dir, tokens
+
+
+def run_backend(name: str, url: str, args, episodes: Path, work: Path) -> dict:
+    data_dir, tokens = setup_backend(name, url, args, episodes, work, args.annotators)
     port = free_port()
     proc = start_server(url, data_dir, port, args.workers)
     base = f"http://127.0.0.1:{port}"

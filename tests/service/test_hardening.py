@@ -8,7 +8,6 @@ import datetime as dt
 import logging
 import time
 
-import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
