@@ -70,10 +70,10 @@ class LoadedReward:
 
 
 def reward_version(config: dict, content_hash: str = "") -> str:
-    snap = config.get("snapshot")
-    h = str(snap.get("content_hash", "") if isinstance(snap, dict) else config.get("snapshot_hash", ""))[:12]
-    return (f"{config.get('model_class', 'reward')}@step{config.get('step', '?')}" + (f"/snapshot:{h}" if h else "")
-            + (f"/sha:{content_hash[:12]}" if content_hash else ""))
+    """The checkpoint's model version (one definition: lorel.core.checkpoint) plus its content hash."""
+    from ..core.checkpoint import model_version
+
+    return model_version(config) + (f"/sha:{content_hash[:12]}" if content_hash else "")
 
 
 def load_reward_for_planning(path: str | os.PathLike, device="cpu", cache_dir=None) -> LoadedReward:
