@@ -5,7 +5,7 @@
 #
 # Episodes to label: put MCAP folders under ./data (mounted at /data) and run
 #   docker compose exec app lorel ingest /data/episodes/NAME
-# Sign-in links: docker compose exec app lorel users add NAME [--admin]
+# Sign-in links: docker compose exec app lorel users add NAME [--admin | --role planner]
 # The source tree is mounted, so no image build is needed; the first start installs the package (CPU torch).
 name: lorel
 
