@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 from sqlalchemy import func, select
+
+from lorel.core.atomic import atomic_write_text
 
 from .db import Store
 from .ingest import ingest_folder
@@ -51,13 +52,7 @@ def _load_demo_tokens(path: Path) -> dict:
 
 
 def _save_demo_tokens(path: Path, tokens: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        json.dump(tokens, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(tokens), durable=True, mode=0o600)
 
 
 def _user_link(store: Store, name: str, role: str, note: str, saved: dict | None = None) -> str:

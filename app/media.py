@@ -10,11 +10,12 @@ episode file's content hash, so a sheet is made once and then served as a static
 from __future__ import annotations
 
 import io
-import os
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from lorel.core.atomic import atomic_path
 
 from lorel.data.episode import Episode as EpisodeData
 from lorel.data.episode import EpisodeFileError, EpisodeReader, file_sha256
@@ -52,17 +53,9 @@ def write_sheet(cache_dir: Path, content_hash: str, ep: EpisodeData) -> Path:
     out = cache_path(cache_dir, content_hash)
     if out.is_file():
         return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.{id(ep)}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(sheet_png_bytes(ep))
-            f.flush()
-            os.fsync(f.fileno())  # a sheet is served as immutable: never a name over bytes not yet on disk
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    # a sheet is served as immutable: never a name over bytes not yet on disk; requests may race for one
+    with atomic_path(out, durable=True, unique=True) as tmp:
+        tmp.write_bytes(sheet_png_bytes(ep))
     return out
 
 

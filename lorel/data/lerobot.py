@@ -26,12 +26,12 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from ..core.atomic import atomic_dir
 from .episode import Episode, write_episode
 
 CODEBASE_VERSION = "v3.0"
@@ -115,9 +115,7 @@ def export_lerobot(snapshot: str | os.PathLike, out: str | os.PathLike, *, fps: 
     adim, sdim = snap.actions.shape[2], snap.states.shape[2]
     tasks = list(dict.fromkeys(r["instruction"] for r in rows))
     task_index = {s: i for i, s in enumerate(tasks)}
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
+    with atomic_dir(out, replace=False) as tmp:  # only an empty folder may stand at `out`
         cols = {k: [] for k in ("action", "observation.state", "timestamp", "frame_index", "episode_index", "index",
                                 "task_index")}
         episodes = []
@@ -181,11 +179,6 @@ def export_lerobot(snapshot: str | os.PathLike, out: str | os.PathLike, *, fps: 
             stats[IMAGE_PREFIX + c] = {k: (np.asarray(val).reshape(3, 1, 1).tolist() if k != "count" else val)
                                        for k, val in s.items()}
         (tmp / "meta/stats.json").write_text(json.dumps(stats))
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return {"out": str(out), "episodes": len(episodes), "frames": len(episodes) * t, "tasks": len(tasks),
             "cameras": cams, "fps": fps}
 

@@ -24,13 +24,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
+
+from ..core.atomic import atomic_write_text, temp_sibling
 
 from .episode import Episode, EpisodeReader, write_episode
 
@@ -418,9 +419,7 @@ def convert_bags(path: str | Path, out: str | Path, opt: Ros2Options, *, skip_ba
             else:
                 write_episode(target, ep, fps=opt.rate)
             names.append(target.name)
-        tmp = mark.with_name(mark.name + ".tmp")
-        tmp.write_text(json.dumps({"options": opt.fingerprint(), "episodes": names}))
-        os.replace(tmp, mark)
+        atomic_write_text(mark, json.dumps({"options": opt.fingerprint(), "episodes": names}))
         written += names
     return {"bags": len(bags), "episodes_written": len(written), "episodes_kept": len(kept), "out": str(out),
             "files": sorted(written + kept), "problems": problems}
@@ -495,7 +494,7 @@ class BagWriter:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.path = self.folder / f"{self.folder.name}_0.mcap"
-        self._tmp = self.path.with_name(f".{self.path.name}.tmp")
+        self._tmp = temp_sibling(self.path)  # written over several calls, renamed by close()
         self._fh = open(self._tmp, "wb")
         self._w = Writer(self._fh)
         self._schemas: dict[str, object] = {}

@@ -34,6 +34,7 @@ from typing import Iterable, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from ..core.atomic import atomic_dir, temp_dir
 from .episode import EpisodeFileError, EpisodeReader, file_sha256
 from .labels import DO_NOTHING
 
@@ -74,21 +75,6 @@ def _hash_files(folder: Path) -> str:
         h.update(name.encode())
         h.update(file_sha256(folder / name).encode())
     return h.hexdigest()
-
-
-def _fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_folder(folder: Path) -> None:
-    for f in folder.iterdir():
-        if f.is_file():
-            _fsync_path(f)
-    _fsync_path(folder)
 
 
 _TMP_RE = re.compile(r"^\.(?P<name>.+)\.tmp-(?P<pid>\d+)$")
@@ -177,90 +163,82 @@ def write_snapshot(
 
     out.parent.mkdir(parents=True, exist_ok=True)
     clean_stale_temps(out.parent, out.name)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    lock = tmp.with_name(tmp.name + ".lock")
+    lock = temp_dir(out).with_name(temp_dir(out).name + ".lock")  # beside the folder atomic_dir writes in
     lock_fd = os.open(lock, os.O_CREAT | os.O_RDWR, 0o644)
     try:
         fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         os.close(lock_fd)
         raise SnapshotError(f"{out}: another writer in this process is writing it") from None
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
     try:
-        frames = np.lib.format.open_memmap(tmp / "frames.npy", "w+", np.uint8, (len(episodes), len(cams), nf, h, w, 3))
-        actions = np.lib.format.open_memmap(tmp / "actions.npy", "w+", np.float32, (len(episodes), ns, adim))
-        states = np.lib.format.open_memmap(tmp / "states.npy", "w+", np.float32, (len(episodes), nf, sdim))
-        hashes, changed = [], []
-        for i, ref in enumerate(tqdm(episodes, desc="snapshot", unit="ep", disable=not progress)):
-            try:
-                digest = file_sha256(ref.path)
-            except OSError as exc:
-                raise SnapshotError(f"{ref.path}: cannot read episode {ref.episode_id} ({exc})") from exc
-            hashes.append(digest)
-            if ref.sha256 is not None and digest != ref.sha256:
-                changed.append(f"{ref.path} (episode {ref.episode_id}: sha256 {ref.sha256[:12]} when registered, "
-                               f"now {digest[:12]})")
-                continue
+        # only an empty folder may stand at `out` (snapshots are immutable); the data is on the disk before the
+        # name says "complete", power cuts included
+        with atomic_dir(out, replace=False, durable=True) as tmp:
+            frames = np.lib.format.open_memmap(tmp / "frames.npy", "w+", np.uint8,
+                                               (len(episodes), len(cams), nf, h, w, 3))
+            actions = np.lib.format.open_memmap(tmp / "actions.npy", "w+", np.float32, (len(episodes), ns, adim))
+            states = np.lib.format.open_memmap(tmp / "states.npy", "w+", np.float32, (len(episodes), nf, sdim))
+            hashes, changed = [], []
+            for i, ref in enumerate(tqdm(episodes, desc="snapshot", unit="ep", disable=not progress)):
+                try:
+                    digest = file_sha256(ref.path)
+                except OSError as exc:
+                    raise SnapshotError(f"{ref.path}: cannot read episode {ref.episode_id} ({exc})") from exc
+                hashes.append(digest)
+                if ref.sha256 is not None and digest != ref.sha256:
+                    changed.append(f"{ref.path} (episode {ref.episode_id}: sha256 {ref.sha256[:12]} when registered, "
+                                   f"now {digest[:12]})")
+                    continue
+                if changed:
+                    continue  # the snapshot is refused anyway; only look for more changed files
+                with EpisodeReader(ref.path) as r:
+                    if r.cameras != cams or r.num_frames != nf or r.num_steps != ns:
+                        raise SnapshotError(f"{ref.path}: cameras/length {r.cameras}/{r.num_frames} differ from "
+                                            f"the first episode's {cams}/{nf}")
+                    ep = r.read()
+                frames[i] = ep.stacked_frames()
+                actions[i] = ep.actions
+                states[i] = ep.states
             if changed:
-                continue  # the snapshot is refused anyway; only look for more changed files
-            with EpisodeReader(ref.path) as r:
-                if r.cameras != cams or r.num_frames != nf or r.num_steps != ns:
-                    raise SnapshotError(f"{ref.path}: cameras/length {r.cameras}/{r.num_frames} differ from "
-                                        f"the first episode's {cams}/{nf}")
-                ep = r.read()
-            frames[i] = ep.stacked_frames()
-            actions[i] = ep.actions
-            states[i] = ep.states
-        if changed:
-            raise SnapshotError(f"{len(changed)} episode file(s) changed on disk since they were registered, so "
-                                f"their labels may not describe them: " + "; ".join(changed[:10])
-                                + (f"; and {len(changed) - 10} more" if len(changed) > 10 else ""))
-        frames.flush(), actions.flush(), states.flush()
-        del frames, actions, states
-        with open(tmp / "episodes.csv", "w", newline="") as f:
-            wr = csv.writer(f)
-            wr.writerow(["index", "episode_id", "path", "sha256"])
-            for i, (ref, hs) in enumerate(zip(episodes, hashes)):
-                wr.writerow([i, ref.episode_id, ref.path if ref.name is None else ref.name, hs])
-        with open(tmp / "labels.csv", "w", newline="") as f:
-            wr = csv.writer(f)
-            wr.writerow(LABEL_FIELDS)
-            for r in labels:
-                wr.writerow([index[r.episode_id], r.episode_id, r.instruction, r.annotator, r.source,
-                             int(r.did_nothing), int(r.cant_tell)])
-        instructions = [r.instruction for r in labels]
-        manifest = {
-            "format": FORMAT,
-            "created": dt.datetime.now(dt.timezone.utc).isoformat(),
-            "source": source,
-            "filters": filters or {},
-            "counts": {
-                "episodes": len(episodes),
-                "labels": len(labels),
-                "labelled_episodes": len({r.episode_id for r in labels}),
-                "unique_instructions": len(set(instructions)),
-                "did_nothing": sum(r.did_nothing for r in labels),
-                "cant_tell": sum(r.cant_tell for r in labels),
-            },
-            "cameras": cams,
-            "frames_shape": [len(episodes), len(cams), nf, h, w, 3],
-            "actions_shape": [len(episodes), ns, adim],
-            "states_shape": [len(episodes), nf, sdim],
-            "content_hash": _hash_files(tmp),
-            **(extra or {}),
-        }
-        with open(tmp / "manifest.json", "w") as f:
-            json.dump(manifest, f, indent=2)
-        _fsync_folder(tmp)  # the data is on disk before the name says "complete", power cuts included
-        if out.exists():
-            out.rmdir()  # only an empty folder may be replaced
-        os.replace(tmp, out)
-        _fsync_path(out.parent)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+                raise SnapshotError(f"{len(changed)} episode file(s) changed on disk since they were registered, so "
+                                    f"their labels may not describe them: " + "; ".join(changed[:10])
+                                    + (f"; and {len(changed) - 10} more" if len(changed) > 10 else ""))
+            frames.flush(), actions.flush(), states.flush()
+            del frames, actions, states
+            with open(tmp / "episodes.csv", "w", newline="") as f:
+                wr = csv.writer(f)
+                wr.writerow(["index", "episode_id", "path", "sha256"])
+                for i, (ref, hs) in enumerate(zip(episodes, hashes)):
+                    wr.writerow([i, ref.episode_id, ref.path if ref.name is None else ref.name, hs])
+            with open(tmp / "labels.csv", "w", newline="") as f:
+                wr = csv.writer(f)
+                wr.writerow(LABEL_FIELDS)
+                for r in labels:
+                    wr.writerow([index[r.episode_id], r.episode_id, r.instruction, r.annotator, r.source,
+                                 int(r.did_nothing), int(r.cant_tell)])
+            instructions = [r.instruction for r in labels]
+            manifest = {
+                "format": FORMAT,
+                "created": dt.datetime.now(dt.timezone.utc).isoformat(),
+                "source": source,
+                "filters": filters or {},
+                "counts": {
+                    "episodes": len(episodes),
+                    "labels": len(labels),
+                    "labelled_episodes": len({r.episode_id for r in labels}),
+                    "unique_instructions": len(set(instructions)),
+                    "did_nothing": sum(r.did_nothing for r in labels),
+                    "cant_tell": sum(r.cant_tell for r in labels),
+                },
+                "cameras": cams,
+                "frames_shape": [len(episodes), len(cams), nf, h, w, 3],
+                "actions_shape": [len(episodes), ns, adim],
+                "states_shape": [len(episodes), nf, sdim],
+                "content_hash": _hash_files(tmp),
+                **(extra or {}),
+            }
+            with open(tmp / "manifest.json", "w") as f:
+                json.dump(manifest, f, indent=2)
     finally:
         lock.unlink(missing_ok=True)
         os.close(lock_fd)

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import math
 import os
-import threading
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+from ..core.atomic import atomic_path
 
 from .episode import EpisodeReader
 
@@ -45,21 +46,16 @@ def write_webm(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
         raise ValueError("a video needs at least one frame")
     scale = max(1, MIN_SIDE // max(1, min(h, w)))
     h2, w2 = h * scale + (h * scale) % 2, w * scale + (w * scale) % 2  # the encoder wants even sides
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.webm")  # concurrent requests
-    wr = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"VP90"), float(fps), (w2, h2))
-    try:
-        if not wr.isOpened():
-            raise RuntimeError("OpenCV cannot open a VP9 WebM writer (its FFmpeg lacks libvpx)")
-        for f in frames:
-            big = cv2.resize(f, (w2, h2), interpolation=cv2.INTER_NEAREST) if (h2, w2) != (h, w) else f
-            wr.write(cv2.cvtColor(np.ascontiguousarray(big), cv2.COLOR_RGB2BGR))
-        wr.release()
-        os.replace(tmp, path)
-    finally:
-        wr.release()
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_path(path, unique=True) as tmp:  # unique: concurrent requests for one video
+        wr = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"VP90"), float(fps), (w2, h2))
+        try:
+            if not wr.isOpened():
+                raise RuntimeError("OpenCV cannot open a VP9 WebM writer (its FFmpeg lacks libvpx)")
+            for f in frames:
+                big = cv2.resize(f, (w2, h2), interpolation=cv2.INTER_NEAREST) if (h2, w2) != (h, w) else f
+                wr.write(cv2.cvtColor(np.ascontiguousarray(big), cv2.COLOR_RGB2BGR))
+        finally:
+            wr.release()
     return path
 
 

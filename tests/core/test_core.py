@@ -71,6 +71,36 @@ def test_swap_replaces_a_folder_whole_and_a_failed_write_leaves_the_old_one(tmp_
     assert load_model(tmp_path, _build, which="last")[1]["step"] == 2
 
 
+def test_immutable_folders_secret_files_and_per_thread_temporaries(tmp_path):
+    """The options the service and exports use: replace=False keeps a folder that has content (snapshots and
+    LeRobot exports are immutable), mode= makes a secret file private from its first byte, unique= gives two
+    threads writing one name two temporaries."""
+    import threading
+
+    from lorel.core.atomic import temp_sibling
+
+    (tmp_path / "snap").mkdir()
+    with atomic_dir(tmp_path / "snap", replace=False, durable=True) as tmp:  # an empty folder may be replaced
+        (tmp / "a" / "b").mkdir(parents=True)
+        (tmp / "a" / "b" / "x.npy").write_bytes(b"1")
+    assert (tmp_path / "snap" / "a" / "b" / "x.npy").read_bytes() == b"1"
+    with pytest.raises(OSError):
+        with atomic_dir(tmp_path / "snap", replace=False) as tmp:
+            (tmp / "y").write_text("2")
+    assert sorted(p.name for p in (tmp_path / "snap").iterdir()) == ["a"]  # the first snapshot untouched
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["snap"]  # and no temporary left behind
+
+    atomic_write_text(tmp_path / "tokens.json", "{}", durable=True, mode=0o600)
+    assert (tmp_path / "tokens.json").stat().st_mode & 0o777 == 0o600
+
+    names = []
+    th = threading.Thread(target=lambda: names.append(temp_sibling(tmp_path / "v.webm", unique=True)))
+    th.start()
+    th.join()
+    names.append(temp_sibling(tmp_path / "v.webm", unique=True))
+    assert names[0] != names[1] and all(n.suffix == ".webm" for n in names)
+
+
 def _legacy_reward(folder, model, step=5):
     """A checkpoint as lorel-reward/1 wrote it: conv.* and image_fc.* keys, no step in the weights."""
     folder.mkdir(parents=True)
