@@ -22,12 +22,24 @@ def env():
 
 
 def test_rephrasings_cover_every_task_and_category():
+    """Six distinct phrases a category a task, and each category changes what it says it changes: an unseen
+    verb keeps the instruction's noun and drops its verb, an unseen noun the other way round, both drops both."""
+    import re
+
     r = rephrasings()
     assert set(r) == set(TASKS)
     for task, cats in r.items():
         assert cats["original"] == [TASKS[task].instruction]
+        words_of_task = TASKS[task].instruction.split()
+        verb, noun = words_of_task[0], next(w for w in ("drawer", "faucet", "mug") if w in words_of_task)
         for c in CATEGORIES[1:]:
-            assert cats[c] and all(p != TASKS[task].instruction for p in cats[c])
+            assert len(set(cats[c])) == len(cats[c]) >= 6, (task, c)
+            assert all(p != TASKS[task].instruction for p in cats[c])
+        for c, keeps_verb, keeps_noun in (("unseen_verb", False, True), ("unseen_noun", True, False),
+                                          ("unseen_verb_noun", False, False)):
+            for phrase in cats[c]:
+                words = set(re.findall(r"[a-z]+", phrase.lower()))
+                assert (verb in words) == keeps_verb and (noun in words) == keeps_noun, (task, c, phrase)
 
 
 def test_trial_start_states_are_seeded_and_distinct():
