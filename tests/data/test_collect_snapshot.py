@@ -9,7 +9,7 @@ import pytest
 
 from lorel.data.collect import CollectConfig, collect, episode_name
 from lorel.data.episode import read_episode
-from lorel.data.hdf5io import FormatError, export_hdf5, import_hdf5, read_labels_csv
+from lorel.data.hdf5io import FormatError, export_hdf5, read_labels_csv
 from lorel.data.snapshot import EpisodeRef, LabelRow, Snapshot, SnapshotError, write_snapshot
 
 LOREL = [sys.executable, "-m", "lorel"]

@@ -5,13 +5,6 @@ from lorel.envs import ENV_ID, TASKS, LorelTabletopEnv, SceneLayout
 from lorel.envs.tabletop import HAND_HIGH, HAND_LOW, QPOS_BLACK_MUG, QPOS_DRAWER, QPOS_FAUCET, QPOS_WHITE_MUG
 
 
-@pytest.fixture(scope="module")
-def env():
-    e = LorelTabletopEnv()
-    yield e
-    e.close()
-
-
 def _rollout(env, seed):
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)

@@ -16,13 +16,6 @@ def model():
     return load_model()
 
 
-@pytest.fixture(scope="module")
-def env():
-    e = LorelTabletopEnv()
-    yield e
-    e.close()
-
-
 def _jnt(model, name):
     return model.joint(name)
 
