@@ -20,7 +20,6 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np  # noqa: E402
 
 from lorel.data.collect import CollectConfig, collect, rollout_random  # noqa: E402
 from lorel.data.episode import write_episode  # noqa: E402

@@ -3,7 +3,6 @@ reveal, killed exports, cached agreement embeddings, SQLite durability. Store ca
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import shutil
