@@ -8,6 +8,7 @@ and the config records both constant-predictor numbers to read it against.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +40,8 @@ class LCBC:
               ("held-out MSE and constant predictors", ["val_mse"])]
     select, select_mode = "mse", "min"
 
+    amp = staticmethod(contextlib.nullcontext)  # the loop sets the run's autocast (lorel.core.loop)
+
     def __init__(self, cfg: LCBCConfig, data: LabelledTransitions, device: torch.device):
         self.cfg, self.data, self.device = cfg, data, device
         self.model = BCNet(text_dim=data.text_emb.shape[1], action_dim=data.action_dim, views=data.views,
@@ -55,7 +58,8 @@ class LCBC:
         rows = d.train_rows[torch.randint(len(d.train_rows), (cfg.batch_size,), generator=g).numpy()]
         t = torch.randint(d.steps_per_episode, (cfg.batch_size,), generator=g).numpy()
         b = d.batch(rows, t, device=self.device)
-        loss = (net(b["s0"], b["s"], b["text"]) - b["a"]).pow(2).mean()
+        with self.amp():
+            loss = (net(b["s0"], b["s"], b["text"]).float() - b["a"]).pow(2).mean()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)

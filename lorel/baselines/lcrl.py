@@ -17,6 +17,7 @@ signal is not 1 sample in 20.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 from dataclasses import dataclass
 
@@ -87,6 +88,8 @@ class LCRL:
               ("held-out: own label ranked above another", ["val_final_acc", "val_v0_acc"])]
     select, select_mode = "td_bce", "min"
 
+    amp = staticmethod(contextlib.nullcontext)  # the loop sets the run's autocast (lorel.core.loop)
+
     def __init__(self, cfg: LCRLConfig, data: LabelledTransitions, device: torch.device):
         self.cfg, self.data, self.device = cfg, data, device
         if len(data.texts) < 2:
@@ -144,7 +147,8 @@ class LCRL:
     def train_step(self, net, step: int, rng) -> dict:
         g = rng.torch
         s = self.sample(g)
-        loss, q, target = self.td_loss(s["rows"], s["t"], s["text"], s["neg"], g, net)
+        with self.amp():
+            loss, q, target = self.td_loss(s["rows"], s["t"], s["text"], s["neg"], g, net)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)

@@ -21,6 +21,7 @@ def _family(algo_cls, text_encoder):
             enc = load_text_encoder(cfg.text_encoder, cfg.pooling)
         data = LabelledTransitions(ctx.snapshot, cfg, enc, ctx.split)
         algo = algo_cls(cfg, data, ctx.device)
+        algo.amp = ctx.autocast
         algo.name = algo.method
         algo.examples_per_step = cfg.batch_size * ctx.info.world
         reference = algo.reference()  # constant-predictor numbers the held-out loss is read against

@@ -15,11 +15,14 @@ that picks ``best/``. This loop owns everything else, once:
   an uninterrupted one and no RNG state needs saving;
 * a time limit (``max_minutes``) and a step limit (``stop_after``) for this
   invocation; ``resume`` continues ``last/`` exactly;
+* the fast path (issue 10), once for every family: ``precision`` ("auto": bf16 autocast where the
+  CPU or GPU has bf16 matrix units, lorel.core.precision; fp32 master weights), channels-last
+  weights, cudnn autotuning on CUDA, and batches prepared one step ahead in a background thread
+  for a family that splits its step into ``fetch`` (indices, gather, host-to-device copy) and
+  ``train_step`` (augmentation, forward, backward, optimiser);
 * checkpoints (lorel.core.checkpoint), metrics.csv and learning_curve.png
   (lorel.core.metrics), a tqdm bar, and at the end the test-split figures of the
   ``best/`` checkpoint in summary.json.
-
-Autocast and channels-last would go into ``_Runner.step`` and the model set-up, once.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, ClassVar, Protocol
@@ -42,6 +46,7 @@ from .checkpoint import (CheckpointError, find_checkpoint, has_checkpoint, load_
                          read_weights, save_checkpoint)
 from .dist import DistInfo, any_rank, dist_info, init_distributed, pick_device, replica_check, step_seed
 from .metrics import CURVE, METRICS, MetricsLog, plot_learning_curve
+from .precision import PRECISIONS, autocast, describe_precision, resolve_precision
 from .split import EpisodeSplit, split_episodes
 
 
@@ -69,10 +74,16 @@ class RunConfig:
     threads: int = 0  # torch CPU threads; 0 = leave as is
     resume: bool = False  # continue the run in `out` exactly
     progress: bool = True
+    precision: str = "auto"  # auto (bf16 where the hardware has it), bf16 or fp32 (lorel.core.precision)
+    channels_last: bool = True  # conv weights in channels-last memory order (faster convolutions)
+    prefetch: bool = True  # prepare the next batch in a background thread while this step runs
+    compile: bool = False  # torch.compile the training forward (benchmarks/train_speed.py says when it pays)
 
+    CHOICES: ClassVar[dict] = {"precision": PRECISIONS}
     # settings a resumed run may change; every other one must equal the checkpoint's
     RESUMABLE: ClassVar[tuple[str, ...]] = ("snapshot", "out", "steps", "eval_every", "log_every", "ckpt_every",
-                                            "max_minutes", "stop_after", "device", "threads", "resume", "progress")
+                                            "max_minutes", "stop_after", "device", "threads", "resume", "progress",
+                                            "precision", "channels_last", "prefetch", "compile")
 
     def check(self) -> None:
         if not self.snapshot:
@@ -86,6 +97,8 @@ class RunConfig:
                 raise TrainingError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.eval_every < 1:
             raise TrainingError("eval_every must be >= 1")
+        if self.precision not in PRECISIONS:
+            raise TrainingError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -110,6 +123,11 @@ class RunContext:
     device: torch.device
     info: DistInfo
     out: Path
+    precision: str = "fp32"  # resolved: "bf16" or "fp32"
+
+    def autocast(self):
+        """The context a family runs its forward pass and loss in (not the backward pass)."""
+        return autocast(self.device, self.precision)
 
 
 class Family(Protocol):
@@ -124,6 +142,8 @@ class Family(Protocol):
     examples_per_step: int  # samples of one step over all ranks
 
     def train_step(self, net: torch.nn.Module, step: int, rng: StepRNG) -> dict[str, float]: ...
+    # Optional: a family that defines ``fetch(step, rng) -> batch`` gets ``train_step(net, step, rng, batch)``;
+    # fetch must use only ``rng`` (never the global RNG): it may run in a background thread one step ahead.
     def validate(self, split: str) -> dict[str, float]: ...
     def checkpoint_config(self) -> dict: ...
     def extra_state(self) -> dict: ...
@@ -187,7 +207,12 @@ class _Runner:
         self.snap = Snapshot(cfg.snapshot)
         self.split = split_episodes(len(self.snap), cfg.val_fraction, cfg.test_fraction, cfg.split_seed)
         torch.manual_seed(cfg.seed)  # the same initial weights on every rank
-        self.fam = make_family(RunContext(cfg, self.snap, self.split, device, info, self.out))
+        self.precision = resolve_precision(cfg.precision, device)
+        if device.type == "cuda":
+            torch.backends.cudnn.benchmark = True
+        self.fam = make_family(RunContext(cfg, self.snap, self.split, device, info, self.out, self.precision))
+        if cfg.channels_last:
+            self.fam.model.to(memory_format=torch.channels_last)
         self.log = MetricsLog(self.out / METRICS, ["step", "examples", "elapsed_s", *self.fam.train_fields,
                                                    *(f"val_{k}" for k in self.fam.val_fields)])
         self.step, self.elapsed0 = 0, 0.0
@@ -200,6 +225,8 @@ class _Runner:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
             self.net = DDP(self.fam.model, device_ids=[device.index] if device.type == "cuda" else None)
+        if cfg.compile:
+            self.net = torch.compile(self.net)
 
     # -- run folder and resume ---------------------------------------------------------------------------------
     def _prepare(self) -> None:
@@ -265,10 +292,14 @@ class _Runner:
     def _elapsed(self) -> float:
         return self.elapsed0 + time.monotonic() - self._t0
 
+    def _validate(self, split: str) -> dict[str, float]:
+        with torch.no_grad(), autocast(self.device, self.precision):
+            return {k: float(v) for k, v in self.fam.validate(split).items()}
+
     def _evaluate(self) -> bool:
         """Validation on rank 0; True if it beat the best so far."""
         fam = self.fam
-        val = {k: float(v) for k, v in fam.validate("val").items()}
+        val = self._validate("val")
         fam.model.train()
         self.last_val = val
         value = val.get(fam.select, float("nan"))
@@ -288,7 +319,8 @@ class _Runner:
             row.update({f"val_{k}": _fmt(v) for k, v in self.last_val.items()})
             extra = getattr(self.fam, "extra_eval", None)
             if extra:
-                row.update({k: _fmt(float(v)) for k, v in extra().items()})
+                with torch.no_grad(), autocast(self.device, self.precision):
+                    row.update({k: _fmt(float(v)) for k, v in extra().items()})
                 self.fam.model.train()
         self.log.append(row)
         return improved
@@ -303,12 +335,28 @@ class _Runner:
                    disable=not (cfg.progress and info.is_main))
         stopped = "steps"
         fam.model.train()
+        fetch = getattr(fam, "fetch", None)
+        pool = ThreadPoolExecutor(1, thread_name_prefix="prefetch") if fetch and cfg.prefetch else None
+        ahead: dict[int, Any] = {}  # step -> (rng, future) of the batch being prepared
+
+        def prepare(k: int):
+            s = step_seed(cfg.seed, k, info.rank)
+            r = StepRNG(s, torch.Generator().manual_seed(s), np.random.default_rng(s))
+            return r, (pool.submit(fetch, k, r) if pool else None)
+
         try:
             while self.step < cfg.steps:
                 seed = step_seed(cfg.seed, self.step, info.rank)
                 torch.manual_seed(seed)
-                rng = StepRNG(seed, torch.Generator().manual_seed(seed), np.random.default_rng(seed))
-                metrics = fam.train_step(self.net, self.step, rng)
+                if fetch is None:
+                    rng = StepRNG(seed, torch.Generator().manual_seed(seed), np.random.default_rng(seed))
+                    metrics = fam.train_step(self.net, self.step, rng)
+                else:
+                    rng, fut = ahead.pop(self.step, None) or prepare(self.step)
+                    batch = fut.result() if fut is not None else fetch(self.step, rng)
+                    if pool and self.step + 1 < cfg.steps:
+                        ahead[self.step + 1] = prepare(self.step + 1)
+                    metrics = fam.train_step(self.net, self.step, rng, batch)
                 for k, v in metrics.items():
                     if not math.isfinite(v):
                         raise TrainingError(f"{fam.name}: {k} became {v} at step {self.step}; lower --lr")
@@ -340,12 +388,17 @@ class _Runner:
             raise
         finally:
             bar.close()
+            if pool:
+                pool.shutdown(wait=True, cancel_futures=True)
         if info.is_main and not has_checkpoint(self.out, "last"):
             self._row(evaluate=bool(len(self.split.val)))  # steps=0: an untrained checkpoint, a sanity baseline
             self._save(best=True)
         summary = {"out": str(self.out), "family": fam.name, "step": self.step, "steps": cfg.steps,
                    "stopped": stopped, "stopped_early": stopped != "steps",
                    "elapsed_s": round(self._elapsed(), 1), "world_size": info.world, "device": self.device.type,
+                   "arithmetic": {**describe_precision(self.device, self.precision),
+                                  "channels_last": cfg.channels_last, "compile": cfg.compile,
+                                  "threads": torch.get_num_threads()},
                    "val": self.last_val, "best": self.best}
         if info.distributed:
             summary["ddp"] = replica_check(fam.model)
@@ -368,7 +421,7 @@ class _Runner:
         current = {k: v.detach().clone() for k, v in fam.model.state_dict().items()}
         fam.model.load_state_dict(read_weights(folder, read_config(folder)))
         try:
-            test = {k: float(v) for k, v in fam.validate("test").items()}
+            test = self._validate("test")
         finally:
             fam.model.load_state_dict(current)
             fam.model.train()

@@ -37,3 +37,12 @@ class EpisodeTensors:
         ctx = to_float_images(fr[:, :, 0])
         targets = fr[:, :, 1:].transpose(1, 2)
         return ctx, self.actions[rows].to(device), targets
+
+    def frames_at(self, rows: torch.Tensor, steps: torch.Tensor, device: torch.device | str = "cpu",
+                  pin: bool = False) -> torch.Tensor:
+        """uint8 (B, len(steps), V, H, W, 3): only these frames of these episodes (a training step decodes a
+        few of the 50, so gathering every frame of each episode copied ~8x the bytes it used)."""
+        fr = self.frames[rows[:, None], :, steps[None, :]]
+        if pin:
+            fr = fr.pin_memory()
+        return fr.to(device, non_blocking=True)

@@ -74,7 +74,7 @@ class DynamicsFamily:
     def __init__(self, ctx: RunContext):
         cfg: TrainConfig = ctx.cfg
         snap = ctx.snapshot
-        self.cfg, self.device = cfg, ctx.device
+        self.cfg, self.device, self.amp = cfg, ctx.device, ctx.autocast
         n, views, nframes, h, w, _ = snap.frames.shape
         if h != w:
             raise TrainingError(f"{snap.path}: frames are {h}x{w}; the dynamics model needs square frames")
@@ -92,17 +92,28 @@ class DynamicsFamily:
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.last_horizons: dict = {}
 
-    def train_step(self, net, step: int, rng: StepRNG) -> dict:
+    def fetch(self, step: int, rng: StepRNG):
+        """Rows, decoded steps and the batch's tensors on the device (may run in the loop's prefetch thread;
+        only ``rng``'s torch stream is used)."""
         cfg, g = self.cfg, rng.torch
         rows = torch.randint(len(self.data), (self.local_batch,), generator=g)
         extra = torch.randperm(self.steps_per_ep - 1, generator=g)[: cfg.decode_steps - 1] + 1
         decode = torch.cat([extra.sort().values, torch.tensor([self.steps_per_ep])])
-        ctx, actions, targets = self.data.batch(rows, self.device)
-        tgt = to_float_images(targets[:, decode - 1])
+        cuda = self.device.type == "cuda"
+        fr = self.data.frames_at(rows, torch.cat([torch.zeros(1, dtype=decode.dtype), decode]), self.device, cuda)
+        actions = self.data.actions[rows]
+        actions = (actions.pin_memory() if cuda else actions).to(self.device, non_blocking=True)
+        return fr[:, 0], actions, fr[:, 1:], decode.to(self.device)
+
+    def train_step(self, net, step: int, rng: StepRNG, fetched=None) -> dict:
+        cfg = self.cfg
+        first, actions, targets, decode = fetched if fetched is not None else self.fetch(step, rng)
+        ctx, tgt = to_float_images(first), to_float_images(targets)
         lr = lr_at(cfg, step)
         for grp in self.opt.param_groups:
             grp["lr"] = lr
-        loss = (net(ctx, actions, decode.to(self.device)) - tgt).pow(2).mean()
+        with self.amp():
+            loss = (net(ctx, actions, decode).float() - tgt).pow(2).mean()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)

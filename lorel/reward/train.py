@@ -143,6 +143,7 @@ class RewardFamily:
             raise TrainingError(f"select must be one of {', '.join(SELECT)}, got {cfg.select!r}")
         self.select, self.select_mode = cfg.select, SELECT[cfg.select]
         self.cfg, self.device, info = cfg, ctx.device, ctx.info
+        self.amp = ctx.autocast
         self.data = RewardData(ctx.snapshot, filter_do_nothing=cfg.filter_do_nothing, split=ctx.split)
         self.sampler = PairSampler(self.data, "train", n_pos=cfg.n_pos, alpha=cfg.alpha,
                                    flipped_negatives=cfg.flipped_negatives,
@@ -180,29 +181,47 @@ class RewardFamily:
         self.best_val: dict = {}
 
     # -- one step -----------------------------------------------------------------------------------------------
-    def batch_inputs(self, batch: PairBatch, train: bool):
-        s0, s = gather_frames(self.data.frames, batch)
-        s0, s = to_float_images(s0, self.device), to_float_images(s, self.device)
-        if train and self.augment is not None:
-            s0, s = self.augment(s0, s)
-        kw = {}
+    def text_inputs(self, batch: PairBatch) -> dict:
         if self.encoder is None:
             uniq, rows = np.unique(batch.instruction, return_inverse=True)
             ids, lengths = self.model.text.token_ids([self.data.instructions[i] for i in uniq])
-            kw["tokens"] = (ids.to(self.device), lengths, torch.from_numpy(rows).to(self.device))
-        elif self.cfg.text_cache:
-            kw["text_emb"] = self.text_table[torch.from_numpy(batch.instruction).to(self.device)]
-        else:
-            kw["text_emb"] = self.encoder.encode_uncached([self.data.instructions[i] for i in batch.instruction]
-                                                          ).to(self.device)
-        return s0, s, kw
+            return {"tokens": (ids.to(self.device), lengths, torch.from_numpy(rows).to(self.device))}
+        if self.cfg.text_cache:
+            return {"text_emb": self.text_table[torch.from_numpy(batch.instruction).to(self.device)]}
+        return {"text_emb": self.encoder.encode_uncached([self.data.instructions[i] for i in batch.instruction]
+                                                         ).to(self.device)}
 
-    def train_step(self, net, step: int, rng: StepRNG) -> dict:
+    def batch_inputs(self, batch: PairBatch, train: bool, generator: torch.Generator | None = None):
+        s0, s = self.images(*self.frames_to_device(batch), train, generator)
+        return s0, s, self.text_inputs(batch)
+
+    def frames_to_device(self, batch: PairBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """The batch's uint8 frames (B, V, H, W, 3) on the device (pinned first on CUDA, so the copy overlaps)."""
+        s0, s = (torch.from_numpy(x) for x in gather_frames(self.data.frames, batch))
+        if self.device.type == "cuda":
+            s0, s = s0.pin_memory(), s.pin_memory()
+        return s0.to(self.device, non_blocking=True), s.to(self.device, non_blocking=True)
+
+    def images(self, s0: torch.Tensor, s: torch.Tensor, train: bool, generator: torch.Generator | None = None):
+        """uint8 frames -> float (B, V, 3, H, W) in [0, 1], augmented alike in training."""
+        s0, s = to_float_images(s0), to_float_images(s)
+        if train and self.augment is not None:
+            s0, s = self.augment(s0, s, generator)
+        return s0, s
+
+    def fetch(self, step: int, rng: StepRNG):
+        """What the next step needs that does not touch the model: indices, frames, labels, text (may run in the
+        loop's prefetch thread; only ``rng``'s numpy stream is used)."""
         batch = self.sampler.sample(rng.numpy)
-        s0, s, kw = self.batch_inputs(batch, train=True)
-        labels = torch.from_numpy(batch.label).to(self.device)
-        logits = net(s0, s, text_noise=self.cfg.text_noise, **kw)
-        loss = F.binary_cross_entropy_with_logits(logits, labels)
+        s0, s = self.frames_to_device(batch)
+        return s0, s, self.text_inputs(batch), torch.from_numpy(batch.label).to(self.device)
+
+    def train_step(self, net, step: int, rng: StepRNG, fetched=None) -> dict:
+        s0, s, kw, labels = fetched if fetched is not None else self.fetch(step, rng)
+        s0, s = self.images(s0, s, True, rng.torch)
+        with self.amp():
+            logits = net(s0, s, text_noise=self.cfg.text_noise, **kw).float()
+            loss = F.binary_cross_entropy_with_logits(logits, labels)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
@@ -218,7 +237,7 @@ class RewardFamily:
         logits = []
         for i in range(0, len(ev), chunk):
             s0, s, kw = self.batch_inputs(ev.subset(slice(i, i + chunk)), train=False)
-            logits.append(self.model(s0, s, **kw).cpu())
+            logits.append(self.model(s0, s, **kw).float().cpu())
         return binary_metrics(torch.cat(logits), torch.from_numpy(ev.label), torch.from_numpy(ev.kind))
 
     def extra_eval(self) -> dict:
@@ -253,6 +272,7 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig):
         from ..core.dist import dist_info, pick_device
+        from ..core.precision import resolve_precision
         from ..core.split import split_episodes
         from ..data.snapshot import Snapshot
 
@@ -263,7 +283,10 @@ class Trainer:
         device = pick_device(cfg.device, info.local_rank)
         split = split_episodes(len(snap), cfg.val_fraction, cfg.test_fraction, cfg.split_seed)
         torch.manual_seed(cfg.seed)
-        self.family = RewardFamily(RunContext(cfg, snap, split, device, info, None))
+        self.family = RewardFamily(RunContext(cfg, snap, split, device, info, None,
+                                              resolve_precision(cfg.precision, device)))
+        if cfg.channels_last:
+            self.family.model.to(memory_format=torch.channels_last)
         self.step = 0
 
     def __getattr__(self, name):
@@ -274,8 +297,8 @@ class Trainer:
 
         seed = step_seed(self.family.cfg.seed, self.step)
         torch.manual_seed(seed)
-        out = self.family.train_step(self.family.model, self.step,
-                                     StepRNG(seed, torch.Generator().manual_seed(seed), np.random.default_rng(seed)))
+        rng = StepRNG(seed, torch.Generator().manual_seed(seed), np.random.default_rng(seed))
+        out = self.family.train_step(self.family.model, self.step, rng, self.family.fetch(self.step, rng))
         self.step += 1
         return out
 

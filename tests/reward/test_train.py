@@ -176,3 +176,40 @@ def test_left_prior_says_whether_a_classifier_separates_the_classes():
     assert ranked["auc"] == 1.0 and ranked["bal_acc"] == 0.5 and ranked["left_prior"] == 1.0
     weak = binary_metrics(torch.cat([torch.randn(40, generator=g) + 0.8, torch.randn(80, generator=g)]), y)
     assert weak["left_prior"] == 1.0 and 0.6 < weak["auc"] < 0.9
+
+
+def _weights(run):
+    return load_file(run / "last" / "model.safetensors")
+
+
+def test_prefetching_the_next_batch_changes_nothing(sim_snapshot_path, text_cache_dir, tmp_path, tiny_config):
+    """The background thread prepares step k+1 from step k+1's own streams: the same run, bit for bit."""
+    runs = {}
+    for prefetch in (True, False):
+        runs[prefetch] = tmp_path / f"prefetch-{prefetch}"
+        train(tiny_config(sim_snapshot_path, runs[prefetch], text_cache_dir, steps=5, eval_every=5,
+                          prefetch=prefetch, precision="fp32"))
+    a, b = _weights(runs[True]), _weights(runs[False])
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert _rows(runs[True])[-1]["batch_loss"] == _rows(runs[False])[-1]["batch_loss"]
+
+
+def test_precision_switch(sim_snapshot_path, text_cache_dir, tmp_path, tiny_config):
+    from lorel.core.loop import TrainingError
+    from lorel.core.precision import cpu_bf16_flags, resolve_precision
+
+    assert resolve_precision("auto", "cpu") == ("bf16" if cpu_bf16_flags() else "fp32")
+    out = {}
+    for p in ("bf16", "fp32"):
+        out[p] = tmp_path / p
+        summary = train(tiny_config(sim_snapshot_path, out[p], text_cache_dir, steps=3, eval_every=3, precision=p))
+        assert summary["arithmetic"]["precision"] == p
+        assert json.loads((out[p] / "summary.json").read_text())["arithmetic"]["precision"] == p
+    a, b = _weights(out["bf16"]), _weights(out["fp32"])
+    # fp32 master weights either way (the checkpoint format does not change), but the arithmetic differs
+    assert all(a[k].dtype == torch.float32 for k in a)
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+    close = [torch.allclose(a[k], b[k], rtol=0.05, atol=0.05) for k in a]
+    assert all(close)
+    with pytest.raises(TrainingError, match="precision must be one of"):
+        train(tiny_config(sim_snapshot_path, tmp_path / "bad", text_cache_dir, precision="fp8"))
