@@ -2,10 +2,12 @@
 # The whole chain, collection to tables: scripts/reproduce.sh --scale small|paper [--out DIR]
 #
 #   small  fits about 2 hours of background running on a 2-core CPU:
-#          2,000 episodes; LOReL reward 1,500 steps, the -PM and no-different-negatives rewards 500 each,
-#          the no-flipped-negatives reward 1,200;
-#          dynamics 1,200 steps; LCBC/LCRL 500 steps each (two trainings at a time, one thread each;
-#          every training also stops at a wall-time cap and says so in its log);
+#          2,000 episodes; LOReL reward 4,000 steps, the -PM and no-different-negatives rewards 1,200 each,
+#          the no-flipped-negatives reward 2,500; dynamics 2,000 steps; LCBC/LCRL 1,000 steps each
+#          (sized for the bf16/torch.compile training path of benchmarks/train_speed.py, about 2-3x the
+#          steps of the fp32 path in the same time; two trainings at a time, one thread each; every
+#          training also stops at a wall-time cap and says so in its log, and the last stage prints the
+#          steps each model got);
 #          6 trials per task per seed, 2 seeds (true-simulator planners 3; rephrasings 3 per category).
 #          Results are copied to results/small/.
 #   paper  the paper's sizes, for a GPU machine: 50,000 episodes, reward 400k steps at lr 1e-5,
@@ -38,15 +40,15 @@ THREADS=${THREADS:-$(( $(nproc) > 1 ? $(nproc) / 2 : 1 ))}
 case "$SCALE" in
   small)
     EPISODES=2000
-    REWARD_ARGS="--steps 1500 --eval-every 150 --lr 1e-3 --max-minutes 40"
-    ABL_ARGS="--steps 500 --eval-every 100 --lr 1e-3 --max-minutes 10"
+    REWARD_ARGS="--steps 4000 --eval-every 250 --lr 1e-3 --max-minutes 40"
+    ABL_ARGS="--steps 1200 --eval-every 200 --lr 1e-3 --max-minutes 12"
     # Without flipped negatives neither the images nor the text alone tell positives from negatives; at
     # lr 1e-3 the image latent then collapses and the head's units die, and the run sits at the class
     # prior (1,200 steps in the first small run). lr 3e-4 keeps the image path and leaves the prior
     # (docs/protocol.md, "Training"); the summary's left_prior says whether it did.
-    NOFLIP_ARGS="--steps 1200 --eval-every 150 --lr 3e-4 --max-minutes 20"
-    DYN_ARGS="--steps 1200 --eval-every 300 --ckpt-every 300 --max-minutes 40"
-    BL_ARGS="--steps 500 --lr 1e-4 --eval-every 100 --ckpt-every 100 --max-minutes 8"
+    NOFLIP_ARGS="--steps 2500 --eval-every 250 --lr 3e-4 --max-minutes 20"
+    DYN_ARGS="--steps 2000 --eval-every 250 --ckpt-every 250 --max-minutes 40"
+    BL_ARGS="--steps 1000 --lr 1e-4 --eval-every 200 --ckpt-every 200 --max-minutes 8"
     EVAL_ARGS="--trials 6 --seeds 2 --sim-trials-factor 0.5 --gen-trials 3"
     ;;
   paper)
@@ -123,6 +125,11 @@ evaluate() {
     --reward-no-diff "$CK/reward_no_diff" --dynamics "$CK/dynamics" --lcbc "$CK/lcbc" --lcrl "$CK/lcrl"
 }
 
+steps_report() {  # what each training got: its steps against the steps asked for, and why it stopped
+  echo "== steps each model got"
+  $PY scripts/steps_report.py "$CK" | tee "$OUT/steps.txt"
+}
+
 stage collect collect
 stage snapshot snapshot
 both reward dynamics
@@ -131,6 +138,8 @@ both reward_no_diff lcbc
 both lcrl reward_report
 stage dynamics_report dynamics_report
 stage evaluate evaluate
+
+steps_report
 
 if [ "$SCALE" = small ]; then
   $PY scripts/collect_results.py --run "$OUT" --dest results/small --scale "$SCALE"

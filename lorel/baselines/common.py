@@ -51,7 +51,7 @@ class CommonConfig(RunConfig):
     head_layers: int = 3
     conv_width: float = 1.0  # channel multiplier of the conv stack (1: the paper's; smaller trains faster)
 
-    CHOICES: ClassVar[dict] = {"filter_do_nothing": FILTER_MODES, "pooling": ("mean", "cls", "last_token")}
+    CHOICES: ClassVar[dict] = {**RunConfig.CHOICES, "filter_do_nothing": FILTER_MODES, "pooling": ("mean", "cls", "last_token")}
 
     def check(self) -> None:
         super().check()

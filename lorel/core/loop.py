@@ -54,6 +54,34 @@ class TrainingError(ValueError):
     """A training run that cannot start or go on (the message names the file or setting)."""
 
 
+# torch.compile cost 110 s on this project's 2-core CPU (under load) for the reward model and made its bf16
+# step about 2.3x faster (benchmarks/train_speed.py --compile), so it pays back after a few hundred steps;
+# "auto" compiles a family that says ``compile_pays`` when the run has at least this many steps left
+# (never the short runs of the tests).
+COMPILE_MIN_STEPS = 300
+
+
+def compiler_found() -> bool:
+    """torch.compile's CPU backend builds C++ kernels: it needs a compiler on PATH."""
+    import shutil
+
+    return any(shutil.which(c) for c in ("g++", "c++", "clang++", "cc"))
+
+
+def want_compile(mode: str, steps_left: int, device: torch.device, distributed: bool, pays: bool = True) -> bool:
+    """pays: the family's ``compile_pays`` (measured; the dynamics model's 20-step GRU loop took 400 s to
+    compile here and ran no faster, so it stays eager under auto)."""
+    if mode == "off":
+        return False
+    if mode == "on":
+        if device.type == "cpu" and not compiler_found():
+            raise TrainingError("compile=on needs a C++ compiler (g++, c++, clang++ or cc) on PATH for torch.compile "
+                                "on CPU; install one or pass --compile off")
+        return True
+    return (pays and steps_left >= COMPILE_MIN_STEPS and device.type in ("cpu", "cuda") and not distributed
+            and (device.type == "cuda" or compiler_found()))
+
+
 @dataclass
 class RunConfig:
     """What every training run has. Families subclass it and may change the defaults."""
@@ -77,9 +105,9 @@ class RunConfig:
     precision: str = "auto"  # auto (bf16 where the hardware has it), bf16 or fp32 (lorel.core.precision)
     channels_last: bool = True  # conv weights in channels-last memory order (faster convolutions)
     prefetch: bool = True  # prepare the next batch in a background thread while this step runs
-    compile: bool = False  # torch.compile the training forward (benchmarks/train_speed.py says when it pays)
+    compile: str = "auto"  # torch.compile the training model: auto (long runs, see COMPILE_MIN_STEPS), on, off
 
-    CHOICES: ClassVar[dict] = {"precision": PRECISIONS}
+    CHOICES: ClassVar[dict] = {"precision": PRECISIONS, "compile": ("auto", "on", "off")}
     # settings a resumed run may change; every other one must equal the checkpoint's
     RESUMABLE: ClassVar[tuple[str, ...]] = ("snapshot", "out", "steps", "eval_every", "log_every", "ckpt_every",
                                             "max_minutes", "stop_after", "device", "threads", "resume", "progress",
@@ -97,6 +125,8 @@ class RunConfig:
                 raise TrainingError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.eval_every < 1:
             raise TrainingError("eval_every must be >= 1")
+        if self.compile not in ("auto", "on", "off"):
+            raise TrainingError(f"compile must be auto, on or off, got {self.compile!r}")
         if self.precision not in PRECISIONS:
             raise TrainingError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
@@ -200,6 +230,24 @@ def run_training(cfg: RunConfig, make_family: Callable[[RunContext], Family], *,
         torch.set_num_threads(threads_before)  # a library call must not leave the process single-threaded
 
 
+def build_family(cfg: RunConfig, make_family: Callable[[RunContext], Family]) -> tuple[Family, RunContext]:
+    """A family set up as a run would set it up (split, device, precision, channels-last), without the loop:
+    for benchmarks and tools that step it themselves. Sets the torch thread count if cfg.threads."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    snap = Snapshot(cfg.snapshot)
+    info = dist_info()
+    device = pick_device(cfg.device, info.local_rank)
+    split = split_episodes(len(snap), cfg.val_fraction, cfg.test_fraction, cfg.split_seed)
+    torch.manual_seed(cfg.seed)
+    ctx = RunContext(cfg, snap, split, device, info, Path(cfg.out) if cfg.out else None,
+                     resolve_precision(cfg.precision, device))
+    fam = make_family(ctx)
+    if cfg.channels_last:
+        fam.model.to(memory_format=torch.channels_last)
+    return fam, ctx
+
+
 class _Runner:
     def __init__(self, cfg: RunConfig, make_family, info: DistInfo, device: torch.device):
         self.cfg, self.info, self.device = cfg, info, device
@@ -225,7 +273,10 @@ class _Runner:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
             self.net = DDP(self.fam.model, device_ids=[device.index] if device.type == "cuda" else None)
-        if cfg.compile:
+        self.eager = self.net
+        self.compiled = want_compile(cfg.compile, cfg.steps - self.step, device, info.distributed,
+                                     getattr(self.fam, "compile_pays", False))
+        if self.compiled:
             self.net = torch.compile(self.net)
 
     # -- run folder and resume ---------------------------------------------------------------------------------
@@ -325,6 +376,20 @@ class _Runner:
         self.log.append(row)
         return improved
 
+    def _train_step(self, rng: StepRNG, *batch) -> dict:
+        """One family step; under compile=auto a failure of torch.compile itself falls back to eager mode."""
+        try:
+            return self.fam.train_step(self.net, self.step, rng, *batch)
+        except Exception as exc:  # noqa: BLE001 - only compiler failures are handled; others re-raise
+            from_compiler = type(exc).__module__.startswith(("torch._dynamo", "torch._inductor"))
+            if not (self.compiled and self.cfg.compile == "auto" and from_compiler):
+                raise
+            print(f"torch.compile failed ({type(exc).__name__}: {str(exc).splitlines()[0][:200]}); training on "
+                  "in eager mode (--compile off skips it)")
+            self.net, self.compiled = self.eager, False
+            torch.manual_seed(rng.seed)
+            return self.fam.train_step(self.net, self.step, rng, *batch)
+
     def run(self, keep_model: bool) -> dict:
         cfg, fam, info = self.cfg, self.fam, self.info
         self._t0 = time.monotonic()
@@ -350,13 +415,13 @@ class _Runner:
                 torch.manual_seed(seed)
                 if fetch is None:
                     rng = StepRNG(seed, torch.Generator().manual_seed(seed), np.random.default_rng(seed))
-                    metrics = fam.train_step(self.net, self.step, rng)
+                    metrics = self._train_step(rng)
                 else:
                     rng, fut = ahead.pop(self.step, None) or prepare(self.step)
                     batch = fut.result() if fut is not None else fetch(self.step, rng)
                     if pool and self.step + 1 < cfg.steps:
                         ahead[self.step + 1] = prepare(self.step + 1)
-                    metrics = fam.train_step(self.net, self.step, rng, batch)
+                    metrics = self._train_step(rng, batch)
                 for k, v in metrics.items():
                     if not math.isfinite(v):
                         raise TrainingError(f"{fam.name}: {k} became {v} at step {self.step}; lower --lr")
@@ -397,7 +462,7 @@ class _Runner:
                    "stopped": stopped, "stopped_early": stopped != "steps",
                    "elapsed_s": round(self._elapsed(), 1), "world_size": info.world, "device": self.device.type,
                    "arithmetic": {**describe_precision(self.device, self.precision),
-                                  "channels_last": cfg.channels_last, "compile": cfg.compile,
+                                  "channels_last": cfg.channels_last, "compiled": self.compiled,
                                   "threads": torch.get_num_threads()},
                    "val": self.last_val, "best": self.best}
         if info.distributed:
@@ -408,8 +473,8 @@ class _Runner:
             summary.update(self._test_figures())
             summary.update(getattr(fam, "summary", lambda: {})())
             atomic_write_text(self.out / "summary.json", _json(summary))
-        if keep_model:
-            summary["model"] = fam.model.eval()
+        if keep_model:  # in the layout a reloaded checkpoint has, so both compute alike
+            summary["model"] = fam.model.to(memory_format=torch.contiguous_format).eval()
         return summary
 
     def _test_figures(self) -> dict:

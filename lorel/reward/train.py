@@ -68,7 +68,7 @@ class TrainConfig(RunConfig):
     text_cache: bool = True  # False re-encodes each batch's text (the original's way; for the benchmark)
     cache_dir: str | None = None
 
-    CHOICES: ClassVar[dict] = {"filter_do_nothing": FILTER_MODES, "select": tuple(SELECT),
+    CHOICES: ClassVar[dict] = {**RunConfig.CHOICES, "filter_do_nothing": FILTER_MODES, "select": tuple(SELECT),
                                "pooling": ("mean", "cls", "last_token")}
     RESUMABLE: ClassVar[tuple[str, ...]] = RunConfig.RESUMABLE + ("text_cache", "cache_dir")
 
@@ -130,6 +130,7 @@ def images_to_tensor(x: np.ndarray, device) -> torch.Tensor:
 
 class RewardFamily:
     name = "reward"
+    compile_pays = True  # lorel.core.loop.COMPILE_MIN_STEPS
     train_fields = ["batch_loss", "batch_acc", "train_loss", "train_acc", "train_bal_acc"]
     val_fields = ["loss", "acc", "bal_acc", "auc", "precision", "recall", "acc_positive", "acc_different",
                   "acc_flipped", "logit_std", "left_prior"]
@@ -271,22 +272,9 @@ class Trainer:
     """The reward family with its data and model built but no loop: what the throughput benchmark steps."""
 
     def __init__(self, cfg: TrainConfig):
-        from ..core.dist import dist_info, pick_device
-        from ..core.precision import resolve_precision
-        from ..core.split import split_episodes
-        from ..data.snapshot import Snapshot
+        from ..core.loop import build_family
 
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
-        snap = Snapshot(cfg.snapshot)
-        info = dist_info()
-        device = pick_device(cfg.device, info.local_rank)
-        split = split_episodes(len(snap), cfg.val_fraction, cfg.test_fraction, cfg.split_seed)
-        torch.manual_seed(cfg.seed)
-        self.family = RewardFamily(RunContext(cfg, snap, split, device, info, None,
-                                              resolve_precision(cfg.precision, device)))
-        if cfg.channels_last:
-            self.family.model.to(memory_format=torch.channels_last)
+        self.family, _ = build_family(cfg, RewardFamily)
         self.step = 0
 
     def __getattr__(self, name):
