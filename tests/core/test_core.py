@@ -299,3 +299,34 @@ def test_every_training_cli_has_a_flag_per_field_with_the_dataclass_default():
         default = cls(snapshot="s", out="o")
         for f in dataclasses.fields(cls):
             assert getattr(cfg, f.name) == getattr(default, f.name), (cmd, f.name)
+
+
+def test_when_training_compiles():
+    import torch
+
+    from lorel.core.loop import COMPILE_MIN_STEPS, compiler_found, want_compile
+
+    cpu = torch.device("cpu")
+    assert want_compile("auto", COMPILE_MIN_STEPS, cpu, False, pays=True) == compiler_found()
+    assert not want_compile("auto", COMPILE_MIN_STEPS - 1, cpu, False, pays=True)  # too short to pay back
+    assert not want_compile("auto", 10 ** 6, cpu, False, pays=False)  # a family that measured no gain
+    assert not want_compile("auto", 10 ** 6, cpu, True, pays=True)  # not under DDP unless asked
+    assert not want_compile("off", 10 ** 6, cpu, False, pays=True)
+    if compiler_found():
+        assert want_compile("on", 1, cpu, False, pays=False)
+
+
+def test_precision_names():
+    import torch
+
+    from lorel.core.precision import autocast, check_precision, resolve_precision
+
+    assert resolve_precision("fp32", "cpu") == "fp32" and resolve_precision("bf16", "cpu") == "bf16"
+    with pytest.raises(ValueError, match="precision must be one of"):
+        check_precision("half")
+    with autocast("cpu", "bf16"):
+        assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.bfloat16
+    with autocast("cpu", "fp32"):
+        assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.float32
+    with pytest.raises(ValueError, match="resolve the precision"):
+        autocast("cpu", "auto")
