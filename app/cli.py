@@ -99,6 +99,10 @@ def _serve(args) -> int:
     settings = _settings(args, **overrides)
     sock = listen_socket(settings.host, settings.port)  # first: a taken port fails before any other work
     try:
+        if args.demo:
+            from .demo import use_demo_models
+
+            settings = use_demo_models(settings, args.demo_models)
         if not args.no_upgrade:
             rev = _upgrade(settings)
             print(f"database {settings.database_url.split('@')[-1]} at schema revision {rev}", flush=True)
@@ -341,6 +345,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="if the store has no dataset, simulate a small one and ingest it; print demo sign-in links")
     p.add_argument("--demo-episodes", type=int, default=24)
     p.add_argument("--procedural-labels", action="store_true", help="with --demo: also load the simulator's labels")
+    p.add_argument("--demo-models", help="with --demo: the demo checkpoints' folder (default models/demo/); used "
+                                         "unless LOREL_REWARD_CHECKPOINT / LOREL_DYNAMICS_CHECKPOINT are set")
     p.add_argument("--collect-workers", type=int, default=2)
     p.add_argument("--host", help="default: LOREL_HOST or 127.0.0.1")
     p.add_argument("--port", type=int, help="default: LOREL_PORT or 8000")

@@ -1,4 +1,5 @@
-"""`lorel serve --demo`: a small simulated dataset and demo users, so a fresh clone has something to label."""
+"""`lorel serve --demo`: a small simulated dataset, demo users and the shipped demo models, so a fresh clone has
+something to label and something that plans."""
 
 from __future__ import annotations
 
@@ -83,6 +84,9 @@ def sign_in_links(store: Store, *, demo: bool) -> list[tuple[str, str]]:
         before = dict(saved)
         links = [("annotator sign-in:", _user_link(store, "demo", "annotator", "serve --demo", saved)),
                  ("admin sign-in:", _user_link(store, "admin", "admin", "serve --demo", saved))]
+        # The try page plans (a planner's or an admin's right): the demo's own admin token opens it, so a
+        # restart still mints nothing new.
+        links.append(("try a command:", f"{store.settings.base_url()}/try#token={saved['admin']}"))
         if saved != before:
             _save_demo_tokens(path, saved)
         return links
@@ -93,3 +97,23 @@ def sign_in_links(store: Store, *, demo: bool) -> list[tuple[str, str]]:
     base = store.settings.base_url()
     return [("annotator page:", f"{base}/annotate"), ("admin page:", f"{base}/admin"),
             ("sign-in links:", "lorel users add NAME [--admin]  /  lorel users link NAME")]
+
+
+def use_demo_models(settings, folder: str | Path | None = None):
+    """`serve --demo` plans with the shipped demo checkpoints (models/demo/, lorel/demo/models.py) unless a
+    reward or dynamics checkpoint is configured. The models load into fp32 from their 16-bit files. Returns the
+    settings to serve with; the LOREL_* variables are set too, for `--workers N` processes, which read them."""
+    import os
+
+    from lorel.demo import DemoModelsError, demo_model_paths
+
+    if settings.reward_checkpoint or settings.dynamics_checkpoint:
+        return settings
+    try:
+        reward, dynamics = demo_model_paths(folder)
+    except DemoModelsError as exc:
+        print(f"demo: POST /api/plan will answer 503: {exc}", flush=True)
+        return settings
+    os.environ["LOREL_REWARD_CHECKPOINT"], os.environ["LOREL_DYNAMICS_CHECKPOINT"] = str(reward), str(dynamics)
+    print(f"demo: planning with the demo models in {reward.parent}", flush=True)
+    return settings.model_copy(update={"reward_checkpoint": reward, "dynamics_checkpoint": dynamics})

@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "lorel.plan.cli",
     "lorel.baselines.cli",
     "lorel.eval.cli",
+    "lorel.demo.cli",
 ]
 # Entry points of this group name a command and the `register(subparsers)` that adds it (one function may
 # add several commands; it is called once). lorel never imports those packages by name.

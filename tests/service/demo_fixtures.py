@@ -1,0 +1,107 @@
+"""Fixtures of the demo tests: tiny real reward and dynamics runs, their 16-bit demo export, and a real
+`lorel serve --demo` process that plans with it. Imported by tests/service/test_demo*.py and test_try*.py."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from .conftest import free_port
+
+LOREL = str(Path(sys.executable).with_name("lorel"))
+
+
+@pytest.fixture(scope="session")
+def demo_text_cache(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("demo-text-cache")
+
+
+@pytest.fixture(scope="session")
+def demo_runs(sim_snapshot_path, demo_text_cache, tmp_path_factory) -> tuple[Path, Path]:
+    """(reward run, dynamics run): a few steps each through the families' own trainers (plumbing, not quality)."""
+    import torch
+
+    from lorel.dynamics.train import TrainConfig as DynConfig, train as train_dyn
+    from lorel.reward.train import TrainConfig as RewConfig, train as train_rew
+
+    torch.set_num_threads(1)
+    base = tmp_path_factory.mktemp("demo-runs")
+    train_dyn(DynConfig(snapshot=str(sim_snapshot_path), out=str(base / "dynamics"), preset="tiny", steps=12,
+                        batch_size=4, decode_steps=2, val_fraction=0.1, val_episodes=4, eval_every=12, log_every=6,
+                        ckpt_every=12, warmup=2, device="cpu", threads=1, progress=False))
+    train_rew(RewConfig(snapshot=str(sim_snapshot_path), out=str(base / "reward"), steps=4, n_pos=4, eval_every=2,
+                        eval_rows=16, threads=1, device="cpu", cache_dir=str(demo_text_cache), progress=False,
+                        test_fraction=0.25))
+    return base / "reward", base / "dynamics"
+
+
+@pytest.fixture(scope="session")
+def demo_models(demo_runs, demo_text_cache, tmp_path_factory) -> Path:
+    """The runs exported as `lorel demo-models export` does it (bf16), into a folder like models/demo/."""
+    from lorel.demo import export_demo_models
+
+    out = tmp_path_factory.mktemp("demo-export") / "demo"
+    export_demo_models(*demo_runs, out, command="tests/service/demo_fixtures.py: 4 reward + 12 dynamics steps",
+                       cache_dir=demo_text_cache)
+    return out
+
+
+def start_serve_demo(data_dir: Path, models: Path | None, port: int, *, episodes: int = 2, extra_env=None):
+    """`lorel serve --demo` as a user starts it, on a fresh data dir; returns (process, links, printed lines)."""
+    env = {**os.environ, "LOREL_DATA_DIR": str(data_dir), "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1",
+           "LOREL_PLAN_THREADS": "1", **(extra_env or {})}
+    for k in ("LOREL_DATABASE_URL", "LOREL_REWARD_CHECKPOINT", "LOREL_DYNAMICS_CHECKPOINT"):
+        env.pop(k, None)
+    cmd = [LOREL, "serve", "--demo", "--demo-episodes", str(episodes), "--port", str(port), "--log-level", "warning"]
+    if models is not None:
+        cmd += ["--demo-models", str(models)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=data_dir.parent)
+    lines: list[str] = []
+    links: dict[str, str] = {}
+    deadline = time.time() + 300
+    while "try" not in links:
+        assert time.time() < deadline, "no links printed:\n" + "".join(lines)
+        line = proc.stdout.readline()
+        assert line or proc.poll() is None, "serve exited:\n" + "".join(lines)
+        lines.append(line)
+        m = re.search(r"(annotator|admin) sign-in:\s+(\S+)|(try) a command:\s+(\S+)", line)
+        if m:
+            links[m.group(1) or m.group(3)] = m.group(2) or m.group(4)
+    base = f"http://127.0.0.1:{port}"
+    for _ in range(300):
+        try:
+            if httpx.get(f"{base}/annotate", timeout=2).status_code == 200:
+                break
+        except httpx.HTTPError:
+            time.sleep(0.2)
+    return proc, links, lines
+
+
+def stop(proc) -> None:
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+@pytest.fixture(scope="session")
+def demo_server(demo_models, tmp_path_factory):
+    """(base URL, admin token, printed lines) of one `serve --demo` process planning with the exported models."""
+    data = tmp_path_factory.mktemp("demo-serve") / "data"
+    port = free_port()
+    proc, links, lines = start_serve_demo(data, demo_models, port)
+    try:
+        yield f"http://127.0.0.1:{port}", links["try"].split("#token=")[1], lines
+    finally:
+        stop(proc)
