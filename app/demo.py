@@ -117,3 +117,85 @@ def use_demo_models(settings, folder: str | Path | None = None):
     os.environ["LOREL_REWARD_CHECKPOINT"], os.environ["LOREL_DYNAMICS_CHECKPOINT"] = str(reward), str(dynamics)
     print(f"demo: planning with the demo models in {reward.parent}", flush=True)
     return settings.model_copy(update={"reward_checkpoint": reward, "dynamics_checkpoint": dynamics})
+
+
+# --- the try page's simulator (a demo feature: the plan's actions executed in lorel.envs) --------------------
+
+class DemoSimulator:
+    """Demo scenes by (seed, task) and the execution of a plan from them, for the try page (/try).
+
+    One worker thread owns the MuJoCo scenes: their EGL contexts belong to the thread that made them, and one
+    at a time keeps the demo from taking the CPU from annotators. A scene is the tabletop's reset with ``seed``
+    (a random layout), or a task's start drawn from ``seed`` (lorel.envs.TASKS), so it can be made again."""
+
+    def __init__(self):
+        import concurrent.futures
+
+        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="lorel-demo-sim")
+        self._envs: dict = {}  # (image_size, cameras) -> env, used in the pool's thread only
+
+    def _env(self, size: int, cameras: tuple[str, ...]):
+        from lorel.envs import LorelTabletopEnv
+
+        env = self._envs.get((size, cameras))
+        if env is None:
+            env = self._envs[(size, cameras)] = LorelTabletopEnv(image_size=size, cameras=cameras,
+                                                                 max_episode_steps=10**9)
+        return env
+
+    def _reset(self, seed: int, task: str | None, size: int, cameras: tuple[str, ...]):
+        import numpy as np
+
+        from lorel.envs import TASKS
+
+        env = self._env(size, cameras)
+        options = {"layout": TASKS[task].start(np.random.default_rng(seed))} if task else None
+        obs, info = env.reset(seed=seed, options=options)
+        return env, obs["image"], info["state"]
+
+    def _scene(self, seed, task, size, cameras):
+        return self._reset(seed, task, size, cameras)[1:]
+
+    def _execute(self, seed, task, size, cameras, actions):
+        import numpy as np
+
+        env, image, s0 = self._reset(seed, task, size, cameras)
+        frames = [image]
+        for a in actions:
+            obs, *_ = env.step(np.asarray(a, np.float32))
+            frames.append(obs["image"])
+        return np.stack(frames), s0, env.qpos_state
+
+    def scene(self, seed: int, task: str | None, size: int, cameras: tuple[str, ...]):
+        """-> future of ((V, H, W, 3) uint8 images, 15-value state)."""
+        return self._pool.submit(self._scene, seed, task, size, cameras)
+
+    def execute(self, seed: int, task: str | None, size: int, cameras: tuple[str, ...], actions):
+        """-> future of ((T+1, V, H, W, 3) frames, s0, sT): the scene, then each action stepped."""
+        return self._pool.submit(self._execute, seed, task, size, cameras, actions)
+
+    def close(self) -> None:
+        def shut():
+            for env in self._envs.values():
+                env.close()
+            self._envs.clear()
+
+        self._pool.submit(shut).result(30)
+        self._pool.shutdown()
+
+
+def demo_scene_spec(settings) -> tuple[int, tuple[str, ...]]:
+    """(image size, cameras) of the scene the plan models see: the dynamics checkpoint's, else collection's."""
+    from lorel.data.collect import CollectConfig
+
+    default = (CollectConfig.image_size, tuple(CollectConfig.cameras))
+    if not settings.dynamics_checkpoint:
+        return default
+    from lorel.core.checkpoint import CheckpointError, find_checkpoint, read_config
+
+    try:
+        cfg = read_config(find_checkpoint(settings.dynamics_checkpoint), "dynamics")
+    except CheckpointError:
+        return default  # the plan endpoint reports the broken checkpoint; the scene still renders
+    cams = tuple(cfg.get("cameras") or default[1])
+    return int((cfg.get("model") or {}).get("image_size") or default[0]), cams

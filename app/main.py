@@ -33,6 +33,7 @@ ROUTE_MODULES = [
     "app.routes.exports",
     # >>> planner endpoint (POST /api/plan) goes here: add the line "app.routes.plan", <<<
     "app.routes.plan",
+    "app.routes.demo",
     "app.routes.pages",
 ]
 

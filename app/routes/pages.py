@@ -1,4 +1,4 @@
-"""The two web pages (static files in web/); they talk to the service only through the JSON API."""
+"""The web pages (static files in web/); they talk to the service only through the JSON API."""
 
 from __future__ import annotations
 
@@ -35,3 +35,10 @@ def annotate_page(request: Request):
 @router.api_route("/admin", methods=["GET", "HEAD"])
 def admin_page(request: Request):
     return FileResponse(request.app.state.settings.web_dir / "admin.html", headers=ADMIN_HEADERS)
+
+
+@router.api_route("/try", methods=["GET", "HEAD"])
+def try_page(request: Request):
+    """Try a command: plan from the demo scene and watch the simulator execute it (app/routes/demo.py). It acts
+    on a planner's or the demo admin's token, so, like the admin page, no other site may frame it."""
+    return FileResponse(request.app.state.settings.web_dir / "try.html", headers=ADMIN_HEADERS)

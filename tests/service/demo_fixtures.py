@@ -97,11 +97,12 @@ def stop(proc) -> None:
 
 @pytest.fixture(scope="session")
 def demo_server(demo_models, tmp_path_factory):
-    """(base URL, admin token, printed lines) of one `serve --demo` process planning with the exported models."""
+    """(base URL, the try link's token, printed lines, links) of one `serve --demo` process planning with the
+    exported models."""
     data = tmp_path_factory.mktemp("demo-serve") / "data"
     port = free_port()
     proc, links, lines = start_serve_demo(data, demo_models, port)
     try:
-        yield f"http://127.0.0.1:{port}", links["try"].split("#token=")[1], lines
+        yield f"http://127.0.0.1:{port}", links["try"].split("#token=")[1], lines, links
     finally:
         stop(proc)

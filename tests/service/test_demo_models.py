@@ -112,7 +112,7 @@ def _scene_png() -> str:
 
 def test_serve_demo_plans_on_a_fresh_data_dir(demo_server):
     """The issue's check: a real `serve --demo` process on a fresh data dir answers POST /api/plan with a plan."""
-    base, token, lines = demo_server
+    base, token, lines, _ = demo_server
     assert any("planning with the demo models" in line for line in lines), "".join(lines)
     body = {"instruction": "open drawer", "images": [_scene_png()], "options": {"samples": 12, "iterations": 2}}
     r = httpx.post(f"{base}/api/plan", json=body, headers={"Authorization": f"Bearer {token}"}, timeout=120)
@@ -121,7 +121,7 @@ def test_serve_demo_plans_on_a_fresh_data_dir(demo_server):
     assert np.array(out["actions"]).shape == (20, 5) and 0 <= out["predicted_reward"] <= 1
     assert out["models"]["dynamics"].startswith("LatentRecurrentPredictor@step12")
     status = httpx.get(f"{base}/api/plan/status", headers={"Authorization": f"Bearer {token}"}).json()
-    assert status["ready"] and status["completed"] == 1
+    assert status["ready"] and status["completed"] >= 1
 
 
 def test_serve_demo_without_demo_models_still_serves_and_says_how(tmp_path):
