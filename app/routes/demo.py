@@ -10,9 +10,7 @@ plan from POST /api/plan like any client; these routes take the same planner (or
 from __future__ import annotations
 
 import asyncio
-import base64
 import hashlib
-import io
 import json
 from contextlib import asynccontextmanager
 from typing import Annotated
@@ -24,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ..demo import DemoSimulator, demo_scene_spec
 from ..deps import PlannerDep, SettingsDep
+from .plan import _png_b64
 
 MAX_ACTIONS = 200
 SEED_MAX = 2**31 - 1
@@ -61,14 +60,6 @@ def _check_task(task: str | None) -> str | None:
     if task not in _tasks():
         raise HTTPException(422, f"task: {task!r} is not a task; choose one of {', '.join(_tasks())} or none")
     return task
-
-
-def _png_b64(img: np.ndarray) -> str:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(img).save(buf, format="PNG")
-    return base64.b64encode(buf.getvalue()).decode()
 
 
 class SceneOut(BaseModel):

@@ -3,20 +3,13 @@
 
 from __future__ import annotations
 
-import os
-import re
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
-import httpx
 import pytest
 
 from .conftest import free_port
-
-LOREL = str(Path(sys.executable).with_name("lorel"))
+from .test_cli import _start_demo, _wait_serving
+from .test_cli import _stop as stop  # noqa: F401 - the demo tests stop their servers with it
 
 
 @pytest.fixture(scope="session")
@@ -54,52 +47,22 @@ def demo_models(demo_runs, demo_text_cache, tmp_path_factory) -> Path:
     return out
 
 
-def start_serve_demo(data_dir: Path, models: Path | None, port: int, *, episodes: int = 2, extra_env=None):
-    """`lorel serve --demo` as a user starts it, on a fresh data dir; returns (process, links, printed lines)."""
-    env = {**os.environ, "LOREL_DATA_DIR": str(data_dir), "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1",
-           "LOREL_PLAN_THREADS": "1", **(extra_env or {})}
-    for k in ("LOREL_DATABASE_URL", "LOREL_REWARD_CHECKPOINT", "LOREL_DYNAMICS_CHECKPOINT"):
-        env.pop(k, None)
-    cmd = [LOREL, "serve", "--demo", "--demo-episodes", str(episodes), "--port", str(port), "--log-level", "warning"]
-    if models is not None:
-        cmd += ["--demo-models", str(models)]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            cwd=data_dir.parent)
+def start_serve_demo(data_dir: Path, models: Path | None, port: int, *, episodes: int = 2):
+    """`lorel serve --demo` as a user starts it (test_cli's helper), on a fresh data dir, planning with
+    ``models``; returns (process, links, printed lines) once it answers."""
+    args = ["--demo-models", str(models)] if models is not None else []
     lines: list[str] = []
-    links: dict[str, str] = {}
-    deadline = time.time() + 300
-    while "try" not in links:
-        assert time.time() < deadline, "no links printed:\n" + "".join(lines)
-        line = proc.stdout.readline()
-        assert line or proc.poll() is None, "serve exited:\n" + "".join(lines)
-        lines.append(line)
-        m = re.search(r"(annotator|admin) sign-in:\s+(\S+)|(try) a command:\s+(\S+)", line)
-        if m:
-            links[m.group(1) or m.group(3)] = m.group(2) or m.group(4)
-    base = f"http://127.0.0.1:{port}"
-    for _ in range(300):
-        try:
-            if httpx.get(f"{base}/annotate", timeout=2).status_code == 200:
-                break
-        except httpx.HTTPError:
-            time.sleep(0.2)
+    proc, links = _start_demo(data_dir.parent, port, *args, episodes=episodes, lines=lines,
+                              env={"LOREL_PLAN_THREADS": "1"})
+    _wait_serving(f"http://127.0.0.1:{port}", proc)
     return proc, links, lines
-
-
-def stop(proc) -> None:
-    proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
 
 
 @pytest.fixture(scope="session")
 def demo_server(demo_models, tmp_path_factory):
     """(base URL, the try link's token, printed lines, links) of one `serve --demo` process planning with the
     exported models."""
-    data = tmp_path_factory.mktemp("demo-serve") / "data"
+    data = tmp_path_factory.mktemp("demo-serve") / "data"  # its own folder: _start_demo runs in data's parent
     port = free_port()
     proc, links, lines = start_serve_demo(data, demo_models, port)
     try:

@@ -100,24 +100,26 @@ def test_serve_no_upgrade_refuses_an_empty_database(tmp_path):
     assert p.returncode == 2 and "no lorel schema" in p.stderr and "lorel db upgrade" in p.stderr
 
 
-def _start_demo(tmp_path, port):
-    """`lorel serve --demo` as a process; returns it with the sign-in links it printed."""
-    env = {**os.environ, "LOREL_DATA_DIR": str(tmp_path / "data"), "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+def _start_demo(tmp_path, port, *args, episodes=6, env=None, lines=None):
+    """`lorel serve --demo` as a process; returns it with the links it printed (annotator, admin, try), after
+    the last of them; ``lines`` collects what it printed up to there."""
+    env = {**os.environ, "LOREL_DATA_DIR": str(tmp_path / "data"), "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1",
+           **(env or {})}
     env.pop("LOREL_DATABASE_URL", None)
-    proc = subprocess.Popen([LOREL, "serve", "--demo", "--demo-episodes", "6",
-                             "--port", str(port), "--log-level", "warning"],
+    proc = subprocess.Popen([LOREL, "serve", "--demo", "--demo-episodes", str(episodes),
+                             "--port", str(port), "--log-level", "warning", *args],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
-    lines: list[str] = []
+    lines = [] if lines is None else lines
     deadline = time.time() + 300
     links = {}
-    while "admin" not in links:
+    while "try" not in links:
         assert time.time() < deadline, "no sign-in links printed:\n" + "".join(lines)
         line = proc.stdout.readline()
         assert line or proc.poll() is None, "serve exited:\n" + "".join(lines)
         lines.append(line)
-        m = re.search(r"(annotator|admin) sign-in:\s+(\S+)", line)
+        m = re.search(r"(annotator|admin) sign-in:\s+(\S+)|(try) a command:\s+(\S+)", line)
         if m:
-            links[m.group(1)] = m.group(2)
+            links[m.group(1) or m.group(3)] = m.group(2) or m.group(4)
     return proc, links
 
 

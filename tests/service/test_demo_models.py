@@ -87,14 +87,18 @@ def test_use_demo_models_keeps_configured_checkpoints(demo_models, tmp_path, cap
     from app.demo import use_demo_models
     from app.settings import Settings
 
-    monkeypatch.delenv("LOREL_REWARD_CHECKPOINT", raising=False)
-    monkeypatch.delenv("LOREL_DYNAMICS_CHECKPOINT", raising=False)
+    for k in ("LOREL_REWARD_CHECKPOINT", "LOREL_DYNAMICS_CHECKPOINT"):  # use_demo_models sets them: undone after
+        monkeypatch.setenv(k, "")
+        monkeypatch.delenv(k)
     s = Settings(data_dir=tmp_path, reward_checkpoint=tmp_path / "mine")
     assert use_demo_models(s, demo_models) is s
     s = Settings(data_dir=tmp_path)
     assert use_demo_models(s, tmp_path / "empty") is s and "503" in capsys.readouterr().out
     got = use_demo_models(s, demo_models)
     assert (got.reward_checkpoint, got.dynamics_checkpoint) == (demo_models / "reward", demo_models / "dynamics")
+    import os
+
+    assert os.environ["LOREL_DYNAMICS_CHECKPOINT"] == str(demo_models / "dynamics")  # for --workers N processes
 
 
 def _scene_png() -> str:
