@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .models import DEMO_MODELS_DIR
+
 
 def _export(args) -> int:
     from ..cli import CLIError, print_json
@@ -27,7 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                        "a manifest (sizes, commit, training command, held-out figures)")
     e.add_argument("--reward", required=True, help="reward run folder (its best/) or checkpoint folder")
     e.add_argument("--dynamics", required=True, help="dynamics run folder (its best/) or checkpoint folder")
-    e.add_argument("--out", default="models/demo", help="the demo folder, replaced whole (default models/demo)")
+    e.add_argument("--out", default=str(DEMO_MODELS_DIR),
+                   help="the demo folder, replaced whole (default: this checkout's models/demo/)")
     e.add_argument("--command", required=True, help="the command(s) that trained the two runs, for the manifest")
     e.add_argument("--dtype", choices=["bf16", "fp16"], default="bf16")
     e.add_argument("--commit", help="the commit the runs were trained at (default: this checkout's HEAD)")
