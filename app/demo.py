@@ -1,4 +1,5 @@
-"""`lorel serve --demo`: a small simulated dataset and demo users, so a fresh clone has something to label."""
+"""`lorel serve --demo`: a small simulated dataset, demo users and the shipped demo models, so a fresh clone has
+something to label and something that plans."""
 
 from __future__ import annotations
 
@@ -83,6 +84,9 @@ def sign_in_links(store: Store, *, demo: bool) -> list[tuple[str, str]]:
         before = dict(saved)
         links = [("annotator sign-in:", _user_link(store, "demo", "annotator", "serve --demo", saved)),
                  ("admin sign-in:", _user_link(store, "admin", "admin", "serve --demo", saved))]
+        # The try page plans (a planner's or an admin's right): the demo's own admin token opens it, so a
+        # restart still mints nothing new.
+        links.append(("try a command:", f"{store.settings.base_url()}/try#token={saved['admin']}"))
         if saved != before:
             _save_demo_tokens(path, saved)
         return links
@@ -93,3 +97,105 @@ def sign_in_links(store: Store, *, demo: bool) -> list[tuple[str, str]]:
     base = store.settings.base_url()
     return [("annotator page:", f"{base}/annotate"), ("admin page:", f"{base}/admin"),
             ("sign-in links:", "lorel users add NAME [--admin]  /  lorel users link NAME")]
+
+
+def use_demo_models(settings, folder: str | Path | None = None):
+    """`serve --demo` plans with the shipped demo checkpoints (models/demo/, lorel/demo/models.py) unless a
+    reward or dynamics checkpoint is configured. The models load into fp32 from their 16-bit files. Returns the
+    settings to serve with; the LOREL_* variables are set too, for `--workers N` processes, which read them."""
+    import os
+
+    from lorel.demo import DemoModelsError, demo_model_paths
+
+    if settings.reward_checkpoint or settings.dynamics_checkpoint:
+        return settings
+    try:
+        reward, dynamics = demo_model_paths(folder)
+    except DemoModelsError as exc:
+        print(f"demo: POST /api/plan will answer 503: {exc}", flush=True)
+        return settings
+    os.environ["LOREL_REWARD_CHECKPOINT"], os.environ["LOREL_DYNAMICS_CHECKPOINT"] = str(reward), str(dynamics)
+    print(f"demo: planning with the demo models in {reward.parent}", flush=True)
+    return settings.model_copy(update={"reward_checkpoint": reward, "dynamics_checkpoint": dynamics})
+
+
+# --- the try page's simulator (a demo feature: the plan's actions executed in lorel.envs) --------------------
+
+class DemoSimulator:
+    """Demo scenes by (seed, task) and the execution of a plan from them, for the try page (/try).
+
+    One worker thread owns the MuJoCo scenes: their EGL contexts belong to the thread that made them, and one
+    at a time keeps the demo from taking the CPU from annotators. A scene is the tabletop's reset with ``seed``
+    (a random layout), or a task's start drawn from ``seed`` (lorel.envs.TASKS), so it can be made again."""
+
+    def __init__(self):
+        import concurrent.futures
+
+        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="lorel-demo-sim")
+        self._envs: dict = {}  # (image_size, cameras) -> env, used in the pool's thread only
+
+    def _env(self, size: int, cameras: tuple[str, ...]):
+        from lorel.envs import LorelTabletopEnv
+
+        env = self._envs.get((size, cameras))
+        if env is None:
+            env = self._envs[(size, cameras)] = LorelTabletopEnv(image_size=size, cameras=cameras,
+                                                                 max_episode_steps=10**9)
+        return env
+
+    def _reset(self, seed: int, task: str | None, size: int, cameras: tuple[str, ...]):
+        import numpy as np
+
+        from lorel.envs import TASKS
+
+        env = self._env(size, cameras)
+        options = {"layout": TASKS[task].start(np.random.default_rng(seed))} if task else None
+        obs, info = env.reset(seed=seed, options=options)
+        return env, obs["image"], info["state"]
+
+    def _scene(self, seed, task, size, cameras):
+        return self._reset(seed, task, size, cameras)[1:]
+
+    def _execute(self, seed, task, size, cameras, actions):
+        import numpy as np
+
+        env, image, s0 = self._reset(seed, task, size, cameras)
+        frames = [image]
+        for a in actions:
+            obs, *_ = env.step(np.asarray(a, np.float32))
+            frames.append(obs["image"])
+        return np.stack(frames), s0, env.qpos_state
+
+    def scene(self, seed: int, task: str | None, size: int, cameras: tuple[str, ...]):
+        """-> future of ((V, H, W, 3) uint8 images, 15-value state)."""
+        return self._pool.submit(self._scene, seed, task, size, cameras)
+
+    def execute(self, seed: int, task: str | None, size: int, cameras: tuple[str, ...], actions):
+        """-> future of ((T+1, V, H, W, 3) frames, s0, sT): the scene, then each action stepped."""
+        return self._pool.submit(self._execute, seed, task, size, cameras, actions)
+
+    def close(self) -> None:
+        def shut():
+            for env in self._envs.values():
+                env.close()
+            self._envs.clear()
+
+        self._pool.submit(shut).result(30)
+        self._pool.shutdown()
+
+
+def demo_scene_spec(settings) -> tuple[int, tuple[str, ...]]:
+    """(image size, cameras) of the scene the plan models see: the dynamics checkpoint's, else collection's."""
+    from lorel.data.collect import CollectConfig
+
+    default = (CollectConfig.image_size, tuple(CollectConfig.cameras))
+    if not settings.dynamics_checkpoint:
+        return default
+    from lorel.core.checkpoint import CheckpointError, find_checkpoint, read_config
+
+    try:
+        cfg = read_config(find_checkpoint(settings.dynamics_checkpoint), "dynamics")
+    except CheckpointError:
+        return default  # the plan endpoint reports the broken checkpoint; the scene still renders
+    cams = tuple(cfg.get("cameras") or default[1])
+    return int((cfg.get("model") or {}).get("image_size") or default[0]), cams
