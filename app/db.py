@@ -15,6 +15,7 @@ import hashlib
 import hmac
 import os
 import secrets
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -60,7 +61,37 @@ def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20, synchr
                                  else "BEGIN")
 
         return engine
-    return create_engine(url, pool_pre_ping=True, pool_size=pool_size, max_overflow=max_overflow)
+    engine = create_engine(url, pool_size=pool_size, max_overflow=max_overflow)
+    _ping_when_idle(engine)
+    return engine
+
+
+# A pooled connection idle longer than this is tested before use. SQLAlchemy's pool_pre_ping tests every checkout,
+# a round trip per request that was a tenth of PostgreSQL's work per label (benchmarks/load_service.py --profile).
+# Under load connections are never idle that long; a connection that died while in use (the server restarted
+# under load) raises a disconnect error instead, which answers that request 503 and makes SQLAlchemy drop every
+# connection of the pool, so the service recovers without a restart either way.
+PING_AFTER_IDLE_S = 2.0
+
+
+def _ping_when_idle(engine: Engine) -> None:
+    from sqlalchemy import exc
+
+    @event.listens_for(engine, "checkin")
+    def _checkin(_dbapi_conn, record):
+        record.info["lorel_idle_since"] = time.monotonic()
+
+    @event.listens_for(engine, "checkout")
+    def _checkout(dbapi_conn, record, _proxy):
+        since = record.info.get("lorel_idle_since")
+        if since is None or time.monotonic() - since < PING_AFTER_IDLE_S:
+            return
+        try:
+            with dbapi_conn.cursor() as cur:
+                cur.execute("SELECT 1")
+            dbapi_conn.rollback()
+        except Exception as e:  # noqa: BLE001 - any failure: this connection is gone; the pool makes a new one
+            raise exc.DisconnectionError(f"pooled connection is dead: {e}") from e
 
 
 class Store:
@@ -73,6 +104,9 @@ class Store:
         self.is_sqlite = self.engine.dialect.name == "sqlite"
         self.read = sessionmaker(self.engine, expire_on_commit=False)
         self.write = sessionmaker(self.engine.execution_options(lorel_write=True), expire_on_commit=False)
+        # One-statement reads on PostgreSQL skip BEGIN and ROLLBACK (two round trips). Not on SQLite: its driver
+        # would be put back to its own implicit transactions afterwards, which app.db's BEGIN IMMEDIATE rules out.
+        self._quick = self.engine if self.is_sqlite else self.engine.execution_options(isolation_level="AUTOCOMMIT")
 
     @contextmanager
     def writing(self):
@@ -84,6 +118,10 @@ class Store:
     def reading(self):
         with self.read() as s:
             yield s
+
+    def quick_read(self):
+        """A connection for one read statement (its result is consistent on its own; no transaction around it)."""
+        return self._quick.connect()
 
     def dispose(self):
         self.engine.dispose()

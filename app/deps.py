@@ -39,16 +39,37 @@ class Caller:
         return self.user.role == "admin"
 
 
-def get_caller(store: StoreDep, cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Caller:
+SIGN_IN_FIRST = "sign in first: send 'Authorization: Bearer <token>' (open your sign-in link)"
+BAD_TOKEN = "unknown, expired or revoked token; ask for a new sign-in link"
+
+
+def unauthorized(message: str = BAD_TOKEN) -> HTTPException:
+    return HTTPException(401, message, headers={"WWW-Authenticate": "Bearer"})
+
+
+async def get_token(cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> str:
+    """The bearer token as sent, not yet checked: the annotators' hot routes check it inside their own transaction
+    (authenticate), which saves a connection and a round trip per call."""
     if cred is None or not cred.credentials:
-        raise HTTPException(401, "sign in first: send 'Authorization: Bearer <token>' (open your sign-in link)",
-                            headers={"WWW-Authenticate": "Bearer"})
-    with store.engine.connect() as conn:  # a bare connection: this runs on every call, a session costs more
-        found = user_for_token(conn, cred.credentials)
+        raise unauthorized(SIGN_IN_FIRST)
+    return cred.credentials
+
+
+TokenDep = Annotated[str, Depends(get_token)]
+
+
+def authenticate(s, token: str, *, lock: bool = False) -> Caller:
+    """The caller of `token`, looked up in the session or connection `s`; 401 if it does not sign in. ``lock``
+    locks the user's row too (the queue's first lock: app.queue)."""
+    found = user_for_token(s, token, lock=lock)
     if found is None:
-        raise HTTPException(401, "unknown, expired or revoked token; ask for a new sign-in link",
-                            headers={"WWW-Authenticate": "Bearer"})
+        raise unauthorized()
     return Caller(*found)
+
+
+def get_caller(store: StoreDep, token: TokenDep) -> Caller:
+    with store.quick_read() as conn:  # a bare connection: this runs on every call, a session costs more
+        return authenticate(conn, token)
 
 
 async def get_admin(caller: Annotated[Caller, Depends(get_caller)]) -> Caller:

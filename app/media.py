@@ -10,6 +10,8 @@ episode file's content hash, so a sheet is made once and then served as a static
 from __future__ import annotations
 
 import io
+import threading
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -76,3 +78,45 @@ def ensure_sheet(cache_dir: Path, content_hash: str, mcap_path: str) -> Path:
     if actual != content_hash:
         raise EpisodeChangedError(mcap_path, content_hash, actual)
     return write_sheet(cache_dir, content_hash, ep)
+
+
+class SheetMemory:
+    """The most recently served sheets' bytes, up to max_bytes in all. A sheet is immutable under its content hash,
+    so the bytes never go stale; keeping them saves the file's stat, open and reads (thread-pool hand-offs each in
+    a file response) on the request that every label makes."""
+
+    def __init__(self, max_bytes: int = 64 << 20):
+        self.max_bytes, self.size = max_bytes, 0
+        self._items: OrderedDict[str, bytes] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: str) -> bytes | None:
+        with self._lock:
+            data = self._items.get(key)
+            if data is not None:
+                self._items.move_to_end(key)
+            return data
+
+    def put(self, key: str, data: bytes) -> None:
+        if len(data) > self.max_bytes:
+            return
+        with self._lock:
+            old = self._items.pop(key, None)
+            self.size += len(data) - (len(old) if old is not None else 0)
+            self._items[key] = data
+            while self.size > self.max_bytes:
+                _, gone = self._items.popitem(last=False)
+                self.size -= len(gone)
+
+
+SHEETS = SheetMemory()
+
+
+def sheet_bytes(cache_dir: Path, content_hash: str, mcap_path: str, memory: SheetMemory = SHEETS) -> bytes:
+    """The sheet's PNG bytes: from memory, else from the disk cache (made first if need be: ensure_sheet)."""
+    key = str(cache_path(cache_dir, content_hash))  # per cache folder: two services in one process stay apart
+    data = memory.get(key)
+    if data is None:
+        data = Path(ensure_sheet(cache_dir, content_hash, mcap_path)).read_bytes()
+        memory.put(key, data)
+    return data

@@ -28,7 +28,8 @@ import functools
 import unicodedata
 from dataclasses import dataclass
 
-from sqlalchemy import bindparam, exists, func, select
+from sqlalchemy import and_, bindparam, exists, func, insert, select, update
+from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
 from .models import Annotation, Annotator, Assignment, Dataset, Episode, Review, Study, UTCDateTime, utcnow
@@ -59,9 +60,20 @@ class Invalid(QueueError):
 
 
 @dataclass
+class Lease:
+    """An assignment row as the queue hands it out (the annotator's lease on one episode)."""
+
+    id: int
+    episode_id: int
+    annotator_id: int
+    leased_at: dt.datetime
+    lease_expires_at: dt.datetime
+
+
+@dataclass
 class Task:
-    assignment: Assignment
-    episode: Episode
+    assignment: Lease
+    episode: object  # a row of EPISODE_COLUMNS (fields as attributes: id, key, cameras, ...)
     resumed: bool  # an unexpired lease the annotator already held (page reload, second tab)
 
 
@@ -72,6 +84,13 @@ _ME, _NOW, _TARGET = bindparam("me"), bindparam("now", type_=UTCDateTime()), bin
 # Counts and locks that load no object use table columns (plain Core): the ORM's per-statement work was most of
 # their cost (benchmarks/load_service.py --capacity). Statements that load rows to change keep the ORM.
 _Ep, _As, _An, _Ds = Episode.__table__.c, Assignment.__table__.c, Annotation.__table__.c, Dataset.__table__.c
+
+_As_t, _Ep_t, _An_t = Assignment.__table__, Episode.__table__, Annotation.__table__
+# What the API shows of an episode (app.routes.common.episode_out) and what the queue decides on.
+EPISODE_COLUMNS = (_Ep.id, _Ep.dataset_id, _Ep.key, _Ep.cameras, _Ep.num_frames, _Ep.num_steps, _Ep.frame_width,
+                   _Ep.frame_height, _Ep.fps, _Ep.meta, _Ep.human_labels)
+_LEASE_COLUMNS = (_As.id.label("lease_id"), _As.leased_at.label("lease_leased_at"),
+                  _As.lease_expires_at.label("lease_expires_at"))
 
 _LOCK_ANNOTATOR = select(Annotator.__table__.c.id).where(Annotator.__table__.c.id == bindparam("me")).with_for_update()
 _LOCK_EPISODE = (select(Episode).where(Episode.id == bindparam("ep")).with_for_update()
@@ -89,8 +108,6 @@ _LABELLED_BY_ME = exists().where(_An.episode_id == _Ep.id, _An.annotator_id == _
 _LIVE_OTHERS = select(_live_leases_of_others(bindparam("ep")))
 _LIVE_ALL = select(func.count(_As.id)).where(_As.episode_id == bindparam("ep"), _As.state == "leased",
                                              _As.lease_expires_at > _NOW)
-_MY_ROW = select(Assignment).where(Assignment.episode_id == bindparam("ep"), Assignment.annotator_id == _ME)
-_MY_ANNOTATION = select(Annotation).where(Annotation.episode_id == bindparam("ep"), Annotation.annotator_id == _ME)
 _NEEDS_LABELS = (_Ds.open_for_labelling.is_(True), _Ep.human_labels < _TARGET, ~_LABELLED_BY_ME)
 
 
@@ -104,17 +121,18 @@ _DONE_IN_STUDY = (select(func.count(_An.id)).select_from(Annotation.__table__.jo
 @functools.cache
 def _statements(by_dataset: bool) -> dict:
     in_ds = (_Ep.dataset_id == bindparam("ds"),) if by_dataset else ()
-    live = (select(Assignment).join(Episode, Episode.id == Assignment.episode_id)
-            .where(Assignment.annotator_id == _ME, Assignment.state == "leased", Assignment.lease_expires_at > _NOW,
-                   *in_ds).order_by(Assignment.id).limit(1))
+    # The live lease with its episode's fields, in one statement.
+    live = (select(*_LEASE_COLUMNS, *EPISODE_COLUMNS).select_from(_As_t.join(_Ep_t, _Ep.id == _As.episode_id))
+            .where(_As.annotator_id == _ME, _As.state == "leased", _As.lease_expires_at > _NOW, *in_ds)
+            .order_by(_As.id).limit(1))
     # Finish episodes that already have labels first, so complete pairs appear early; among equals the newest.
     # That order is an index read backwards (app.models), so the search stops at the first episode that fits
     # rather than testing and sorting every one (21 ms a call at 4,800 episodes on PostgreSQL, 2 ms now).
-    candidate = (select(Episode).join(Dataset, Dataset.id == Episode.dataset_id)
-                 .where(*_NEEDS_LABELS, Episode.human_labels + _live_leases_of_others(Episode.id) < _TARGET,
-                        Episode.id.not_in(bindparam("tried", expanding=True)), *in_ds)
-                 .order_by(Episode.human_labels.desc(), Episode.id.desc()).limit(1)
-                 .with_for_update(of=Episode, skip_locked=True).execution_options(populate_existing=True))
+    candidate = (select(*EPISODE_COLUMNS).select_from(_Ep_t.join(Dataset.__table__, _Ds.id == _Ep.dataset_id))
+                 .where(*_NEEDS_LABELS, _Ep.human_labels + _live_leases_of_others(_Ep.id) < _TARGET,
+                        _Ep.id.not_in(bindparam("tried", expanding=True)), *in_ds)
+                 .order_by(_Ep.human_labels.desc(), _Ep.id.desc()).limit(1)
+                 .with_for_update(of=_Ep_t, skip_locked=True))
     # Progress ignores leases: "episodes that still need labels and that you have not labelled", counted as
     # (episodes that need labels) - (my labels on them): exact, since one annotator labels an episode once, and
     # without the per-episode NOT EXISTS that made the count cost as much as the rest of a label.
@@ -130,8 +148,38 @@ def _statements(by_dataset: bool) -> dict:
     return {"live": live, "candidate": candidate, "progress": progress, "progress_in_study": progress_in_study}
 
 
+_EXPIRES = bindparam("expires", type_=UTCDateTime())
+
+
+@functools.cache
+def _lease_upsert(dialect: str):
+    """Lease an episode in one statement: a new assignment row, or this annotator's old row of it (an expired
+    lease) taken again; none comes back when that row is submitted (its label was deleted by hand: never again)."""
+    ins = (postgresql.insert if dialect == "postgresql" else sqlite.insert)(_As_t).values(
+        episode_id=bindparam("ep"), annotator_id=_ME, state="leased", leased_at=_NOW, lease_expires_at=_EXPIRES,
+        study_id=bindparam("study"), external_assignment_id=bindparam("ext"))
+    again = {"state": "leased", "leased_at": ins.excluded.leased_at, "lease_expires_at": ins.excluded.lease_expires_at,
+             "submitted_at": None, "study_id": ins.excluded.study_id,
+             "external_assignment_id": ins.excluded.external_assignment_id}
+    return (ins.on_conflict_do_update(index_elements=[_As.episode_id, _As.annotator_id], set_=again,
+                                      where=_As.state != "submitted").returning(_As.id))
+
+
+# Submit reads the assignment (only the caller's), locks its episode and finds the caller's label of it, if any,
+# in one statement; then three writes. (The ORM's get, lock, query and flush took twice as many round trips.)
+_SUBMIT_ROW = (select(_As.state, _As.episode_id, _As.leased_at, _As.lease_expires_at, _Ep.human_labels,
+                      _An.id.label("ann_id"), _An.text, _An.did_nothing, _An.cant_tell, _An.source, _An.created_at)
+               .select_from(_As_t.join(_Ep_t, _Ep.id == _As.episode_id)
+                            .outerjoin(_An_t, and_(_An.episode_id == _As.episode_id, _An.annotator_id == _ME)))
+               .where(_As.id == bindparam("aid"), _As.annotator_id == _ME)
+               .with_for_update(of=_Ep_t))
+_INSERT_ANNOTATION = insert(_An_t).returning(_An.id)
+_SUBMITTED = update(_As_t).where(_As.id == bindparam("aid")).values(state="submitted", submitted_at=_NOW)
+_ONE_MORE_LABEL = update(_Ep_t).where(_Ep.id == bindparam("ep")).values(human_labels=_Ep.human_labels + 1)
+
+
 def _lock_annotator(s: Session, annotator_id: int) -> None:
-    s.execute(_LOCK_ANNOTATOR, {"me": annotator_id})
+    s.connection().execute(_LOCK_ANNOTATOR, {"me": annotator_id})
 
 
 def _lock_episode(s: Session, episode_id: int) -> Episode | None:
@@ -140,43 +188,43 @@ def _lock_episode(s: Session, episode_id: int) -> Episode | None:
 
 def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: float,
               dataset_id: int | None = None, study: Study | None = None,
-              external_assignment_id: str | None = None, now: dt.datetime | None = None) -> Task | None:
-    """The annotator's live lease if any, else a new lease on an episode that still needs labels; None if none."""
+              external_assignment_id: str | None = None, now: dt.datetime | None = None,
+              locked: bool = False) -> Task | None:
+    """The annotator's live lease if any, else a new lease on an episode that still needs labels; None if none.
+
+    ``locked``: the caller has already locked the annotator's row in this transaction (app.deps.authenticate)."""
     fixed = now
     me = annotator.id
     st = _statements(dataset_id is not None)
-    _lock_annotator(s, me)
+    conn = s.connection()  # Core statements on the session's connection: the ORM's per-statement work is skipped
+    if not locked:
+        _lock_annotator(s, me)
     now = fixed or utcnow()  # read the clock after each lock wait, so lease checks follow the lock order
     params = {"me": me, "now": now, "target": target, "ds": dataset_id}
-    a = s.scalar(st["live"], params)
-    if a is not None:
-        return Task(a, s.get(Episode, a.episode_id), resumed=True)
+    row = conn.execute(st["live"], params).first()
+    if row is not None:
+        return Task(Lease(row.lease_id, row.id, me, row.lease_leased_at, row.lease_expires_at), row, resumed=True)
 
+    upsert = _lease_upsert(conn.dialect.name)
     tried: list[int] = []
     while True:
-        ep = s.scalar(st["candidate"], {**params, "tried": tried})
+        ep = conn.execute(st["candidate"], {**params, "tried": tried}).first()
         if ep is None:
             return None
         # The search ran on the statement's snapshot; recount now that the row is ours.
         now = fixed or utcnow()
-        taken = ep.human_labels + s.scalar(_LIVE_OTHERS, {"ep": ep.id, "me": me, "now": now})
+        taken = ep.human_labels + conn.execute(_LIVE_OTHERS, {"ep": ep.id, "me": me, "now": now}).scalar_one()
         if taken >= target:
             tried.append(ep.id)
             continue
-        a = s.scalar(_MY_ROW, {"ep": ep.id, "me": me})
         expires = now + dt.timedelta(seconds=lease_seconds)
-        if a is None:
-            a = Assignment(episode_id=ep.id, annotator_id=me, state="leased", leased_at=now, lease_expires_at=expires)
-            s.add(a)
-        elif a.state == "submitted":  # its annotation was deleted by hand; do not hand it out again
+        lease_id = conn.execute(upsert, {"ep": ep.id, "me": me, "now": now, "expires": expires,
+                                         "study": study.id if study is not None else None,
+                                         "ext": external_assignment_id}).scalar()
+        if lease_id is None:  # its annotation was deleted by hand; do not hand it out again
             tried.append(ep.id)
             continue
-        else:
-            a.state, a.leased_at, a.lease_expires_at, a.submitted_at = "leased", now, expires, None
-        a.study_id = study.id if study is not None else None
-        a.external_assignment_id = external_assignment_id
-        s.flush()
-        return Task(a, ep, resumed=False)
+        return Task(Lease(lease_id, ep.id, me, now, expires), ep, resumed=False)
 
 
 def validate_label(text: str, did_nothing: bool, cant_tell: bool, max_chars: int) -> str:
@@ -195,40 +243,45 @@ def validate_label(text: str, did_nothing: bool, cant_tell: bool, max_chars: int
 
 def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, did_nothing: bool = False,
            cant_tell: bool = False, target: int, max_chars: int,
-           now: dt.datetime | None = None) -> tuple[Annotation, bool]:
-    """Store the label of an assignment. Returns (annotation, created); a repeated identical submit is a no-op."""
+           now: dt.datetime | None = None, locked: bool = False) -> tuple[Annotation, bool]:
+    """Store the label of an assignment. Returns (annotation, created); a repeated identical submit is a no-op.
+
+    ``locked``: the caller has already locked the annotator's row in this transaction (app.deps.authenticate).
+    The annotation comes back detached (in no session)."""
     text = validate_label(text, did_nothing, cant_tell, max_chars)
     me = annotator.id
-    _lock_annotator(s, me)
-    a = s.get(Assignment, assignment_id, populate_existing=True)
-    if a is None or a.annotator_id != me:  # someone else's looks like a missing one: ids reveal nothing
+    conn = s.connection()
+    if not locked:
+        _lock_annotator(s, me)
+    row = conn.execute(_SUBMIT_ROW, {"aid": assignment_id, "me": me}).first()
+    if row is None:  # someone else's looks like a missing one: ids reveal nothing
         raise NotFound(f"no assignment {assignment_id} for you")
-    ep = _lock_episode(s, a.episode_id)
+    ep = row.episode_id
     # The clock is read once both locks are held: whoever held the episode before us has committed, so
     # "my lease is still live" and "others took my slot" cannot both be true.
     now = now or utcnow()
-    existing = s.scalar(_MY_ANNOTATION, {"ep": ep.id, "me": me})
-    if existing is not None:
-        if (existing.text, existing.did_nothing, existing.cant_tell) == (text, did_nothing, cant_tell):
-            return existing, False
-        raise Conflict(f"episode {ep.id} was already labelled by you; a label cannot be changed")
-    if a.state != "leased":
-        raise Conflict(f"assignment {assignment_id} is {a.state}; take the next episode")
-    if a.lease_expires_at <= now:
-        others = s.scalar(_LIVE_OTHERS, {"ep": ep.id, "me": me, "now": now})
-        if ep.human_labels + others >= target:
-            raise Conflict(f"your lease on episode {ep.id} expired and others took its place; "
+    if row.ann_id is not None:
+        if (row.text, row.did_nothing, row.cant_tell) == (text, did_nothing, cant_tell):
+            return Annotation(id=row.ann_id, episode_id=ep, annotator_id=me, text=row.text,
+                              did_nothing=row.did_nothing, cant_tell=row.cant_tell, source=row.source,
+                              created_at=row.created_at), False
+        raise Conflict(f"episode {ep} was already labelled by you; a label cannot be changed")
+    if row.state != "leased":
+        raise Conflict(f"assignment {assignment_id} is {row.state}; take the next episode")
+    if row.lease_expires_at <= now:
+        others = conn.execute(_LIVE_OTHERS, {"ep": ep, "me": me, "now": now}).scalar_one()
+        if row.human_labels + others >= target:
+            raise Conflict(f"your lease on episode {ep} expired and others took its place; "
                            f"please take the next episode")
-    if ep.human_labels >= target:
-        raise Conflict(f"episode {ep.id} already has its {target} labels")
-    ann = Annotation(episode_id=ep.id, annotator_id=me, assignment_id=a.id, text=text, did_nothing=did_nothing,
-                     cant_tell=cant_tell, source="human",
-                     time_spent_ms=max(0, int((now - a.leased_at).total_seconds() * 1000)), created_at=now)
-    s.add(ann)
-    a.state, a.submitted_at = "submitted", now
-    ep.human_labels += 1
-    s.flush()
-    return ann, True
+    if row.human_labels >= target:
+        raise Conflict(f"episode {ep} already has its {target} labels")
+    fields = dict(episode_id=ep, annotator_id=me, assignment_id=assignment_id, text=text, did_nothing=did_nothing,
+                  cant_tell=cant_tell, source="human",
+                  time_spent_ms=max(0, int((now - row.leased_at).total_seconds() * 1000)), created_at=now)
+    ann_id = conn.execute(_INSERT_ANNOTATION, fields).scalar_one()
+    conn.execute(_SUBMITTED, {"aid": assignment_id, "now": now})
+    conn.execute(_ONE_MORE_LABEL, {"ep": ep})
+    return Annotation(id=ann_id, **fields), True
 
 
 @dataclass
@@ -301,7 +354,8 @@ def progress(s: Session, annotator: Annotator, *, target: int, dataset_id: int |
              study: Study | None = None) -> Progress:
     st = _statements(dataset_id is not None)
     params = {"me": annotator.id, "target": target, "ds": dataset_id, "study": study.id if study else None}
-    done, available = s.execute(st["progress_in_study" if study is not None else "progress"], params).one()
+    done, available = s.connection().execute(st["progress_in_study" if study is not None else "progress"],
+                                             params).one()
     goal = study.episodes_per_worker if study is not None else None
     code = study.completion_code if study is not None and done >= goal else None
     return Progress(done=done, goal=goal, available=available, completion_code=code)

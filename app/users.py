@@ -78,28 +78,31 @@ def get_user(s: Session, name: str) -> Annotator | None:
 
 
 _A, _T, _S = Annotator.__table__.c, Token.__table__.c, Study.__table__.c
-# One Core statement, compiled once: the token's row, its user and its study. This runs on every API call, and
-# ORM loading of three objects cost several times the query (benchmarks/load_service.py --capacity).
-_TOKEN_LOOKUP = (select(_A.id, _A.name, _A.role, _A.platform, _A.external_worker_id, _A.active, _T.revoked_at,
-                        _T.expires_at, _S.id, _S.name, _S.platform, _S.dataset_id, _S.episodes_per_worker,
-                        _S.completion_code, _S.active)
-                 .select_from(Token.__table__.join(Annotator.__table__, _A.id == _T.annotator_id)
-                              .outerjoin(Study.__table__, _S.id == _T.study_id))
-                 .where(_T.token_hash == bindparam("h")))
+# The token's row, its user and its study, in plain Core: this runs on every API call, and ORM loading of three
+# objects cost several times the query (benchmarks/load_service.py --capacity). Routes on the annotators' hot path
+# extend these columns with their own (app.deps.authenticate, app.routes.episodes) so that signing in costs no
+# round trip of its own.
+TOKEN_COLUMNS = (_A.id, _A.name, _A.role, _A.platform, _A.external_worker_id, _A.active, _T.revoked_at, _T.expires_at,
+                 _S.id, _S.name, _S.platform, _S.dataset_id, _S.episodes_per_worker, _S.completion_code, _S.active)
+TOKEN_JOIN = (Token.__table__.join(Annotator.__table__, _A.id == _T.annotator_id)
+              .outerjoin(Study.__table__, _S.id == _T.study_id))
+TOKEN_HASH = bindparam("h")
+_TOKEN_LOOKUP = select(*TOKEN_COLUMNS).select_from(TOKEN_JOIN).where(_T.token_hash == TOKEN_HASH)
+# The same, locking the user's row (PostgreSQL FOR UPDATE; SQLite's write transaction already excludes others):
+# the queue serialises each annotator's operations on that row, so a write route signs in and takes its first lock
+# in one statement.
+_TOKEN_LOOKUP_LOCKED = _TOKEN_LOOKUP.with_for_update(of=Annotator.__table__)
 
 
-def user_for_token(s: Session | Connection, token: str,
-                   now: dt.datetime | None = None) -> tuple[Annotator, Study | None] | None:
-    """The token's user and, for a crowd session, its study; None for an unknown, expired or revoked token.
+def token_ok(token: str) -> bool:
+    return bool(token) and len(token) <= 200
 
-    The user and study come back detached (not in the session): callers read their fields and pass ids on."""
-    if not token or len(token) > 200:
-        return None
-    row = s.execute(_TOKEN_LOOKUP, {"h": hash_token(token)}).first()
-    if row is None:
-        return None
+
+def caller_from_row(row, now: dt.datetime | None = None) -> tuple[Annotator, Study | None] | None:
+    """The user and study of a row that starts with TOKEN_COLUMNS; None if the token is revoked or expired, or its
+    user or study is inactive. Both come back detached (in no session): callers read fields and pass ids on."""
     (aid, name, role, platform, ext, active, revoked, expires, sid, sname, splatform, sds, sper, scode,
-     sactive) = row
+     sactive) = row[:len(TOKEN_COLUMNS)]
     if revoked is not None or not active:
         return None
     if expires is not None and expires <= (now or utcnow()):
@@ -110,6 +113,16 @@ def user_for_token(s: Session | Connection, token: str,
     study = None if sid is None else Study(id=sid, name=sname, platform=splatform, dataset_id=sds,
                                            episodes_per_worker=sper, completion_code=scode, active=sactive)
     return a, study
+
+
+def user_for_token(s: Session | Connection, token: str, now: dt.datetime | None = None, *,
+                   lock: bool = False) -> tuple[Annotator, Study | None] | None:
+    """The token's user and, for a crowd session, its study; None for an unknown, expired or revoked token.
+    ``lock`` also locks the user's row for the rest of the transaction (see _TOKEN_LOOKUP_LOCKED)."""
+    if not token_ok(token):
+        return None
+    row = s.execute(_TOKEN_LOOKUP_LOCKED if lock else _TOKEN_LOOKUP, {"h": hash_token(token)}).first()
+    return None if row is None else caller_from_row(row, now)
 
 
 def procedural_annotator(s: Session) -> Annotator:

@@ -305,7 +305,7 @@ def run_capacity(name: str, url: str, args, episodes: Path, work: Path, database
     levels = sorted(args.capacity)
     data_dir, tokens = setup_backend(name, url, args, episodes, work, max(levels))
     port = free_port()
-    proc = start_server(url, data_dir, port, args.workers)
+    proc = start_server(url, data_dir, port, args.workers, args.profile and f"{args.profile}-{name}.txt")
     base = f"http://127.0.0.1:{port}"
 
     def pids(service: bool = False):
@@ -359,13 +359,17 @@ def report_capacity(results: dict[str, list[dict]], args) -> None:
                   + f"): {min(cpu):.1f}-{max(cpu):.1f} ms (goal <= 10 ms)")
 
 
-def start_server(url: str, data_dir: Path, port: int, workers: int) -> subprocess.Popen:
+def start_server(url: str, data_dir: Path, port: int, workers: int, profile: str | None = None) -> subprocess.Popen:
     import httpx
 
     env = {**os.environ, "LOREL_DATABASE_URL": url, "LOREL_DATA_DIR": str(data_dir), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([str(Path(sys.executable).with_name("lorel")), "serve", "--no-upgrade", "--host",
+    # --profile: the service runs under py-spy (sampling, every thread and worker), which writes collapsed stacks
+    spy = ([str(Path(sys.executable).with_name("py-spy")), "record", "--format", "raw", "--rate", "250",
+            "--subprocesses", "--nonblocking", "-o", profile, "--"] if profile else [])
+    proc = subprocess.Popen([*spy, str(Path(sys.executable).with_name("lorel")), "serve", "--no-upgrade", "--host",
                              "127.0.0.1", "--port", str(port), "--workers", str(workers), "--log-level", "warning"],
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=bool(profile))
     for _ in range(600):
         if proc.poll() is not None:
             raise RuntimeError(f"service exited: {proc.stderr.read()[-2000:]}")
@@ -379,7 +383,10 @@ def start_server(url: str, data_dir: Path, port: int, workers: int) -> subproces
 
 
 def stop_server(proc: subprocess.Popen) -> None:
-    proc.send_signal(signal.SIGINT)
+    if os.getpgid(proc.pid) == proc.pid:  # py-spy and the service in a group of their own (--profile): Ctrl-C both
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        proc.send_signal(signal.SIGINT)
     try:
         proc.wait(20)
     except subprocess.TimeoutExpired:
@@ -469,6 +476,9 @@ def main() -> int:
                         "another; reports p99 per endpoint and server CPU per label")
     p.add_argument("--think", type=float, default=10.0, help="capacity mode: seconds from frames to submit")
     p.add_argument("--p99-ms", type=float, default=100.0)
+    p.add_argument("--profile", metavar="PREFIX", help="capacity mode: run the service under py-spy and write its "
+                                                        "collapsed stacks to PREFIX-<backend>.txt (CPU figures "
+                                                        "then include the profiler's cost)")
     args = p.parse_args()
     if args.capacity:
         need = sum(args.capacity) * (args.seconds + args.think) / args.think * 1.2 / 2  # labels / 2 per episode

@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+from collections import namedtuple
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Request
-from fastapi.responses import FileResponse, Response
-from sqlalchemy import bindparam, exists, select
+from fastapi.responses import Response
+from sqlalchemy import and_, bindparam, exists, or_, select
 
 from lorel.data.episode import EpisodeFileError
 
-from ..deps import CallerDep, SettingsDep, StoreDep
-from ..media import ensure_sheet
-from ..models import Assignment, Episode
+from ..deps import Caller, SettingsDep, StoreDep, TokenDep, unauthorized
+from ..media import sheet_bytes
+from ..models import Annotator, Assignment, Episode, Token
 from ..schemas import EpisodeOut, Message
+from ..users import TOKEN_COLUMNS, TOKEN_JOIN, caller_from_row, hash_token, token_ok
 from .common import episode_out
 
 router = APIRouter(prefix="/api/episodes", tags=["episodes"])
@@ -21,42 +23,57 @@ EpisodeId = Annotated[int, Path(ge=1, le=2**31 - 1)]
 ERRORS = {401: {"model": Message}, 404: {"model": Message}}
 
 
-_E = Episode.__table__.c
-_EPISODE = select(_E.id, _E.dataset_id, _E.key, _E.path, _E.cameras, _E.num_frames, _E.num_steps, _E.frame_width,
-                  _E.frame_height, _E.fps, _E.content_hash, _E.meta).where(_E.id == bindparam("ep"))
-# Annotators only see episodes they were given: one statement, compiled once (frames are fetched per label).
-_GIVEN = _EPISODE.where(exists().where(Assignment.__table__.c.episode_id == _E.id,
-                                       Assignment.__table__.c.annotator_id == bindparam("me")))
+_E, _As, _A = Episode.__table__.c, Assignment.__table__.c, Annotator.__table__.c
+_EPISODE_COLUMNS = (_E.id, _E.dataset_id, _E.key, _E.path, _E.cameras, _E.num_frames, _E.num_steps, _E.frame_width,
+                    _E.frame_height, _E.fps, _E.content_hash, _E.meta)
+EpisodeRow = namedtuple("EpisodeRow", [c.name for c in _EPISODE_COLUMNS])
+# Who calls, and the episode if they may see it (an admin any, an annotator those they were given), in one
+# statement compiled once: frames are fetched once per label, and a sign-in of its own cost a connection and a
+# round trip more.
+_VISIBLE = (select(*TOKEN_COLUMNS, *_EPISODE_COLUMNS)
+            .select_from(TOKEN_JOIN.outerjoin(Episode.__table__, and_(
+                _E.id == bindparam("ep"),
+                or_(_A.role == "admin", exists().where(_As.episode_id == _E.id, _As.annotator_id == _A.id)))))
+            .where(Token.__table__.c.token_hash == bindparam("h")))
 
 
-def _visible(store, caller, episode_id: int):
-    """The episode's row (fields as attributes); 404 alike for an unknown id and someone else's."""
-    with store.engine.connect() as conn:
-        stmt = _EPISODE if caller.is_admin else _GIVEN
-        ep = conn.execute(stmt, {"ep": episode_id, "me": caller.user.id}).first()
-    if ep is None:
+def visible(store, token: str, episode_id: int) -> tuple[Caller, EpisodeRow]:
+    """The caller and the episode's row; 401 for a token that does not sign in, 404 alike for an unknown id and
+    someone else's."""
+    if not token_ok(token):
+        raise unauthorized()
+    with store.quick_read() as conn:
+        row = conn.execute(_VISIBLE, {"ep": episode_id, "h": hash_token(token)}).first()
+    found = None if row is None else caller_from_row(row)
+    if found is None:
+        raise unauthorized()
+    ep = row[len(TOKEN_COLUMNS):]
+    if ep[0] is None:
         raise HTTPException(404, f"no episode {episode_id} for you")
-    return ep
+    return Caller(*found), EpisodeRow(*ep)
 
 
 @router.get("/{episode_id}", response_model=EpisodeOut, responses=ERRORS)
-def get_episode(episode_id: EpisodeId, caller: CallerDep, store: StoreDep, settings: SettingsDep) -> EpisodeOut:
-    return episode_out(_visible(store, caller, episode_id), settings)
+def get_episode(episode_id: EpisodeId, token: TokenDep, store: StoreDep, settings: SettingsDep) -> EpisodeOut:
+    return episode_out(visible(store, token, episode_id)[1], settings)
 
 
-@router.get("/{episode_id}/frames.png", response_class=FileResponse,
+SHEET_CACHE = "private, max-age=86400, immutable"
+
+
+@router.get("/{episode_id}/frames.png", response_class=Response,
             responses={200: {"content": {"image/png": {}}, "description": "frame sheet"},
                        304: {"description": "not modified"}, 410: {"model": Message}, **ERRORS})
-def frames(episode_id: EpisodeId, caller: CallerDep, store: StoreDep, settings: SettingsDep, request: Request):
+def frames(episode_id: EpisodeId, token: TokenDep, store: StoreDep, settings: SettingsDep, request: Request):
     """All frames of all cameras as one PNG: row = camera (episode order), column = frame."""
-    ep = _visible(store, caller, episode_id)
+    _, ep = visible(store, token, episode_id)
     etag = f'"{ep.content_hash}"'
-    headers = {"ETag": etag, "Cache-Control": "private, max-age=86400, immutable",
+    headers = {"ETag": etag, "Cache-Control": SHEET_CACHE,
                "X-Frame-Layout": f"rows=cameras;cols=frames;tile={ep.frame_width}x{ep.frame_height}"}
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
     try:
-        path = ensure_sheet(settings.cache_dir, ep.content_hash, ep.path)
+        data = sheet_bytes(settings.cache_dir, ep.content_hash, ep.path)
     except EpisodeFileError as exc:
         raise HTTPException(410, f"episode {episode_id}: its file cannot be read ({exc.problem})") from exc
-    return FileResponse(path, media_type="image/png", headers=headers)
+    return Response(data, media_type="image/png", headers=headers)

@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Path, Response
 
 from .. import queue
-from ..deps import CallerDep, SettingsDep, StoreDep
+from ..deps import SettingsDep, StoreDep, TokenDep, authenticate
 from ..schemas import Message, NextTaskIn, NextTaskOut, SubmitIn, SubmitOut, TaskOut
 from .common import annotation_out, episode_out, progress_out
 
@@ -17,16 +17,18 @@ ERRORS = {401: {"model": Message}, 403: {"model": Message}, 404: {"model": Messa
 
 
 @router.post("/tasks/next", response_model=NextTaskOut, responses=ERRORS)
-def next_task(caller: CallerDep, store: StoreDep, settings: SettingsDep,
+def next_task(token: TokenDep, store: StoreDep, settings: SettingsDep,
               body: Annotated[NextTaskIn | None, Body()] = None) -> NextTaskOut:
     """Lease the next episode that still needs labels (or return the live lease this annotator holds)."""
     body = body or NextTaskIn()
-    study = caller.study
-    # A crowd session works on its study's dataset (all open ones when the study names none), whatever it asks.
-    dataset_id = study.dataset_id if study is not None else body.dataset_id
     target = settings.annotations_per_episode
     lease = settings.lease_seconds
     with store.writing() as s:
+        # Signing in takes the queue's first lock (the annotator's row) in the same statement (app.queue).
+        caller = authenticate(s.connection(), token, lock=True)
+        study = caller.study
+        # A crowd session works on its study's dataset (all open ones when the study names none), whatever it asks.
+        dataset_id = study.dataset_id if study is not None else body.dataset_id
         prog = queue.progress(s, caller.user, target=target, dataset_id=dataset_id, study=study)
         if prog.goal is not None and prog.done >= prog.goal:
             return NextTaskOut(task=None, progress=progress_out(prog),
@@ -36,7 +38,7 @@ def next_task(caller: CallerDep, store: StoreDep, settings: SettingsDep,
             lease = min(lease, settings.crowd_first_lease_seconds)
         task = queue.next_task(s, caller.user, target=target, lease_seconds=lease,
                                dataset_id=dataset_id, study=study,
-                               external_assignment_id=body.external_assignment_id)
+                               external_assignment_id=body.external_assignment_id, locked=True)
         if task is None:
             return NextTaskOut(task=None, progress=progress_out(prog),
                                message="No episodes need labels right now. Thank you!")
@@ -50,14 +52,15 @@ def next_task(caller: CallerDep, store: StoreDep, settings: SettingsDep,
 @router.post("/assignments/{assignment_id}/submit", response_model=SubmitOut, status_code=201,
              responses={200: {"model": SubmitOut, "description": "an identical earlier submit (nothing stored)"},
                         **ERRORS})
-def submit(assignment_id: Annotated[int, Path(ge=1, le=2**31 - 1)], body: SubmitIn, caller: CallerDep,
+def submit(assignment_id: Annotated[int, Path(ge=1, le=2**31 - 1)], body: SubmitIn, token: TokenDep,
            store: StoreDep, settings: SettingsDep, response: Response) -> SubmitOut:
     """Store the label of a leased episode. Repeating the same submit (retry, double click) stores nothing new."""
     target = settings.annotations_per_episode
     with store.writing() as s:
+        caller = authenticate(s.connection(), token, lock=True)
         ann, created = queue.submit(s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing,
                                     cant_tell=body.cant_tell, target=target,
-                                    max_chars=settings.max_instruction_chars)
+                                    max_chars=settings.max_instruction_chars, locked=True)
         study = caller.study
         prog = queue.progress(s, caller.user, target=target,
                               dataset_id=study.dataset_id if study is not None else None, study=study)

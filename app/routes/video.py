@@ -16,9 +16,9 @@ from fastapi.responses import FileResponse, Response
 from lorel.data.episode import EpisodeFileError, EpisodeReader
 from lorel.data.video import episode_video
 
-from ..deps import CallerDep, SettingsDep, StoreDep
+from ..deps import SettingsDep, StoreDep, TokenDep
 from ..schemas import Message
-from .episodes import ERRORS, EpisodeId, _visible
+from .episodes import ERRORS, EpisodeId, visible
 
 router = APIRouter(prefix="/api/episodes", tags=["episodes"])
 CACHE = "private, max-age=86400, immutable"
@@ -29,9 +29,9 @@ MEDIA = {"jpeg": "image/jpeg", "png": "image/png"}
             responses={200: {"content": {"image/jpeg": {}, "image/png": {}}, "description": "one recorded image"},
                        304: {"description": "not modified"}, 410: {"model": Message}, **ERRORS})
 def source_frame(episode_id: EpisodeId, camera: Annotated[str, Path(max_length=40)],
-                 frame: Annotated[int, Path(ge=0, le=100_000)], caller: CallerDep, store: StoreDep, request: Request):
+                 frame: Annotated[int, Path(ge=0, le=100_000)], token: TokenDep, store: StoreDep, request: Request):
     """Frame ``frame`` of ``camera`` as it was recorded (robot logs keep it; see EpisodeOut.source_resolution)."""
-    ep = _visible(store, caller, episode_id)
+    _, ep = visible(store, token, episode_id)
     if camera not in (ep.meta or {}).get("source_resolution", {}):
         raise HTTPException(404, f"episode {episode_id} kept no source images for camera {camera!r}")
     if frame >= ep.num_frames:
@@ -51,12 +51,12 @@ def source_frame(episode_id: EpisodeId, camera: Annotated[str, Path(max_length=4
 @router.get("/{episode_id}/video", response_class=FileResponse,
             responses={200: {"content": {"video/webm": {}}, "description": "VP9 WebM, cameras tiled"},
                        410: {"model": Message}, **ERRORS})
-def video(episode_id: EpisodeId, caller: CallerDep, store: StoreDep, settings: SettingsDep,
+def video(episode_id: EpisodeId, token: TokenDep, store: StoreDep, settings: SettingsDep,
           camera: Annotated[list[str] | None, Query(max_length=16, description="cameras (default: all)")] = None,
           resolution: Annotated[Literal["source", "model"], Query(description="source where the episode kept "
                                                                                "it, else model")] = "source",
           fps: Annotated[float | None, Query(gt=0, le=120, description="default: the player's 1x rate")] = None):
-    ep = _visible(store, caller, episode_id)
+    _, ep = visible(store, token, episode_id)
     cams = camera or list(ep.cameras)
     unknown = [c for c in cams if c not in ep.cameras]
     if unknown:
