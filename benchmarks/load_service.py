@@ -45,7 +45,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def prepare(url: str, data_dir: Path, episodes: Path, datasets: int, annotators: int) -> list[str]:
+def prepare(url: str, data_dir: Path, episodes: Path, datasets: int, annotators: int,
+            revision: str = "head") -> list[str]:
     from sqlalchemy import insert, select
 
     from app.db import Store, upgrade
@@ -54,7 +55,7 @@ def prepare(url: str, data_dir: Path, episodes: Path, datasets: int, annotators:
     from app.settings import Settings
     from app.users import add_user
 
-    upgrade(url)
+    upgrade(url, revision)
     store = Store(Settings(database_url=url, data_dir=data_dir, episodes_root=episodes))  # the cache is the root
     try:
         first = ingest_folder(store, episodes, dataset="bench000", progress=False)
@@ -301,11 +302,12 @@ async def capacity_step(base: str, tokens: list[str], think: float, seconds: flo
             "cpu_s": meter.used(), "service_cpu_s": service.used(), "load": (load0 + os.getloadavg()[0]) / 2}
 
 
-def run_capacity(name: str, url: str, args, episodes: Path, work: Path, database: str | None) -> list[dict]:
+def run_capacity(name: str, url: str, args, episodes: Path, work: Path, database: str | None,
+                 source: Path | None = None) -> list[dict]:
     levels = sorted(args.capacity)
-    data_dir, tokens = setup_backend(name, url, args, episodes, work, max(levels))
+    data_dir, tokens = setup_backend(name, url, args, episodes, work, max(levels), source)
     port = free_port()
-    proc = start_server(url, data_dir, port, args.workers, args.profile and f"{args.profile}-{name}.txt")
+    proc = start_server(url, data_dir, port, args.workers, args.profile and f"{args.profile}-{name}.txt", source)
     base = f"http://127.0.0.1:{port}"
 
     def pids(service: bool = False):
@@ -335,12 +337,16 @@ def run_capacity(name: str, url: str, args, episodes: Path, work: Path, database
     return steps
 
 
+GOAL_ANNOTATORS, GOAL_CPU_MS = 1000, 10.0  # issue 12: on PostgreSQL; CPU per label on either store
+
+
 def report_capacity(results: dict[str, list[dict]], args) -> None:
     print(f"\ncapacity: annotators with {args.think:.0f} s think time a label, {args.seconds:.0f} s measured per "
           f"level after a {args.think:.0f} s ramp, {args.workers} service worker(s), loopback, "
           f"{os.cpu_count()} CPU cores; goal p99 < {args.p99_ms:.0f} ms for next, frames and submit\n")
-    print(f"{'backend':<11}{'annot.':>7}{'labels/s':>9}{'next p99':>9}{'frames':>8}{'submit':>8}"
+    print(f"{'backend':<18}{'annot.':>7}{'labels/s':>9}{'next p99':>9}{'frames':>8}{'submit':>8}"
           f"{'CPU ms/label':>13}{'service':>8}{'load avg':>9}  errors")
+    summary = {}
     for name, steps in results.items():
         best = 0
         for st in steps:
@@ -348,24 +354,60 @@ def report_capacity(results: dict[str, list[dict]], args) -> None:
             errs = {f"{e}:{c}": n for (e, c), n in st["codes"].items() if c not in (200, 201)}
             if ok and not errs:
                 best = max(best, st["annotators"])
-            print(f"{name:<11}{st['annotators']:>7}{st['labels'] / st['seconds']:>9.1f}"
+            print(f"{name:<18}{st['annotators']:>7}{st['labels'] / st['seconds']:>9.1f}"
                   f"{st['p99']['next']:>9.1f}{st['p99']['frames']:>8.1f}{st['p99']['submit']:>8.1f}"
                   f"{st['cpu_ms_per_label']:>13.1f}{st['service_ms_per_label']:>8.1f}{st['load']:>9.1f}  {errs or '-'}")
-        print(f"{name:<11}served with p99 < {args.p99_ms:.0f} ms: {best} simultaneous annotators (highest level "
-              f"tried that met it); integrity {steps[-1]['check'] if steps else '-'}")
         cpu = [st["cpu_ms_per_label"] for st in steps if st["labels"]]
+        summary[name] = (best, max(cpu) if cpu else float("nan"), min(cpu) if cpu else float("nan"))
+        print(f"{name:<18}served with p99 < {args.p99_ms:.0f} ms: {best} simultaneous annotators (highest level "
+              f"tried that met it); integrity {steps[-1]['check'] if steps else '-'}")
         if cpu:
-            print(f"{'':<11}server CPU per label (service" + (" + PostgreSQL" if name == "postgresql" else "")
-                  + f"): {min(cpu):.1f}-{max(cpu):.1f} ms (goal <= 10 ms)")
+            print(f"{'':<18}server CPU per label (service" + (" + PostgreSQL" if name.startswith("postgresql") else "")
+                  + f"): {min(cpu):.1f}-{max(cpu):.1f} ms")
+    print("\ngoals (issue 12); CPU per label judged by the worst level:")
+    for name, (best, worst, _) in summary.items():
+        if name.startswith("postgresql"):
+            print(f"  {name:<18} >= {GOAL_ANNOTATORS} annotators at p99 < {args.p99_ms:.0f} ms: "
+                  f"{'PASS' if best >= GOAL_ANNOTATORS else 'MISS'} ({best})")
+        print(f"  {name:<18} <= {GOAL_CPU_MS:.0f} ms server CPU per label: "
+              f"{'PASS' if worst <= GOAL_CPU_MS else 'MISS'} ({worst:.1f} ms)")
+    for name in [n for n in summary if "@" in n]:
+        now = name.split("@")[0]
+        if now in summary:
+            (b0, w0, m0), (b1, w1, m1) = summary[name], summary[now]
+            print(f"  {now}: this tree vs {name}: CPU per label x{w1 / w0:.2f} (worst level), x{m1 / m0:.2f} (best); "
+                  f"annotators served {b0} -> {b1}")
 
 
-def start_server(url: str, data_dir: Path, port: int, workers: int, profile: str | None = None) -> subprocess.Popen:
+def baseline_tree(ref: str, work: Path) -> Path:
+    """The repository at `ref` (a commit, branch or tag), unpacked under work: the service as it was there."""
+    out = work / "baseline-src"
+    out.mkdir()
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", ref], capture_output=True, check=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(out)], input=archive, check=True)
+    return out
+
+
+def source_head(source: Path) -> str:
+    """The schema revision the code in `source` needs (the baseline's server refuses any other)."""
+    from alembic.config import Config
+    from alembic.script import ScriptDirectory
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(source / "migrations"))
+    return ScriptDirectory.from_config(cfg).get_current_head()
+
+
+def start_server(url: str, data_dir: Path, port: int, workers: int, profile: str | None = None,
+                 source: Path | None = None) -> subprocess.Popen:
     import httpx
 
     env = {**os.environ, "LOREL_DATABASE_URL": url, "LOREL_DATA_DIR": str(data_dir), "OMP_NUM_THREADS": "1"}
-    # --profile: the service runs under py-spy (sampling, every thread and worker), which writes collapsed stacks
+    if source is not None:  # the baseline's packages come first on the path (same venv, same entry points)
+        env["PYTHONPATH"] = os.pathsep.join([str(source), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    # --profile: the service runs under py-spy, sampling whichever thread holds the GIL (Python CPU time, not waits)
     spy = ([str(Path(sys.executable).with_name("py-spy")), "record", "--format", "raw", "--rate", "250",
-            "--subprocesses", "--nonblocking", "-o", profile, "--"] if profile else [])
+            "--subprocesses", "--nonblocking", "--gil", "-o", profile, "--"] if profile else [])
     proc = subprocess.Popen([*spy, str(Path(sys.executable).with_name("lorel")), "serve", "--no-upgrade", "--host",
                              "127.0.0.1", "--port", str(port), "--workers", str(workers), "--log-level", "warning"],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
@@ -401,7 +443,8 @@ def pct(xs: list[float], q: float) -> float:
     return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))] * 1000
 
 
-def setup_backend(name: str, url: str, args, episodes: Path, work: Path, annotators: int) -> tuple[Path, list[str]]:
+def setup_backend(name: str, url: str, args, episodes: Path, work: Path, annotators: int,
+                  source: Path | None = None) -> tuple[Path, list[str]]:
     data_dir = work / f"data-{name}"
     data_dir.mkdir()
     # The frame-sheet cache is shared so each backend's ingest decodes the episode files once.
@@ -409,16 +452,17 @@ def setup_backend(name: str, url: str, args, episodes: Path, work: Path, annotat
     cache.mkdir(exist_ok=True)
     (data_dir / "cache").symlink_to(cache)
     t0 = time.perf_counter()
-    tokens = prepare(url, data_dir, episodes, args.datasets, annotators)
+    tokens = prepare(url, data_dir, episodes, args.datasets, annotators,
+                     "head" if source is None else source_head(source))
     print(f"[{name}] prepared {args.datasets} datasets x {len(list(episodes.glob('*.mcap')))} episodes, "
           f"{len(tokens)} annotators in {time.perf_counter() - t0:.1f}s", flush=True)
     return data_dir, tokens
 
 
-def run_backend(name: str, url: str, args, episodes: Path, work: Path) -> dict:
-    data_dir, tokens = setup_backend(name, url, args, episodes, work, args.annotators)
+def run_backend(name: str, url: str, args, episodes: Path, work: Path, source: Path | None = None) -> dict:
+    data_dir, tokens = setup_backend(name, url, args, episodes, work, args.annotators, source)
     port = free_port()
-    proc = start_server(url, data_dir, port, args.workers)
+    proc = start_server(url, data_dir, port, args.workers, source=source)
     base = f"http://127.0.0.1:{port}"
     try:
         static, static_elapsed = asyncio.run(static_baseline(base, args.annotators, min(5.0, args.seconds)))
@@ -479,6 +523,8 @@ def main() -> int:
     p.add_argument("--profile", metavar="PREFIX", help="capacity mode: run the service under py-spy and write its "
                                                         "collapsed stacks to PREFIX-<backend>.txt (CPU figures "
                                                         "then include the profiler's cost)")
+    p.add_argument("--baseline", metavar="REF", help="run each backend first with the service at this git commit "
+                                                     "(e.g. main), then with the working tree's, and compare")
     args = p.parse_args()
     if args.capacity:
         need = sum(args.capacity) * (args.seconds + args.think) / args.think * 1.2 / 2  # labels / 2 per episode
@@ -492,32 +538,38 @@ def main() -> int:
     results = {}
     with tempfile.TemporaryDirectory(prefix="lorel-load-") as tmp:
         work = Path(tmp)
-        if args.backend in ("both", "postgresql"):
-            from sqlalchemy import create_engine, text
-            from sqlalchemy.engine import make_url
+        # --baseline: the same run, first with the service as it was at that commit, then with this one.
+        variants = [(None, "")]
+        if args.baseline:
+            variants.insert(0, (baseline_tree(args.baseline, work), f"@{args.baseline}"))
+        for source, tag in variants:
+            if args.backend in ("both", "postgresql"):
+                from sqlalchemy import create_engine, text
+                from sqlalchemy.engine import make_url
 
-            base = make_url(args.postgres_url)
-            name = f"lorel_bench_{secrets.token_hex(3)}"
-            admin = create_engine(base, isolation_level="AUTOCOMMIT")
-            try:
-                with admin.connect() as c:
-                    c.execute(text(f'CREATE DATABASE "{name}"'))
-            except Exception as exc:  # noqa: BLE001
-                print(f"PostgreSQL unavailable ({type(exc).__name__}: {str(exc).splitlines()[0]}); skipping it")
-            else:
+                base = make_url(args.postgres_url)
+                name = f"lorel_bench_{secrets.token_hex(3)}"
+                admin = create_engine(base, isolation_level="AUTOCOMMIT")
                 try:
-                    pg = base.set(database=name).render_as_string(hide_password=False)
-                    results["postgresql"] = (run_capacity("postgresql", pg, args, episodes, work, name)
-                                             if args.capacity else run_backend("postgresql", pg, args, episodes,
-                                                                               work))
-                finally:
                     with admin.connect() as c:
-                        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-            admin.dispose()
-        if args.backend in ("both", "sqlite"):
-            lite = f"sqlite:///{work / 'lorel.db'}"
-            results["sqlite"] = (run_capacity("sqlite", lite, args, episodes, work, None) if args.capacity
-                                 else run_backend("sqlite", lite, args, episodes, work))
+                        c.execute(text(f'CREATE DATABASE "{name}"'))
+                except Exception as exc:  # noqa: BLE001
+                    print(f"PostgreSQL unavailable ({type(exc).__name__}: {str(exc).splitlines()[0]}); skipping it")
+                else:
+                    try:
+                        pg = base.set(database=name).render_as_string(hide_password=False)
+                        key = "postgresql" + tag
+                        results[key] = (run_capacity(key, pg, args, episodes, work, name, source)
+                                        if args.capacity else run_backend(key, pg, args, episodes, work, source))
+                    finally:
+                        with admin.connect() as c:
+                            c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+                admin.dispose()
+            if args.backend in ("both", "sqlite"):
+                key = "sqlite" + tag
+                lite = f"sqlite:///{work / f'lorel{tag}.db'}"
+                results[key] = (run_capacity(key, lite, args, episodes, work, None, source) if args.capacity
+                                else run_backend(key, lite, args, episodes, work, source))
     if args.capacity:
         report_capacity(results, args)
         checks = {n: steps[-1]["check"] for n, steps in results.items() if steps}
