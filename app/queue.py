@@ -28,11 +28,12 @@ import functools
 import unicodedata
 from dataclasses import dataclass
 
-from sqlalchemy import and_, bindparam, exists, func, insert, select, update
+from sqlalchemy import Integer, String, and_, bindparam, cast, exists, func, insert, literal, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
 from .models import Annotation, Annotator, Assignment, Dataset, Episode, Review, Study, UTCDateTime, utcnow
+from .textnorm import normalise_text
 
 
 class QueueError(Exception):
@@ -152,12 +153,19 @@ _EXPIRES = bindparam("expires", type_=UTCDateTime())
 
 
 @functools.cache
-def _lease_upsert(dialect: str):
-    """Lease an episode in one statement: a new assignment row, or this annotator's old row of it (an expired
-    lease) taken again; none comes back when that row is submitted (its label was deleted by hand: never again)."""
-    ins = (postgresql.insert if dialect == "postgresql" else sqlite.insert)(_As_t).values(
-        episode_id=bindparam("ep"), annotator_id=_ME, state="leased", leased_at=_NOW, lease_expires_at=_EXPIRES,
-        study_id=bindparam("study"), external_assignment_id=bindparam("ext"))
+def _lease_if_room(dialect: str):
+    """Lease an episode in one statement, if it still has room now that its row is locked (the candidate search
+    ran on an older snapshot): a new assignment row, or this annotator's old row of it (an expired lease) taken
+    again. Nothing comes back when it has no room, or when that row is submitted (its label was deleted by hand:
+    never hand it out again)."""
+    room = (select(func.count(_As.id)).where(_As.episode_id == bindparam("ep"), _As.annotator_id != _ME,
+                                             _As.state == "leased", _As.lease_expires_at > _NOW)
+            .scalar_subquery() + bindparam("labels", type_=Integer()) < _TARGET)
+    values = select(cast(bindparam("ep"), Integer), cast(_ME, Integer), literal("leased", String()), _NOW, _EXPIRES,
+                    cast(bindparam("study"), Integer), cast(bindparam("ext"), String())).where(room)
+    ins = (postgresql.insert if dialect == "postgresql" else sqlite.insert)(_As_t).from_select(
+        ["episode_id", "annotator_id", "state", "leased_at", "lease_expires_at", "study_id", "external_assignment_id"],
+        values)
     again = {"state": "leased", "leased_at": ins.excluded.leased_at, "lease_expires_at": ins.excluded.lease_expires_at,
              "submitted_at": None, "study_id": ins.excluded.study_id,
              "external_assignment_id": ins.excluded.external_assignment_id}
@@ -173,9 +181,16 @@ _SUBMIT_ROW = (select(_As.state, _As.episode_id, _As.leased_at, _As.lease_expire
                             .outerjoin(_An_t, and_(_An.episode_id == _As.episode_id, _An.annotator_id == _ME)))
                .where(_As.id == bindparam("aid"), _As.annotator_id == _ME)
                .with_for_update(of=_Ep_t))
-_INSERT_ANNOTATION = insert(_An_t).returning(_An.id)
+_INSERT_ANNOTATION = insert(_An_t).values(
+    episode_id=bindparam("ep"), annotator_id=_ME, assignment_id=bindparam("aid"), text=bindparam("text"),
+    did_nothing=bindparam("did_nothing"), cant_tell=bindparam("cant_tell"), source="human",
+    time_spent_ms=bindparam("ms"), created_at=_NOW,
+    # given here: SQLAlchemy leaves Python-side column defaults unset in an INSERT that carries WITH statements
+    text_norm=bindparam("text_norm"), excluded=False, slot_freed=False).returning(_An.id)
 _SUBMITTED = update(_As_t).where(_As.id == bindparam("aid")).values(state="submitted", submitted_at=_NOW)
 _ONE_MORE_LABEL = update(_Ep_t).where(_Ep.id == bindparam("ep")).values(human_labels=_Ep.human_labels + 1)
+# PostgreSQL does the three writes in one statement (data-modifying WITH); SQLite, in process, needs no such saving.
+_STORE_LABEL_PG = _INSERT_ANNOTATION.add_cte(_SUBMITTED.cte("submitted")).add_cte(_ONE_MORE_LABEL.cte("counted"))
 
 
 def _lock_annotator(s: Session, annotator_id: int) -> None:
@@ -205,23 +220,19 @@ def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: f
     if row is not None:
         return Task(Lease(row.lease_id, row.id, me, row.lease_leased_at, row.lease_expires_at), row, resumed=True)
 
-    upsert = _lease_upsert(conn.dialect.name)
+    lease_if_room = _lease_if_room(conn.dialect.name)
     tried: list[int] = []
     while True:
         ep = conn.execute(st["candidate"], {**params, "tried": tried}).first()
         if ep is None:
             return None
-        # The search ran on the statement's snapshot; recount now that the row is ours.
         now = fixed or utcnow()
-        taken = ep.human_labels + conn.execute(_LIVE_OTHERS, {"ep": ep.id, "me": me, "now": now}).scalar_one()
-        if taken >= target:
-            tried.append(ep.id)
-            continue
         expires = now + dt.timedelta(seconds=lease_seconds)
-        lease_id = conn.execute(upsert, {"ep": ep.id, "me": me, "now": now, "expires": expires,
-                                         "study": study.id if study is not None else None,
-                                         "ext": external_assignment_id}).scalar()
-        if lease_id is None:  # its annotation was deleted by hand; do not hand it out again
+        lease_id = conn.execute(lease_if_room, {"ep": ep.id, "me": me, "now": now, "expires": expires,
+                                                "labels": ep.human_labels, "target": target,
+                                                "study": study.id if study is not None else None,
+                                                "ext": external_assignment_id}).scalar()
+        if lease_id is None:  # full after all, or labelled by hand-deleted label of ours: try the next one
             tried.append(ep.id)
             continue
         return Task(Lease(lease_id, ep.id, me, now, expires), ep, resumed=False)
@@ -275,13 +286,18 @@ def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, d
                            f"please take the next episode")
     if row.human_labels >= target:
         raise Conflict(f"episode {ep} already has its {target} labels")
-    fields = dict(episode_id=ep, annotator_id=me, assignment_id=assignment_id, text=text, did_nothing=did_nothing,
-                  cant_tell=cant_tell, source="human",
-                  time_spent_ms=max(0, int((now - row.leased_at).total_seconds() * 1000)), created_at=now)
-    ann_id = conn.execute(_INSERT_ANNOTATION, fields).scalar_one()
-    conn.execute(_SUBMITTED, {"aid": assignment_id, "now": now})
-    conn.execute(_ONE_MORE_LABEL, {"ep": ep})
-    return Annotation(id=ann_id, **fields), True
+    ms = max(0, int((now - row.leased_at).total_seconds() * 1000))
+    params = {"ep": ep, "me": me, "aid": assignment_id, "text": text, "did_nothing": did_nothing,
+              "cant_tell": cant_tell, "ms": ms, "now": now, "text_norm": normalise_text(text)}
+    if conn.dialect.name == "postgresql":
+        ann_id = conn.execute(_STORE_LABEL_PG, params).scalar_one()
+    else:
+        ann_id = conn.execute(_INSERT_ANNOTATION, params).scalar_one()
+        conn.execute(_SUBMITTED, params)
+        conn.execute(_ONE_MORE_LABEL, params)
+    return Annotation(id=ann_id, episode_id=ep, annotator_id=me, assignment_id=assignment_id, text=text,
+                      did_nothing=did_nothing, cant_tell=cant_tell, source="human", time_spent_ms=ms,
+                      created_at=now), True
 
 
 @dataclass

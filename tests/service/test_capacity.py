@@ -1,0 +1,304 @@
+"""The annotators' hot path made cheap (issue 12, capacity) without losing what it guarantees.
+
+Statement budgets per call (the round trips that made PostgreSQL's CPU per label), sign-in still checked on every
+call, the in-memory frame sheets, pooled connections that died, and `lorel serve --workers 2` under concurrent
+annotators on SQLite and PostgreSQL. Speed itself is measured by benchmarks/load_service.py --capacity.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from sqlalchemy import event, func, select, text
+
+from .conftest import bearer, free_port, seed
+
+LOREL = str(Path(sys.executable).with_name("lorel"))
+
+
+class StatementLog:
+    """The statements an engine sends (a round trip each) and its commits; BEGIN is left out (SQLite's is a
+    statement of app.db's, PostgreSQL's is sent by the driver)."""
+
+    def __init__(self, engine):
+        self.engine, self.sql = engine, []
+        event.listen(engine, "before_cursor_execute", self._stmt)
+        event.listen(engine, "commit", self._commit)
+
+    def _stmt(self, conn, cursor, statement, *a):
+        word = statement.split(None, 1)[0].upper()
+        if word != "BEGIN":
+            self.sql.append(word)
+
+    def _commit(self, conn):
+        self.sql.append("COMMIT")
+
+    def take(self) -> list[str]:
+        out, self.sql = self.sql, []
+        return out
+
+    def close(self):
+        event.remove(self.engine, "before_cursor_execute", self._stmt)
+        event.remove(self.engine, "commit", self._commit)
+
+
+def test_one_label_costs_a_bounded_number_of_statements(client, store, seeded):
+    """next, frames and submit: sign-in shares the route's transaction (and frames' one statement); no pings.
+    Before this change a label took 36 statements on PostgreSQL (the token looked up in a transaction of its own
+    per call, a ping per connection checkout, the ORM's get / lock / query / flush)."""
+    h = bearer(seeded.annotator_tokens[0])
+    client.post("/api/tasks/next", headers=h)  # warm: statements compiled, sheets in memory
+    log = StatementLog(store.engine)
+    try:
+        r = client.post("/api/tasks/next", headers=h)
+        nxt = log.take()
+        task = r.json()["task"]
+        assert r.status_code == 200 and task["resumed"]
+        # the live lease of the warm-up call: sign-in+lock, progress, the lease with its episode
+        assert nxt == ["SELECT", "SELECT", "SELECT", "COMMIT"], nxt
+        r = client.get(task["episode"]["frames_url"], headers=h)
+        frames = log.take()
+        assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+        assert frames.count("SELECT") == 1 and "INSERT" not in frames, frames
+        r = client.post(f"/api/assignments/{task['assignment_id']}/submit", headers=h, json={"instruction": "open it"})
+        sub = log.take()
+        assert r.status_code == 201, r.text
+        # sign-in+lock, assignment+episode lock+own label, the writes (PostgreSQL: one WITH statement), progress
+        writes = ["WITH"] if store.engine.dialect.name == "postgresql" else ["INSERT", "UPDATE", "UPDATE"]
+        assert sub == ["SELECT", "SELECT", *writes, "SELECT", "COMMIT"], sub
+        r = client.post("/api/tasks/next", headers=h)
+        fresh = log.take()
+        assert r.status_code == 200 and not r.json()["task"]["resumed"]
+        # sign-in+lock, progress, live lease (none), candidate, lease if it still has room
+        assert fresh == ["SELECT", "SELECT", "SELECT", "SELECT", "INSERT", "COMMIT"], fresh
+    finally:
+        log.close()
+
+
+def test_sign_in_is_checked_on_every_hot_call(client, store, seeded):
+    """Nothing about a token is cached: revoking it or deactivating its user ends the next call, on each route."""
+    from app.models import Annotator
+    from app.users import revoke_tokens
+
+    h = bearer(seeded.annotator_tokens[0])
+    task = client.post("/api/tasks/next", headers=h).json()["task"]
+    ep = task["episode"]
+    submit = f"/api/assignments/{task['assignment_id']}/submit"
+    assert client.get(ep["frames_url"], headers=h).status_code == 200
+    for bad in ({}, bearer("lorel_not-a-real-token"), bearer("x" * 300)):
+        assert client.post("/api/tasks/next", headers=bad).status_code == 401
+        assert client.get(ep["frames_url"], headers=bad).status_code == 401
+        assert client.get(f"/api/episodes/{ep['id']}", headers=bad).status_code == 401
+        assert client.post(submit, headers=bad, json={"instruction": "x"}).status_code == 401
+    with store.writing() as s:
+        revoke_tokens(s, s.get(Annotator, seeded.annotator_ids[0]))
+    for r in (client.post("/api/tasks/next", headers=h), client.get(ep["frames_url"], headers=h),
+              client.post(submit, headers=h, json={"instruction": "open it"})):
+        assert r.status_code == 401 and "revoked" in r.json()["detail"] and r.headers["www-authenticate"] == "Bearer"
+    # Deactivated user, fresh token: refused as well; the episode of another annotator stays a 404.
+    h2 = bearer(seeded.annotator_tokens[1])
+    assert client.get(ep["frames_url"], headers=h2).status_code == 404
+    with store.writing() as s:
+        s.get(Annotator, seeded.annotator_ids[1]).active = False
+    assert client.post("/api/tasks/next", headers=h2).status_code == 401
+    with store.reading() as s:  # nothing was stored by the refused calls
+        from app.models import Annotation
+        assert s.scalar(select(func.count()).select_from(Annotation)) == 0
+
+
+def test_expired_token_refused_inside_the_transaction(client, store, seeded):
+    from app.models import Token
+
+    h = bearer(seeded.annotator_tokens[0])
+    assert client.post("/api/tasks/next", headers=h).status_code == 200
+    with store.writing() as s:
+        for t in s.scalars(select(Token).where(Token.annotator_id == seeded.annotator_ids[0])):
+            t.expires_at = dt.datetime.now(dt.timezone.utc) - dt.timedelta(seconds=1)
+    assert client.post("/api/tasks/next", headers=h).status_code == 401
+
+
+def test_sheet_memory_is_bounded_and_serves_the_file_bytes(tmp_path):
+    from app.media import SheetMemory
+
+    m = SheetMemory(max_bytes=100)
+    m.put("a", b"x" * 40)
+    m.put("b", b"y" * 40)
+    assert m.get("a") == b"x" * 40  # a is now the most recent
+    m.put("c", b"z" * 40)  # over 100: the least recently used (b) goes
+    assert m.get("b") is None and m.get("a") is not None and m.get("c") is not None and m.size == 80
+    m.put("huge", b"h" * 101)  # larger than the whole budget: not kept
+    assert m.get("huge") is None and m.size == 80
+    m.put("a", b"x" * 10)  # replaced: the size follows
+    assert m.size == 50
+
+
+def test_frames_from_memory_equal_the_cached_file_and_answer_304(client, store, seeded):
+    from app.media import cache_path
+
+    h = bearer(seeded.annotator_tokens[0])
+    ep = client.post("/api/tasks/next", headers=h).json()["task"]["episode"]
+    first = client.get(ep["frames_url"], headers=h)
+    again = client.get(ep["frames_url"], headers=h)
+    with store.reading() as s:
+        from app.models import Episode
+        content_hash = s.get(Episode, ep["id"]).content_hash
+    assert first.content == again.content == cache_path(store.settings.cache_dir, content_hash).read_bytes()
+    assert first.headers["etag"] == f'"{content_hash}"' and "immutable" in first.headers["cache-control"]
+    r = client.get(ep["frames_url"], headers={**h, "If-None-Match": first.headers["etag"]})
+    assert r.status_code == 304 and not r.content
+
+
+def test_a_dead_pooled_connection_is_replaced(pg_url, tmp_path, small_episode_dir, monkeypatch):
+    """PostgreSQL ended every connection of the service (a restart, an admin's pg_terminate_backend). An idle pooled
+    connection is tested before use, so the next call succeeds; one that dies while in use fails that call with 503
+    and Retry-After, and the calls after it succeed: no restart of the service either way."""
+    from fastapi.testclient import TestClient
+
+    import app.db
+    from app.db import Store
+    from app.main import create_app
+
+    from .conftest import make_settings
+
+    store = Store(make_settings(pg_url, tmp_path / "data"), pool_size=3, max_overflow=0)
+    sd = seed(store, small_episode_dir)
+    h = bearer(sd.annotator_tokens[0])
+
+    def kill_backends():
+        with store.engine.connect().execution_options(isolation_level="AUTOCOMMIT") as c:
+            c.execute(text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = current_database() "
+                           "AND pid <> pg_backend_pid()"))
+
+    try:
+        with TestClient(create_app(store.settings, store)) as client:
+            assert client.get("/api/me", headers=h).status_code == 200
+            # Idle connections: pinged at checkout, a dead one swapped for a new one; nobody sees an error.
+            monkeypatch.setattr(app.db, "PING_AFTER_IDLE_S", 0.0)
+            kill_backends()
+            time.sleep(0.2)
+            assert [client.get("/api/me", headers=h).status_code for _ in range(5)] == [200] * 5
+            # Without the idle ping (connections busy all along): one 503 at most, then recovered.
+            monkeypatch.setattr(app.db, "PING_AFTER_IDLE_S", 3600.0)
+            kill_backends()
+            time.sleep(0.2)
+            codes = [client.post("/api/tasks/next", headers=h) for _ in range(6)]
+            assert all(r.status_code in (200, 503) for r in codes), [r.status_code for r in codes]
+            failed = [r for r in codes if r.status_code == 503]
+            assert len(failed) <= 3 and all(r.headers["retry-after"] == "1" for r in failed)
+            assert codes[-1].status_code == 200 and codes[-2].status_code == 200
+    finally:
+        store.dispose()
+
+
+# --- several service workers --------------------------------------------------------------------------------------
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_two_workers_keep_the_queue_invariants(backend, request, tmp_path, small_episode_dir):
+    """`lorel serve --workers 2`: each worker is a process with its own pool; every rule of app.queue is kept by the
+    database (row locks, SQLite's one writer), so two processes are as correct as one. 12 annotators hammer
+    next / frames / submit on 8 episodes x 2 labels; then: no episode over target, nobody twice on one, every
+    acknowledged label stored, the counter right, and both workers did work."""
+    import httpx
+
+    from app.db import Store
+    from app.models import Annotation, Episode
+
+    from .conftest import make_settings
+
+    if backend == "sqlite":
+        url = request.getfixturevalue("sqlite_url")
+    else:
+        url = request.getfixturevalue("pg_url")
+    data = tmp_path / "data"
+    store = Store(make_settings(url, data), pool_size=2)
+    sd = seed(store, small_episode_dir, annotators=12)
+    store.dispose()
+    port = free_port()
+    env = {**os.environ, "LOREL_DATABASE_URL": url, "LOREL_DATA_DIR": str(data), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([LOREL, "serve", "--no-upgrade", "--workers", "2", "--port", str(port), "--log-level",
+                             "warning"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    base = f"http://127.0.0.1:{port}"
+    acked, codes, lock = [], Counter(), threading.Lock()
+    try:
+        deadline = time.time() + 120
+        while True:
+            assert proc.poll() is None, proc.stderr.read()[-2000:]
+            try:
+                if httpx.get(f"{base}/annotate", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert time.time() < deadline, "service did not come up"
+            time.sleep(0.2)
+        workers = [c for c in _children(proc.pid) if "python" in Path(f"/proc/{c}/cmdline").read_text()]
+        assert len(workers) == 2, workers
+        cpu0 = {w: _cpu_s(w) for w in workers}
+
+        def annotate(token: str):
+            h = bearer(token)
+            for _ in range(10):
+                # a new connection each round: the workers share the listening socket, so both get some
+                with httpx.Client(base_url=base, timeout=30) as c:
+                    r = c.post("/api/tasks/next", headers=h)
+                    with lock:
+                        codes[("next", r.status_code)] += 1
+                    task = r.json().get("task") if r.status_code == 200 else None
+                    if task is None:
+                        return
+                    assert c.get(task["episode"]["frames_url"], headers=h).status_code == 200
+                    r = c.post(f"/api/assignments/{task['assignment_id']}/submit", headers=h,
+                               json={"instruction": f"label by {token[-5:]}"})
+                    with lock:
+                        codes[("submit", r.status_code)] += 1
+                        if r.status_code == 201:
+                            acked.append(r.json()["annotation"]["id"])
+
+        threads = [threading.Thread(target=annotate, args=(t,)) for t in sd.annotator_tokens]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+        busy = {w: _cpu_s(w) - cpu0[w] for w in workers}
+    finally:
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert set(codes) <= {("next", 200), ("submit", 201)}, codes
+    assert all(v > 0.02 for v in busy.values()), busy  # both processes served calls
+    check = Store(make_settings(url, data), pool_size=1)
+    try:
+        with check.reading() as s:
+            per_ep = dict(s.execute(select(Annotation.episode_id, func.count()).group_by(Annotation.episode_id)).all())
+            pairs = s.execute(select(Annotation.episode_id, Annotation.annotator_id)).all()
+            ids = set(s.scalars(select(Annotation.id)))
+            counters = dict(s.execute(select(Episode.id, Episode.human_labels)).all())
+    finally:
+        check.dispose()
+    assert len(acked) == len(ids) == 16  # every slot filled, each acknowledged label stored
+    assert max(per_ep.values()) == 2 and len(pairs) == len(set(pairs))
+    assert all(counters[e] == per_ep.get(e, 0) for e in counters)
