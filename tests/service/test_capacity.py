@@ -252,7 +252,7 @@ def test_two_workers_keep_the_queue_invariants(backend, request, tmp_path, small
                 pass
             assert time.time() < deadline, "service did not come up"
             time.sleep(0.2)
-        workers = [c for c in _children(proc.pid) if "python" in Path(f"/proc/{c}/cmdline").read_text()]
+        workers = [c for c in _children(proc.pid) if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
         assert len(workers) == 2, workers
         cpu0 = {w: _cpu_s(w) for w in workers}
 
