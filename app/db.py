@@ -34,8 +34,16 @@ class SchemaError(RuntimeError):
 
 SYNCHRONOUS = ("FULL", "EXTRA", "NORMAL")
 
+# Connections a service process keeps, one per request thread (app.main.REQUEST_THREADS), so none is made and
+# closed per request once all threads are busy: with 10 kept (and anyio's 40 threads) most requests under load
+# opened a PostgreSQL backend (a fork, several ms of CPU) and the CPU per label doubled (benchmarks/load_service.py
+# --capacity). On a small machine more threads only queue on the GIL and the database; a request that finds them
+# all busy waits in the event loop instead.
+POOL_SIZE, POOL_OVERFLOW = 24, 8
 
-def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20, synchronous: str = "FULL") -> Engine:
+
+def make_engine(url: str, *, pool_size: int = POOL_SIZE, max_overflow: int = POOL_OVERFLOW,
+                synchronous: str = "FULL") -> Engine:
     if synchronous not in SYNCHRONOUS:
         raise ValueError(f"SQLite synchronous must be one of {', '.join(SYNCHRONOUS)}, not {synchronous!r}")
     u = make_url(url)
@@ -97,7 +105,7 @@ def _ping_when_idle(engine: Engine) -> None:
 class Store:
     """The database of one service: engine plus a read and a write session factory."""
 
-    def __init__(self, settings: Settings, *, pool_size: int = 10, max_overflow: int = 20):
+    def __init__(self, settings: Settings, *, pool_size: int = POOL_SIZE, max_overflow: int = POOL_OVERFLOW):
         self.settings = settings
         self.engine = make_engine(settings.database_url, pool_size=pool_size, max_overflow=max_overflow,
                                   synchronous=settings.sqlite_synchronous)

@@ -8,6 +8,7 @@ import os
 import signal
 import threading
 import time
+from contextlib import asynccontextmanager
 from urllib.parse import parse_qsl, urlencode
 
 from fastapi import FastAPI, Request
@@ -16,7 +17,7 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy.exc import OperationalError
 
-from .db import Store, check_schema, upgrade
+from .db import POOL_SIZE, Store, check_schema, upgrade
 from .queue import QueueError
 from .settings import Settings, get_settings
 
@@ -67,17 +68,30 @@ def _redact_access_log() -> None:
         log_.addFilter(RedactAccessLog())
 
 
+# Request threads (sync routes) of one worker process: as many as the store's pool holds connections (app.db).
+REQUEST_THREADS = POOL_SIZE
+
+
+@asynccontextmanager
+async def _request_threads(_app):
+    import anyio.to_thread
+
+    anyio.to_thread.current_default_thread_limiter().total_tokens = REQUEST_THREADS
+    yield
+
+
 def create_app(settings: Settings | None = None, store: Store | None = None) -> FastAPI:
     settings = settings or get_settings()
     _redact_access_log()
     if settings.migrate_on_start:
         upgrade(settings.database_url)
-    store = store or Store(settings, pool_size=20, max_overflow=40)
+    store = store or Store(settings)
     check_schema(store.engine)  # an old or missing schema stops the service here, with the fix in the message
     app = FastAPI(title="LOReL annotation service", version="1",
                   description="Episodes in, crowd labels out: assignment queue, annotator and admin pages, export "
                               "to dataset snapshots. Pages at /annotate and /admin.",
-                  max_body_size=settings.max_body_bytes)  # larger bodies get 413, with or without Content-Length
+                  max_body_size=settings.max_body_bytes,  # larger bodies get 413, with or without Content-Length
+                  lifespan=_request_threads)
     app.state.settings = settings
     app.state.store = store
     for name in ROUTE_MODULES:

@@ -25,10 +25,13 @@ from __future__ import annotations
 
 import datetime as dt
 import functools
+import itertools
+import threading
+import time
 import unicodedata
 from dataclasses import dataclass
 
-from sqlalchemy import Integer, String, and_, bindparam, cast, exists, func, insert, literal, select, update
+from sqlalchemy import Integer, String, and_, bindparam, cast, event, exists, func, insert, literal, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
@@ -139,14 +142,14 @@ def _statements(by_dataset: bool) -> dict:
     # without the per-episode NOT EXISTS that made the count cost as much as the rest of a label.
     needs = (_Ds.open_for_labelling.is_(True), _Ep.human_labels < _TARGET, *in_ds)
     open_eps = Episode.__table__.join(Dataset.__table__, _Ds.id == _Ep.dataset_id)
-    need = select(func.count(_Ep.id)).select_from(open_eps).where(*needs).scalar_subquery()
+    need = select(func.count(_Ep.id)).select_from(open_eps).where(*needs)
     mine = (select(func.count(_An.id)).select_from(Annotation.__table__.join(open_eps, _Ep.id == _An.episode_id))
             .where(_An.annotator_id == _ME, *needs).scalar_subquery())
-    available = need - mine
-    # Progress in one round trip: labels done (overall, or in a study) and episodes available.
-    progress = select(_DONE.scalar_subquery(), available)
-    progress_in_study = select(_DONE_IN_STUDY.scalar_subquery(), available)
-    return {"live": live, "candidate": candidate, "progress": progress, "progress_in_study": progress_in_study}
+    # Progress in one round trip: labels done (overall, or in a study) and my labels on episodes that need labels.
+    progress = select(_DONE.scalar_subquery(), mine)
+    progress_in_study = select(_DONE_IN_STUDY.scalar_subquery(), mine)
+    return {"live": live, "candidate": candidate, "progress": progress, "progress_in_study": progress_in_study,
+            "need": need}
 
 
 _EXPIRES = bindparam("expires", type_=UTCDateTime())
@@ -176,8 +179,10 @@ def _lease_if_room(dialect: str):
 # Submit reads the assignment (only the caller's), locks its episode and finds the caller's label of it, if any,
 # in one statement; then three writes. (The ORM's get, lock, query and flush took twice as many round trips.)
 _SUBMIT_ROW = (select(_As.state, _As.episode_id, _As.leased_at, _As.lease_expires_at, _Ep.human_labels,
-                      _An.id.label("ann_id"), _An.text, _An.did_nothing, _An.cant_tell, _An.source, _An.created_at)
+                      _Ep.dataset_id, _Ds.open_for_labelling, _An.id.label("ann_id"), _An.text, _An.did_nothing,
+                      _An.cant_tell, _An.source, _An.created_at)
                .select_from(_As_t.join(_Ep_t, _Ep.id == _As.episode_id)
+                            .join(Dataset.__table__, _Ds.id == _Ep.dataset_id)
                             .outerjoin(_An_t, and_(_An.episode_id == _As.episode_id, _An.annotator_id == _ME)))
                .where(_As.id == bindparam("aid"), _As.annotator_id == _ME)
                .with_for_update(of=_Ep_t))
@@ -286,6 +291,8 @@ def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, d
                            f"please take the next episode")
     if row.human_labels >= target:
         raise Conflict(f"episode {ep} already has its {target} labels")
+    if row.open_for_labelling and row.human_labels + 1 >= target:  # the episode stops needing labels
+        _counts_change(s, target, row.dataset_id, -1)
     ms = max(0, int((now - row.leased_at).total_seconds() * 1000))
     params = {"ep": ep, "me": me, "aid": assignment_id, "text": text, "did_nothing": did_nothing,
               "cant_tell": cant_tell, "ms": ms, "now": now, "text_norm": normalise_text(text)}
@@ -338,6 +345,7 @@ def review(s: Session, ids: list[int], *, action: str, free_slot: bool, admin_id
         if full:
             raise Conflict(f"episodes {full[:10]} were labelled again after the exclusion; restoring would put "
                            f"them over {target} labels (exclude another of their labels first). Nothing was changed")
+    _counts_change(s)
     freed = retaken = 0
     for a in todo:
         ep = eps[a.episode_id]
@@ -366,15 +374,115 @@ class Progress:
     completion_code: str | None  # shown once done >= goal
 
 
+class NeedCount:
+    """How many episodes still need labels, per (store, target, dataset), kept by one process for up to ``ttl``
+    seconds. The count reads every episode of the open datasets (2 ms at 3,400 episodes on PostgreSQL, growing
+    with the data) and every next and submit showed it, yet it is only the annotator's progress display
+    ("available"). So it may lag behind other processes (more workers, an ingest from the CLI) by at most ``ttl``.
+    This process's own changes keep it exact: a committed submit moves the kept counts by what it changed (an
+    episode that got its last label); a count whose reading may or may not have seen a commit is dropped; any
+    other change to episodes or datasets made here (review, the admin's ORM writes) drops them all. Leases and
+    assignments never read it."""
+
+    def __init__(self, ttl: float = 1.0):
+        self.ttl = ttl
+        self._items: dict = {}  # key -> [read_started, value]
+        self._lock = threading.Lock()
+
+    def get(self, conn, stmt, params: dict, key, *, mine: dict) -> int:
+        """The count as this transaction sees it; ``mine`` is its Session.info (what it changed so far)."""
+        now = time.monotonic()
+        with self._lock:
+            hit = self._items.get(key)
+            value = hit[1] if hit is not None and now - hit[0] < self.ttl else None
+        if value is not None and not mine.get(_UNKNOWN):
+            ds = key[2]
+            return value + sum(d for (t, e_ds), d in mine.get(_DELTA, {}).items() if t == key[1] and ds in (None, e_ds))
+        value = conn.execute(stmt, params).scalar_one()  # sees this transaction's own writes
+        if not mine.get(_CHANGED):  # a count with uncommitted writes in it is not for others
+            with self._lock:
+                self._items[key] = [now, value]
+        return value
+
+    def committed(self, store_key, started: float, deltas: dict | None) -> None:
+        """A transaction of this process that changed counts committed; it began committing at ``started``."""
+        with self._lock:
+            for key in list(self._items):
+                read_at = self._items[key][0]
+                if deltas is None or read_at >= started:  # unknown change, or a reading that may include it
+                    if deltas is None and key[0] != store_key:
+                        continue
+                    del self._items[key]
+                elif key[0] == store_key:
+                    self._items[key][1] += sum(d for (t, e_ds), d in deltas.items()
+                                               if t == key[1] and key[2] in (None, e_ds))
+
+
+NEED = NeedCount()
+# In Session.info: this transaction changed what NeedCount counts; by how much per (target, dataset), where it
+# knows (a submit); or by an amount it does not know (review, ORM writes: the kept counts are dropped).
+_CHANGED, _DELTA, _UNKNOWN, _COMMIT_AT = "lorel_need_changed", "lorel_need_delta", "lorel_need_unknown", \
+    "lorel_need_commit_at"
+_STORE_KEYS = itertools.count()
+
+
+def _counts_change(s: Session, target: int | None = None, dataset_id: int | None = None,
+                   delta: int | None = None) -> None:
+    s.info[_CHANGED] = _store_key(s.connection())
+    if delta is None:
+        s.info[_UNKNOWN] = True
+    else:
+        d = s.info.setdefault(_DELTA, {})
+        d[(target, dataset_id)] = d.get((target, dataset_id), 0) + delta
+
+
+@event.listens_for(Session, "after_flush")
+def _flushed(session: Session, _ctx) -> None:
+    if not session.info.get(_UNKNOWN) and any(isinstance(o, (Episode, Dataset))
+                                              for o in (*session.new, *session.dirty, *session.deleted)):
+        _counts_change(session)
+
+
+@event.listens_for(Session, "before_commit")
+def _committing(session: Session) -> None:
+    if _CHANGED in session.info:
+        session.info[_COMMIT_AT] = time.monotonic()
+
+
+@event.listens_for(Session, "after_commit")
+def _committed(session: Session) -> None:
+    info = session.info
+    if _CHANGED in info:
+        NEED.committed(info.pop(_CHANGED), info.pop(_COMMIT_AT, 0.0),
+                       None if info.pop(_UNKNOWN, None) else info.pop(_DELTA, {}))
+    info.pop(_DELTA, None)
+
+
+@event.listens_for(Session, "after_rollback")
+def _rolled_back(session: Session) -> None:
+    for k in (_CHANGED, _DELTA, _UNKNOWN, _COMMIT_AT):
+        session.info.pop(k, None)
+
+
+def _store_key(conn) -> int:
+    """One key per engine's pool (a Store), never reused: tests and tools open several stores on one URL."""
+    pool = conn.engine.pool
+    key = getattr(pool, "_lorel_need_key", None)
+    if key is None:
+        key = pool._lorel_need_key = next(_STORE_KEYS)
+    return key
+
+
 def progress(s: Session, annotator: Annotator, *, target: int, dataset_id: int | None = None,
              study: Study | None = None) -> Progress:
     st = _statements(dataset_id is not None)
     params = {"me": annotator.id, "target": target, "ds": dataset_id, "study": study.id if study else None}
-    done, available = s.connection().execute(st["progress_in_study" if study is not None else "progress"],
-                                             params).one()
+    conn = s.connection()
+    done, mine = conn.execute(st["progress_in_study" if study is not None else "progress"], params).one()
+    need = NEED.get(conn, st["need"], params, (_store_key(conn), target, dataset_id), mine=s.info)
     goal = study.episodes_per_worker if study is not None else None
     code = study.completion_code if study is not None and done >= goal else None
-    return Progress(done=done, goal=goal, available=available, completion_code=code)
+    return Progress(done=done, goal=goal, available=max(0, need - mine), completion_code=code)
 
 
 def episode_counts(s: Session, dataset_id: int, target: int) -> dict:

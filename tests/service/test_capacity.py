@@ -302,3 +302,70 @@ def test_two_workers_keep_the_queue_invariants(backend, request, tmp_path, small
     assert len(acked) == len(ids) == 16  # every slot filled, each acknowledged label stored
     assert max(per_ep.values()) == 2 and len(pairs) == len(set(pairs))
     assert all(counters[e] == per_ep.get(e, 0) for e in counters)
+
+
+# --- "available" without counting every episode on every call ------------------------------------------------------
+
+def _exact_available(store, annotator_id: int, target: int = 2) -> int:
+    """The definition, counted the slow way: open episodes under target that this annotator has not labelled."""
+    from app.models import Annotation, Dataset, Episode
+
+    with store.reading() as s:
+        mine = select(Annotation.episode_id).where(Annotation.annotator_id == annotator_id)
+        return s.scalar(select(func.count(Episode.id)).join(Dataset, Dataset.id == Episode.dataset_id)
+                        .where(Dataset.open_for_labelling.is_(True), Episode.human_labels < target,
+                               Episode.id.not_in(mine)))
+
+
+def test_available_stays_exact_in_one_process(client, store, seeded):
+    """The episodes-needing-labels count is kept between calls (app.queue.NeedCount); every change this process
+    makes (labels that complete episodes, an exclusion that reopens one, closing the dataset) shows at once."""
+    from app.models import Annotation, Dataset
+
+    hs = [bearer(t) for t in seeded.annotator_tokens]
+    seen = []
+    for round_ in range(5):
+        for i, h in enumerate(hs):
+            r = client.post("/api/tasks/next", headers=h).json()
+            if r["task"] is None:
+                continue
+            prog = client.post(f"/api/assignments/{r['task']['assignment_id']}/submit", headers=h,
+                               json={"instruction": f"round {round_}"}).json()["progress"]
+            seen.append(prog["available"])
+            assert prog["available"] == _exact_available(store, seeded.annotator_ids[i]), (round_, i)
+            me = client.get("/api/me", headers=hs[(i + 1) % 3]).json()["progress"]
+            assert me["available"] == _exact_available(store, seeded.annotator_ids[(i + 1) % 3])
+    assert len(set(seen)) > 3  # the figure did move (episodes got their two labels)
+    # An exclusion that frees a slot reopens an episode: shown at the next call.
+    with store.reading() as s:
+        ann = s.scalars(select(Annotation).order_by(Annotation.id)).first()
+    r = client.post("/api/admin/annotations/review", headers=bearer(seeded.admin_token),
+                    json={"ids": [ann.id], "action": "exclude", "free_slot": True, "reason": "test"})
+    assert r.status_code == 200, r.text
+    for i, h in enumerate(hs):
+        assert client.get("/api/me", headers=h).json()["progress"]["available"] == \
+            _exact_available(store, seeded.annotator_ids[i])
+    # Closing the dataset (an ORM write of this process): nothing is available any more.
+    with store.writing() as s:
+        s.get(Dataset, seeded.dataset_id).open_for_labelling = False
+    assert [client.get("/api/me", headers=h).json()["progress"]["available"] for h in hs] == [0, 0, 0]
+
+
+def test_available_follows_other_processes_within_the_ttl(client, store, seeded, monkeypatch):
+    """Another process's writes (a second worker, `lorel ingest`) reach the kept count once it is `ttl` old."""
+    from app import queue
+    from app.db import Store
+
+    monkeypatch.setattr(queue.NEED, "ttl", 0.3)
+    h = bearer(seeded.annotator_tokens[0])
+    before = client.get("/api/me", headers=h).json()["progress"]["available"]
+    other = Store(store.settings, pool_size=1)  # its own pool: as another process, it does not tell ours
+    try:
+        with other.writing() as s:
+            s.execute(text("UPDATE episodes SET human_labels = 2 WHERE id IN "
+                           "(SELECT id FROM episodes ORDER BY id LIMIT 3)"))
+    finally:
+        other.dispose()
+    time.sleep(0.35)
+    after = client.get("/api/me", headers=h).json()["progress"]["available"]
+    assert after == before - 3 == _exact_available(store, seeded.annotator_ids[0])
