@@ -526,6 +526,8 @@ def main() -> int:
     p.add_argument("--baseline", metavar="REF", help="run each backend first with the service at this git commit "
                                                      "(e.g. main), then with the working tree's, and compare")
     args = p.parse_args()
+    if args.profile and not Path(sys.executable).with_name("py-spy").exists():
+        p.error("--profile needs py-spy in this environment: .venv/bin/python -m pip install py-spy")
     if args.capacity:
         need = sum(args.capacity) * (args.seconds + args.think) / args.think * 1.2 / 2  # labels / 2 per episode
         args.datasets = max(args.datasets, int(need / args.episodes) + 1)
