@@ -8,6 +8,7 @@ twice on an episode, every acknowledged label stored).
     .venv/bin/python benchmarks/load_service.py --annotators 50 --seconds 20
     .venv/bin/python benchmarks/load_service.py --backend sqlite --seconds 10
     .venv/bin/python benchmarks/load_service.py --capacity 100,300,1000 --think 10 --seconds 30
+    .venv/bin/python benchmarks/load_service.py --capacity 150,300,600 --seconds 20 --baseline main  # vs main
 
 Capacity mode: annotators who think (10 s a label by default) rather than hammer: how many one instance
 serves with p99 under 100 ms for next, frames and submit, and the server's CPU per label (the service
