@@ -15,6 +15,7 @@ import hashlib
 import hmac
 import os
 import secrets
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -33,8 +34,16 @@ class SchemaError(RuntimeError):
 
 SYNCHRONOUS = ("FULL", "EXTRA", "NORMAL")
 
+# Connections a service process keeps, one per request thread (app.main.REQUEST_THREADS), so none is made and
+# closed per request once all threads are busy: with 10 kept (and anyio's 40 threads) most requests under load
+# opened a PostgreSQL backend (a fork, several ms of CPU) and the CPU per label doubled (benchmarks/load_service.py
+# --capacity). On a small machine more threads only queue on the GIL and the database; a request that finds them
+# all busy waits in the event loop instead.
+POOL_SIZE, POOL_OVERFLOW = 24, 8
 
-def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20, synchronous: str = "FULL") -> Engine:
+
+def make_engine(url: str, *, pool_size: int = POOL_SIZE, max_overflow: int = POOL_OVERFLOW,
+                synchronous: str = "FULL") -> Engine:
     if synchronous not in SYNCHRONOUS:
         raise ValueError(f"SQLite synchronous must be one of {', '.join(SYNCHRONOUS)}, not {synchronous!r}")
     u = make_url(url)
@@ -60,19 +69,52 @@ def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20, synchr
                                  else "BEGIN")
 
         return engine
-    return create_engine(url, pool_pre_ping=True, pool_size=pool_size, max_overflow=max_overflow)
+    engine = create_engine(url, pool_size=pool_size, max_overflow=max_overflow)
+    _ping_when_idle(engine)
+    return engine
+
+
+# A pooled connection idle longer than this is tested before use. SQLAlchemy's pool_pre_ping tests every checkout,
+# a round trip per request that was a tenth of PostgreSQL's work per label (benchmarks/load_service.py --profile).
+# Under load connections are never idle that long; a connection that died while in use (the server restarted
+# under load) raises a disconnect error instead, which answers that request 503 and makes SQLAlchemy drop every
+# connection of the pool, so the service recovers without a restart either way.
+PING_AFTER_IDLE_S = 2.0
+
+
+def _ping_when_idle(engine: Engine) -> None:
+    from sqlalchemy import exc
+
+    @event.listens_for(engine, "checkin")
+    def _checkin(_dbapi_conn, record):
+        record.info["lorel_idle_since"] = time.monotonic()
+
+    @event.listens_for(engine, "checkout")
+    def _checkout(dbapi_conn, record, _proxy):
+        since = record.info.get("lorel_idle_since")
+        if since is None or time.monotonic() - since < PING_AFTER_IDLE_S:
+            return
+        try:
+            with dbapi_conn.cursor() as cur:
+                cur.execute("SELECT 1")
+            dbapi_conn.rollback()
+        except Exception as e:  # noqa: BLE001 - any failure: this connection is gone; the pool makes a new one
+            raise exc.DisconnectionError(f"pooled connection is dead: {e}") from e
 
 
 class Store:
     """The database of one service: engine plus a read and a write session factory."""
 
-    def __init__(self, settings: Settings, *, pool_size: int = 10, max_overflow: int = 20):
+    def __init__(self, settings: Settings, *, pool_size: int = POOL_SIZE, max_overflow: int = POOL_OVERFLOW):
         self.settings = settings
         self.engine = make_engine(settings.database_url, pool_size=pool_size, max_overflow=max_overflow,
                                   synchronous=settings.sqlite_synchronous)
         self.is_sqlite = self.engine.dialect.name == "sqlite"
         self.read = sessionmaker(self.engine, expire_on_commit=False)
         self.write = sessionmaker(self.engine.execution_options(lorel_write=True), expire_on_commit=False)
+        # One-statement reads on PostgreSQL skip BEGIN and ROLLBACK (two round trips). Not on SQLite: its driver
+        # would be put back to its own implicit transactions afterwards, which app.db's BEGIN IMMEDIATE rules out.
+        self._quick = self.engine if self.is_sqlite else self.engine.execution_options(isolation_level="AUTOCOMMIT")
 
     @contextmanager
     def writing(self):
@@ -84,6 +126,10 @@ class Store:
     def reading(self):
         with self.read() as s:
             yield s
+
+    def quick_read(self):
+        """A connection for one read statement (its result is consistent on its own; no transaction around it)."""
+        return self._quick.connect()
 
     def dispose(self):
         self.engine.dispose()

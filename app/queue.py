@@ -25,13 +25,18 @@ from __future__ import annotations
 
 import datetime as dt
 import functools
+import itertools
+import threading
+import time
 import unicodedata
 from dataclasses import dataclass
 
-from sqlalchemy import bindparam, exists, func, select
+from sqlalchemy import Integer, String, and_, bindparam, cast, event, exists, func, insert, literal, select, update
+from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
 from .models import Annotation, Annotator, Assignment, Dataset, Episode, Review, Study, UTCDateTime, utcnow
+from .textnorm import normalise_text
 
 
 class QueueError(Exception):
@@ -59,9 +64,20 @@ class Invalid(QueueError):
 
 
 @dataclass
+class Lease:
+    """An assignment row as the queue hands it out (the annotator's lease on one episode)."""
+
+    id: int
+    episode_id: int
+    annotator_id: int
+    leased_at: dt.datetime
+    lease_expires_at: dt.datetime
+
+
+@dataclass
 class Task:
-    assignment: Assignment
-    episode: Episode
+    assignment: Lease
+    episode: object  # a row of EPISODE_COLUMNS (fields as attributes: id, key, cameras, ...)
     resumed: bool  # an unexpired lease the annotator already held (page reload, second tab)
 
 
@@ -72,6 +88,13 @@ _ME, _NOW, _TARGET = bindparam("me"), bindparam("now", type_=UTCDateTime()), bin
 # Counts and locks that load no object use table columns (plain Core): the ORM's per-statement work was most of
 # their cost (benchmarks/load_service.py --capacity). Statements that load rows to change keep the ORM.
 _Ep, _As, _An, _Ds = Episode.__table__.c, Assignment.__table__.c, Annotation.__table__.c, Dataset.__table__.c
+
+_As_t, _Ep_t, _An_t = Assignment.__table__, Episode.__table__, Annotation.__table__
+# What the API shows of an episode (app.routes.common.episode_out) and what the queue decides on.
+EPISODE_COLUMNS = (_Ep.id, _Ep.dataset_id, _Ep.key, _Ep.cameras, _Ep.num_frames, _Ep.num_steps, _Ep.frame_width,
+                   _Ep.frame_height, _Ep.fps, _Ep.meta, _Ep.human_labels)
+_LEASE_COLUMNS = (_As.id.label("lease_id"), _As.leased_at.label("lease_leased_at"),
+                  _As.lease_expires_at.label("lease_expires_at"))
 
 _LOCK_ANNOTATOR = select(Annotator.__table__.c.id).where(Annotator.__table__.c.id == bindparam("me")).with_for_update()
 _LOCK_EPISODE = (select(Episode).where(Episode.id == bindparam("ep")).with_for_update()
@@ -89,8 +112,6 @@ _LABELLED_BY_ME = exists().where(_An.episode_id == _Ep.id, _An.annotator_id == _
 _LIVE_OTHERS = select(_live_leases_of_others(bindparam("ep")))
 _LIVE_ALL = select(func.count(_As.id)).where(_As.episode_id == bindparam("ep"), _As.state == "leased",
                                              _As.lease_expires_at > _NOW)
-_MY_ROW = select(Assignment).where(Assignment.episode_id == bindparam("ep"), Assignment.annotator_id == _ME)
-_MY_ANNOTATION = select(Annotation).where(Annotation.episode_id == bindparam("ep"), Annotation.annotator_id == _ME)
 _NEEDS_LABELS = (_Ds.open_for_labelling.is_(True), _Ep.human_labels < _TARGET, ~_LABELLED_BY_ME)
 
 
@@ -104,34 +125,81 @@ _DONE_IN_STUDY = (select(func.count(_An.id)).select_from(Annotation.__table__.jo
 @functools.cache
 def _statements(by_dataset: bool) -> dict:
     in_ds = (_Ep.dataset_id == bindparam("ds"),) if by_dataset else ()
-    live = (select(Assignment).join(Episode, Episode.id == Assignment.episode_id)
-            .where(Assignment.annotator_id == _ME, Assignment.state == "leased", Assignment.lease_expires_at > _NOW,
-                   *in_ds).order_by(Assignment.id).limit(1))
+    # The live lease with its episode's fields, in one statement.
+    live = (select(*_LEASE_COLUMNS, *EPISODE_COLUMNS).select_from(_As_t.join(_Ep_t, _Ep.id == _As.episode_id))
+            .where(_As.annotator_id == _ME, _As.state == "leased", _As.lease_expires_at > _NOW, *in_ds)
+            .order_by(_As.id).limit(1))
     # Finish episodes that already have labels first, so complete pairs appear early; among equals the newest.
     # That order is an index read backwards (app.models), so the search stops at the first episode that fits
     # rather than testing and sorting every one (21 ms a call at 4,800 episodes on PostgreSQL, 2 ms now).
-    candidate = (select(Episode).join(Dataset, Dataset.id == Episode.dataset_id)
-                 .where(*_NEEDS_LABELS, Episode.human_labels + _live_leases_of_others(Episode.id) < _TARGET,
-                        Episode.id.not_in(bindparam("tried", expanding=True)), *in_ds)
-                 .order_by(Episode.human_labels.desc(), Episode.id.desc()).limit(1)
-                 .with_for_update(of=Episode, skip_locked=True).execution_options(populate_existing=True))
+    candidate = (select(*EPISODE_COLUMNS).select_from(_Ep_t.join(Dataset.__table__, _Ds.id == _Ep.dataset_id))
+                 .where(*_NEEDS_LABELS, _Ep.human_labels + _live_leases_of_others(_Ep.id) < _TARGET,
+                        _Ep.id.not_in(bindparam("tried", expanding=True)), *in_ds)
+                 .order_by(_Ep.human_labels.desc(), _Ep.id.desc()).limit(1)
+                 .with_for_update(of=_Ep_t, skip_locked=True))
     # Progress ignores leases: "episodes that still need labels and that you have not labelled", counted as
     # (episodes that need labels) - (my labels on them): exact, since one annotator labels an episode once, and
     # without the per-episode NOT EXISTS that made the count cost as much as the rest of a label.
     needs = (_Ds.open_for_labelling.is_(True), _Ep.human_labels < _TARGET, *in_ds)
     open_eps = Episode.__table__.join(Dataset.__table__, _Ds.id == _Ep.dataset_id)
-    need = select(func.count(_Ep.id)).select_from(open_eps).where(*needs).scalar_subquery()
+    need = select(func.count(_Ep.id)).select_from(open_eps).where(*needs)
     mine = (select(func.count(_An.id)).select_from(Annotation.__table__.join(open_eps, _Ep.id == _An.episode_id))
             .where(_An.annotator_id == _ME, *needs).scalar_subquery())
-    available = need - mine
-    # Progress in one round trip: labels done (overall, or in a study) and episodes available.
-    progress = select(_DONE.scalar_subquery(), available)
-    progress_in_study = select(_DONE_IN_STUDY.scalar_subquery(), available)
-    return {"live": live, "candidate": candidate, "progress": progress, "progress_in_study": progress_in_study}
+    # Progress in one round trip: labels done (overall, or in a study) and my labels on episodes that need labels.
+    progress = select(_DONE.scalar_subquery(), mine)
+    progress_in_study = select(_DONE_IN_STUDY.scalar_subquery(), mine)
+    return {"live": live, "candidate": candidate, "progress": progress, "progress_in_study": progress_in_study,
+            "need": need}
+
+
+_EXPIRES = bindparam("expires", type_=UTCDateTime())
+
+
+@functools.cache
+def _lease_if_room(dialect: str):
+    """Lease an episode in one statement, if it still has room now that its row is locked (the candidate search
+    ran on an older snapshot): a new assignment row, or this annotator's old row of it (an expired lease) taken
+    again. Nothing comes back when it has no room, or when that row is submitted (its label was deleted by hand:
+    never hand it out again)."""
+    room = (select(func.count(_As.id)).where(_As.episode_id == bindparam("ep"), _As.annotator_id != _ME,
+                                             _As.state == "leased", _As.lease_expires_at > _NOW)
+            .scalar_subquery() + bindparam("labels", type_=Integer()) < _TARGET)
+    values = select(cast(bindparam("ep"), Integer), cast(_ME, Integer), literal("leased", String()), _NOW, _EXPIRES,
+                    cast(bindparam("study"), Integer), cast(bindparam("ext"), String())).where(room)
+    ins = (postgresql.insert if dialect == "postgresql" else sqlite.insert)(_As_t).from_select(
+        ["episode_id", "annotator_id", "state", "leased_at", "lease_expires_at", "study_id", "external_assignment_id"],
+        values)
+    again = {"state": "leased", "leased_at": ins.excluded.leased_at, "lease_expires_at": ins.excluded.lease_expires_at,
+             "submitted_at": None, "study_id": ins.excluded.study_id,
+             "external_assignment_id": ins.excluded.external_assignment_id}
+    return (ins.on_conflict_do_update(index_elements=[_As.episode_id, _As.annotator_id], set_=again,
+                                      where=_As.state != "submitted").returning(_As.id))
+
+
+# Submit reads the assignment (only the caller's), locks its episode and finds the caller's label of it, if any,
+# in one statement; then three writes. (The ORM's get, lock, query and flush took twice as many round trips.)
+_SUBMIT_ROW = (select(_As.state, _As.episode_id, _As.leased_at, _As.lease_expires_at, _Ep.human_labels,
+                      _Ep.dataset_id, _Ds.open_for_labelling, _An.id.label("ann_id"), _An.text, _An.did_nothing,
+                      _An.cant_tell, _An.source, _An.created_at)
+               .select_from(_As_t.join(_Ep_t, _Ep.id == _As.episode_id)
+                            .join(Dataset.__table__, _Ds.id == _Ep.dataset_id)
+                            .outerjoin(_An_t, and_(_An.episode_id == _As.episode_id, _An.annotator_id == _ME)))
+               .where(_As.id == bindparam("aid"), _As.annotator_id == _ME)
+               .with_for_update(of=_Ep_t))
+_INSERT_ANNOTATION = insert(_An_t).values(
+    episode_id=bindparam("ep"), annotator_id=_ME, assignment_id=bindparam("aid"), text=bindparam("text"),
+    did_nothing=bindparam("did_nothing"), cant_tell=bindparam("cant_tell"), source="human",
+    time_spent_ms=bindparam("ms"), created_at=_NOW,
+    # given here: SQLAlchemy leaves Python-side column defaults unset in an INSERT that carries WITH statements
+    text_norm=bindparam("text_norm"), excluded=False, slot_freed=False).returning(_An.id)
+_SUBMITTED = update(_As_t).where(_As.id == bindparam("aid")).values(state="submitted", submitted_at=_NOW)
+_ONE_MORE_LABEL = update(_Ep_t).where(_Ep.id == bindparam("ep")).values(human_labels=_Ep.human_labels + 1)
+# PostgreSQL does the three writes in one statement (data-modifying WITH); SQLite, in process, needs no such saving.
+_STORE_LABEL_PG = _INSERT_ANNOTATION.add_cte(_SUBMITTED.cte("submitted")).add_cte(_ONE_MORE_LABEL.cte("counted"))
 
 
 def _lock_annotator(s: Session, annotator_id: int) -> None:
-    s.execute(_LOCK_ANNOTATOR, {"me": annotator_id})
+    s.connection().execute(_LOCK_ANNOTATOR, {"me": annotator_id})
 
 
 def _lock_episode(s: Session, episode_id: int) -> Episode | None:
@@ -140,43 +208,39 @@ def _lock_episode(s: Session, episode_id: int) -> Episode | None:
 
 def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: float,
               dataset_id: int | None = None, study: Study | None = None,
-              external_assignment_id: str | None = None, now: dt.datetime | None = None) -> Task | None:
-    """The annotator's live lease if any, else a new lease on an episode that still needs labels; None if none."""
+              external_assignment_id: str | None = None, now: dt.datetime | None = None,
+              locked: bool = False) -> Task | None:
+    """The annotator's live lease if any, else a new lease on an episode that still needs labels; None if none.
+
+    ``locked``: the caller has already locked the annotator's row in this transaction (app.deps.authenticate)."""
     fixed = now
     me = annotator.id
     st = _statements(dataset_id is not None)
-    _lock_annotator(s, me)
+    conn = s.connection()  # Core statements on the session's connection: the ORM's per-statement work is skipped
+    if not locked:
+        _lock_annotator(s, me)
     now = fixed or utcnow()  # read the clock after each lock wait, so lease checks follow the lock order
     params = {"me": me, "now": now, "target": target, "ds": dataset_id}
-    a = s.scalar(st["live"], params)
-    if a is not None:
-        return Task(a, s.get(Episode, a.episode_id), resumed=True)
+    row = conn.execute(st["live"], params).first()
+    if row is not None:
+        return Task(Lease(row.lease_id, row.id, me, row.lease_leased_at, row.lease_expires_at), row, resumed=True)
 
+    lease_if_room = _lease_if_room(conn.dialect.name)
     tried: list[int] = []
     while True:
-        ep = s.scalar(st["candidate"], {**params, "tried": tried})
+        ep = conn.execute(st["candidate"], {**params, "tried": tried}).first()
         if ep is None:
             return None
-        # The search ran on the statement's snapshot; recount now that the row is ours.
         now = fixed or utcnow()
-        taken = ep.human_labels + s.scalar(_LIVE_OTHERS, {"ep": ep.id, "me": me, "now": now})
-        if taken >= target:
-            tried.append(ep.id)
-            continue
-        a = s.scalar(_MY_ROW, {"ep": ep.id, "me": me})
         expires = now + dt.timedelta(seconds=lease_seconds)
-        if a is None:
-            a = Assignment(episode_id=ep.id, annotator_id=me, state="leased", leased_at=now, lease_expires_at=expires)
-            s.add(a)
-        elif a.state == "submitted":  # its annotation was deleted by hand; do not hand it out again
+        lease_id = conn.execute(lease_if_room, {"ep": ep.id, "me": me, "now": now, "expires": expires,
+                                                "labels": ep.human_labels, "target": target,
+                                                "study": study.id if study is not None else None,
+                                                "ext": external_assignment_id}).scalar()
+        if lease_id is None:  # full after all, or labelled by hand-deleted label of ours: try the next one
             tried.append(ep.id)
             continue
-        else:
-            a.state, a.leased_at, a.lease_expires_at, a.submitted_at = "leased", now, expires, None
-        a.study_id = study.id if study is not None else None
-        a.external_assignment_id = external_assignment_id
-        s.flush()
-        return Task(a, ep, resumed=False)
+        return Task(Lease(lease_id, ep.id, me, now, expires), ep, resumed=False)
 
 
 def validate_label(text: str, did_nothing: bool, cant_tell: bool, max_chars: int) -> str:
@@ -195,40 +259,52 @@ def validate_label(text: str, did_nothing: bool, cant_tell: bool, max_chars: int
 
 def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, did_nothing: bool = False,
            cant_tell: bool = False, target: int, max_chars: int,
-           now: dt.datetime | None = None) -> tuple[Annotation, bool]:
-    """Store the label of an assignment. Returns (annotation, created); a repeated identical submit is a no-op."""
+           now: dt.datetime | None = None, locked: bool = False) -> tuple[Annotation, bool]:
+    """Store the label of an assignment. Returns (annotation, created); a repeated identical submit is a no-op.
+
+    ``locked``: the caller has already locked the annotator's row in this transaction (app.deps.authenticate).
+    The annotation comes back detached (in no session)."""
     text = validate_label(text, did_nothing, cant_tell, max_chars)
     me = annotator.id
-    _lock_annotator(s, me)
-    a = s.get(Assignment, assignment_id, populate_existing=True)
-    if a is None or a.annotator_id != me:  # someone else's looks like a missing one: ids reveal nothing
+    conn = s.connection()
+    if not locked:
+        _lock_annotator(s, me)
+    row = conn.execute(_SUBMIT_ROW, {"aid": assignment_id, "me": me}).first()
+    if row is None:  # someone else's looks like a missing one: ids reveal nothing
         raise NotFound(f"no assignment {assignment_id} for you")
-    ep = _lock_episode(s, a.episode_id)
+    ep = row.episode_id
     # The clock is read once both locks are held: whoever held the episode before us has committed, so
     # "my lease is still live" and "others took my slot" cannot both be true.
     now = now or utcnow()
-    existing = s.scalar(_MY_ANNOTATION, {"ep": ep.id, "me": me})
-    if existing is not None:
-        if (existing.text, existing.did_nothing, existing.cant_tell) == (text, did_nothing, cant_tell):
-            return existing, False
-        raise Conflict(f"episode {ep.id} was already labelled by you; a label cannot be changed")
-    if a.state != "leased":
-        raise Conflict(f"assignment {assignment_id} is {a.state}; take the next episode")
-    if a.lease_expires_at <= now:
-        others = s.scalar(_LIVE_OTHERS, {"ep": ep.id, "me": me, "now": now})
-        if ep.human_labels + others >= target:
-            raise Conflict(f"your lease on episode {ep.id} expired and others took its place; "
+    if row.ann_id is not None:
+        if (row.text, row.did_nothing, row.cant_tell) == (text, did_nothing, cant_tell):
+            return Annotation(id=row.ann_id, episode_id=ep, annotator_id=me, text=row.text,
+                              did_nothing=row.did_nothing, cant_tell=row.cant_tell, source=row.source,
+                              created_at=row.created_at), False
+        raise Conflict(f"episode {ep} was already labelled by you; a label cannot be changed")
+    if row.state != "leased":
+        raise Conflict(f"assignment {assignment_id} is {row.state}; take the next episode")
+    if row.lease_expires_at <= now:
+        others = conn.execute(_LIVE_OTHERS, {"ep": ep, "me": me, "now": now}).scalar_one()
+        if row.human_labels + others >= target:
+            raise Conflict(f"your lease on episode {ep} expired and others took its place; "
                            f"please take the next episode")
-    if ep.human_labels >= target:
-        raise Conflict(f"episode {ep.id} already has its {target} labels")
-    ann = Annotation(episode_id=ep.id, annotator_id=me, assignment_id=a.id, text=text, did_nothing=did_nothing,
-                     cant_tell=cant_tell, source="human",
-                     time_spent_ms=max(0, int((now - a.leased_at).total_seconds() * 1000)), created_at=now)
-    s.add(ann)
-    a.state, a.submitted_at = "submitted", now
-    ep.human_labels += 1
-    s.flush()
-    return ann, True
+    if row.human_labels >= target:
+        raise Conflict(f"episode {ep} already has its {target} labels")
+    if row.open_for_labelling and row.human_labels + 1 >= target:  # the episode stops needing labels
+        _counts_change(s, target, row.dataset_id, -1)
+    ms = max(0, int((now - row.leased_at).total_seconds() * 1000))
+    params = {"ep": ep, "me": me, "aid": assignment_id, "text": text, "did_nothing": did_nothing,
+              "cant_tell": cant_tell, "ms": ms, "now": now, "text_norm": normalise_text(text)}
+    if conn.dialect.name == "postgresql":
+        ann_id = conn.execute(_STORE_LABEL_PG, params).scalar_one()
+    else:
+        ann_id = conn.execute(_INSERT_ANNOTATION, params).scalar_one()
+        conn.execute(_SUBMITTED, params)
+        conn.execute(_ONE_MORE_LABEL, params)
+    return Annotation(id=ann_id, episode_id=ep, annotator_id=me, assignment_id=assignment_id, text=text,
+                      did_nothing=did_nothing, cant_tell=cant_tell, source="human", time_spent_ms=ms,
+                      created_at=now), True
 
 
 @dataclass
@@ -269,6 +345,7 @@ def review(s: Session, ids: list[int], *, action: str, free_slot: bool, admin_id
         if full:
             raise Conflict(f"episodes {full[:10]} were labelled again after the exclusion; restoring would put "
                            f"them over {target} labels (exclude another of their labels first). Nothing was changed")
+    _counts_change(s)
     freed = retaken = 0
     for a in todo:
         ep = eps[a.episode_id]
@@ -297,14 +374,115 @@ class Progress:
     completion_code: str | None  # shown once done >= goal
 
 
+class NeedCount:
+    """How many episodes still need labels, per (store, target, dataset), kept by one process for up to ``ttl``
+    seconds. The count reads every episode of the open datasets (2 ms at 3,400 episodes on PostgreSQL, growing
+    with the data) and every next and submit showed it, yet it is only the annotator's progress display
+    ("available"). So it may lag behind other processes (more workers, an ingest from the CLI) by at most ``ttl``.
+    This process's own changes keep it exact: a committed submit moves the kept counts by what it changed (an
+    episode that got its last label); a count whose reading may or may not have seen a commit is dropped; any
+    other change to episodes or datasets made here (review, the admin's ORM writes) drops them all. Leases and
+    assignments never read it."""
+
+    def __init__(self, ttl: float = 1.0):
+        self.ttl = ttl
+        self._items: dict = {}  # key -> [read_started, value]
+        self._lock = threading.Lock()
+
+    def get(self, conn, stmt, params: dict, key, *, mine: dict) -> int:
+        """The count as this transaction sees it; ``mine`` is its Session.info (what it changed so far)."""
+        now = time.monotonic()
+        with self._lock:
+            hit = self._items.get(key)
+            value = hit[1] if hit is not None and now - hit[0] < self.ttl else None
+        if value is not None and not mine.get(_UNKNOWN):
+            ds = key[2]
+            return value + sum(d for (t, e_ds), d in mine.get(_DELTA, {}).items() if t == key[1] and ds in (None, e_ds))
+        value = conn.execute(stmt, params).scalar_one()  # sees this transaction's own writes
+        if not mine.get(_CHANGED):  # a count with uncommitted writes in it is not for others
+            with self._lock:
+                self._items[key] = [now, value]
+        return value
+
+    def committed(self, store_key, started: float, deltas: dict | None) -> None:
+        """A transaction of this process that changed counts committed; it began committing at ``started``."""
+        with self._lock:
+            for key in list(self._items):
+                read_at = self._items[key][0]
+                if deltas is None or read_at >= started:  # unknown change, or a reading that may include it
+                    if deltas is None and key[0] != store_key:
+                        continue
+                    del self._items[key]
+                elif key[0] == store_key:
+                    self._items[key][1] += sum(d for (t, e_ds), d in deltas.items()
+                                               if t == key[1] and key[2] in (None, e_ds))
+
+
+NEED = NeedCount()
+# In Session.info: this transaction changed what NeedCount counts; by how much per (target, dataset), where it
+# knows (a submit); or by an amount it does not know (review, ORM writes: the kept counts are dropped).
+_CHANGED, _DELTA, _UNKNOWN, _COMMIT_AT = "lorel_need_changed", "lorel_need_delta", "lorel_need_unknown", \
+    "lorel_need_commit_at"
+_STORE_KEYS = itertools.count()
+
+
+def _counts_change(s: Session, target: int | None = None, dataset_id: int | None = None,
+                   delta: int | None = None) -> None:
+    s.info[_CHANGED] = _store_key(s.connection())
+    if delta is None:
+        s.info[_UNKNOWN] = True
+    else:
+        d = s.info.setdefault(_DELTA, {})
+        d[(target, dataset_id)] = d.get((target, dataset_id), 0) + delta
+
+
+@event.listens_for(Session, "after_flush")
+def _flushed(session: Session, _ctx) -> None:
+    if not session.info.get(_UNKNOWN) and any(isinstance(o, (Episode, Dataset))
+                                              for o in (*session.new, *session.dirty, *session.deleted)):
+        _counts_change(session)
+
+
+@event.listens_for(Session, "before_commit")
+def _committing(session: Session) -> None:
+    if _CHANGED in session.info:
+        session.info[_COMMIT_AT] = time.monotonic()
+
+
+@event.listens_for(Session, "after_commit")
+def _committed(session: Session) -> None:
+    info = session.info
+    if _CHANGED in info:
+        NEED.committed(info.pop(_CHANGED), info.pop(_COMMIT_AT, 0.0),
+                       None if info.pop(_UNKNOWN, None) else info.pop(_DELTA, {}))
+    info.pop(_DELTA, None)
+
+
+@event.listens_for(Session, "after_rollback")
+def _rolled_back(session: Session) -> None:
+    for k in (_CHANGED, _DELTA, _UNKNOWN, _COMMIT_AT):
+        session.info.pop(k, None)
+
+
+def _store_key(conn) -> int:
+    """One key per engine's pool (a Store), never reused: tests and tools open several stores on one URL."""
+    pool = conn.engine.pool
+    key = getattr(pool, "_lorel_need_key", None)
+    if key is None:
+        key = pool._lorel_need_key = next(_STORE_KEYS)
+    return key
+
+
 def progress(s: Session, annotator: Annotator, *, target: int, dataset_id: int | None = None,
              study: Study | None = None) -> Progress:
     st = _statements(dataset_id is not None)
     params = {"me": annotator.id, "target": target, "ds": dataset_id, "study": study.id if study else None}
-    done, available = s.execute(st["progress_in_study" if study is not None else "progress"], params).one()
+    conn = s.connection()
+    done, mine = conn.execute(st["progress_in_study" if study is not None else "progress"], params).one()
+    need = NEED.get(conn, st["need"], params, (_store_key(conn), target, dataset_id), mine=s.info)
     goal = study.episodes_per_worker if study is not None else None
     code = study.completion_code if study is not None and done >= goal else None
-    return Progress(done=done, goal=goal, available=available, completion_code=code)
+    return Progress(done=done, goal=goal, available=max(0, need - mine), completion_code=code)
 
 
 def episode_counts(s: Session, dataset_id: int, target: int) -> dict:
