@@ -176,6 +176,7 @@ def _planner_process(conn, settings, cancel) -> None:
                 if len(costs) > _TEXT_CACHE:
                     costs.popitem(last=False)
             costs.move_to_end(instruction)
+            cfg = cfg.with_options(precision=getattr(settings, "plan_precision", "auto"))  # LOREL_PLAN_PRECISION
             planner = Planner(pm.dynamics, Cancellable(cost, lambda: cancel.value == job_id), cfg,
                               device=pm.dynamics.device)
             # one step of lorel.plan's MPC loop: the robot client executes the actions and asks again

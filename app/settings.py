@@ -44,6 +44,8 @@ class Settings(BaseSettings):
     plan_max_horizon: int = Field(30, ge=1, le=200, description="actions per candidate (H)")
     plan_max_iterations: int = Field(5, ge=1, le=50)
     plan_threads: int | None = Field(None, ge=1, le=256, description="torch threads of the planner (default: torch's)")
+    plan_precision: Literal["auto", "bf16", "fp32"] = Field(
+        "auto", description="arithmetic of the planner's networks: auto (bf16 where the hardware has it), bf16, fp32")
     plan_nice: int = Field(19, ge=0, le=19, description="niceness of the planner process (annotators go first)")
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)

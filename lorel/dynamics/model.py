@@ -154,10 +154,32 @@ class LatentRecurrentPredictor(nn.Module):
 
     @torch.no_grad()
     def predict_final(self, ctx: Context, actions: Tensor) -> Tensor:
-        """Only the last frame of each candidate: (B, V, 3, H, W); ctx may have batch 1."""
-        ctx = ctx.expand(actions.shape[0])
-        hs = self.transition(ctx.h0, actions)
-        return self.decode(ctx, hs[:, -1:])[:, 0]
+        """Only the last frame of each candidate: (B, V, 3, H, W) float32; ctx may have batch 1.
+
+        The planner's path (the same function as ``forward(...)[:, -1]``, written for speed): only the
+        last recurrent state is kept, a batch-1 context is broadcast rather than copied per candidate, and
+        the output head runs as three passes (cast, sigmoid, lerp) instead of eight, which under bf16
+        autocast took longer than the transposed convolutions (docs/protocol.md, "Planner")."""
+        if actions.dim() != 3 or actions.shape[-1] != self.cfg.action_dim:
+            raise ValueError(f"actions must be (B, T, {self.cfg.action_dim}), got {tuple(actions.shape)}")
+        n, cb = actions.shape[0], ctx.h0.shape[0]
+        if cb not in (1, n):
+            raise ValueError(f"context of batch {cb} cannot serve {n} candidates")
+        emb = self.act(actions)
+        h = ctx.h0.expand(n, -1)
+        for t in range(actions.shape[1]):
+            h = self.cell(emb[:, t], h)
+        dc, v, s = self.cfg.dec_channels, self.cfg.views, self.cfg.image_size
+        y = self.dec_fc(self.post(h)).view(n, dc[0], self.base, self.base)
+        y = F.relu(y).contiguous(memory_format=torch.channels_last)
+        for conv, sk in zip(self.dec, ctx.skips):
+            y = F.relu_(conv(y).add_(sk))  # sk (1 or n, C, H, W) broadcasts
+        # one contiguous fp32 copy of the 4V output channels, then views of it: rgb (n, V, 3), mask (n, V, 1)
+        y = self.out(y).to(torch.float32, memory_format=torch.contiguous_format).sigmoid_()
+        rgb = y[:, :3 * v].view(n, v, 3, s, s)
+        mask = y[:, 3 * v:].view(n, v, 1, s, s)
+        frame = ctx.frame.float().reshape(cb, v, 3, s, s)
+        return torch.lerp(frame, rgb, mask)  # mask * rgb + (1 - mask) * frame
 
 
 MODEL_CLASSES = {"LatentRecurrentPredictor": LatentRecurrentPredictor}

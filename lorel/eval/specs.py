@@ -77,6 +77,21 @@ _FILES = {"dynamics", "reward", "lpips_weights", "checkpoint"}
 _NOT_IDENTITY = {"device", "name"}
 
 
+def _cem_identity(spec: PlannerSpec, cem: CEMConfig) -> dict:
+    """The planner settings as the fingerprint sees them: the precision as it resolves on the spec's device
+    ("auto" is bf16 on one machine and fp32 on another), so bf16 and fp32 trials never pass for each other.
+    An fp32 run, or a method with no network (simulator with the oracle or pixel cost), leaves the settings as
+    they were before the precision switch existed, so trials run then (all fp32) keep their fingerprints."""
+    from ..core.precision import resolve_precision
+
+    d = asdict(cem)
+    precision = resolve_precision(d.pop("precision"), spec.device)
+    networks = spec.model == "learned" or spec.cost in ("lorel", "lpips")
+    if networks and precision != "fp32":
+        d["precision"] = precision
+    return d
+
+
 def method_fingerprint(spec: MethodSpec) -> str:
     """sha256 (16 hex digits) over the method's settings and the content of its model files."""
     from ..plan.factory import checkpoint_hash
@@ -89,7 +104,7 @@ def method_fingerprint(spec: MethodSpec) -> str:
         if f.name in _FILES:
             v = checkpoint_hash(v) if v else None
         elif isinstance(v, CEMConfig):
-            v = asdict(v)
+            v = _cem_identity(spec, v)
         ident[f.name] = v
     return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
 

@@ -14,6 +14,8 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from ..core.precision import PRECISIONS
+
 
 @dataclass(frozen=True)
 class CEMConfig:
@@ -30,6 +32,9 @@ class CEMConfig:
     replan_every: int | None = None
     episode_steps: int = 20
     fix_s0: bool = True  # R(s0, s, l) keeps the episode's first frame as s0 when replanning
+    # arithmetic of the rollouts and the cost's networks (lorel.core.precision): "auto" is bf16 autocast
+    # where the hardware has bf16 matrix units, fp32 elsewhere; scores are returned as fp32 either way
+    precision: str = "auto"
 
     @property
     def elites(self) -> int:
@@ -49,6 +54,8 @@ class CEMConfig:
             problems.append(f"replan_every must be in 1..horizon ({self.horizon}), got {self.replan_every}")
         if self.low >= self.high:
             problems.append("low must be below high")
+        if self.precision not in PRECISIONS:
+            problems.append(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if problems:
             raise ValueError("; ".join(problems))
         return self

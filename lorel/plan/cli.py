@@ -6,12 +6,14 @@ import argparse
 import json
 from pathlib import Path
 
+from ..core.precision import PRECISIONS
+
 
 def _config(args):
     from .cem import PRESETS
 
     over = {k: v for k, v in {"samples": args.samples, "horizon": args.horizon, "iterations": args.iterations,
-                              "elite_frac": args.elite_frac}.items() if v is not None}
+                              "elite_frac": args.elite_frac, "precision": args.precision}.items() if v is not None}
     cfg = PRESETS[args.preset].with_options(**over)
     if cfg.replan_every is None and cfg.horizon < cfg.episode_steps:
         cfg = cfg.with_options(episode_steps=cfg.horizon)
@@ -112,6 +114,9 @@ def _cem_args(p):
     p.add_argument("--elite-frac", type=float)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--precision", choices=list(PRECISIONS),
+                   help="arithmetic of the rollouts and the reward: auto (default: bf16 where the hardware has "
+                        "bf16 matrix units, else fp32), bf16 or fp32")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -45,11 +45,17 @@ class LorelRewardCost(Cost):
     def version(self) -> str:
         return self._version
 
+    @property
+    def device(self) -> torch.device:
+        return self.scorer.device
+
     def bind(self, s0: Observation):
         x0 = images_to_tensor(s0.images, self.scorer.device)
 
         def score(r: Rollout) -> Tensor:
-            return self.scorer.score(x0, r.frames.to(self.scorer.device), self.text_emb)
+            # the sigmoid in fp32: under bf16 autocast the logits are bf16, and a bf16 reward near 1 would
+            # move in steps of 0.004, tying candidates CEM should tell apart
+            return torch.sigmoid(self.scorer.logits(x0, r.frames.to(self.scorer.device), self.text_emb).float())
 
         return score
 

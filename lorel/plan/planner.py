@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..core.precision import autocast, resolve_precision
 from .cem import CEMConfig, cem
 from .costs import Cost
 from .models import Observation, RolloutModel
@@ -36,6 +37,10 @@ class Planner:
         self.cost = cost
         self.config = (config or CEMConfig()).validate()
         self.device = torch.device(device)
+        # autocast follows the device the networks run on (a model on CUDA with CEM on the CPU; the
+        # simulator model with the reward on CUDA)
+        nets = [d for d in (getattr(model, "device", None), getattr(cost, "device", None)) if d is not None]
+        self.compute_device = torch.device(nets[0]) if nets else self.device
         if self.config.action_dim != getattr(model, "action_dim", self.config.action_dim):
             raise ValueError(f"planner action_dim {self.config.action_dim} != model's {model.action_dim}")
 
@@ -44,37 +49,41 @@ class Planner:
              generator: torch.Generator | None = None) -> PlanResult:
         """Best action sequence from ``current``; the cost compares predictions with ``s0``
         (the episode's first view; defaults to ``current``). Same inputs and seed, same plan.
-        ``generator``, when given, is drawn from instead of a fresh one seeded with ``seed``."""
+        ``generator``, when given, is drawn from instead of a fresh one seeded with ``seed``.
+
+        The rollouts and the cost run in ``config.precision`` (one autocast context for the whole plan,
+        so weights are cast to bf16 once, not once per call); the scores CEM ranks are fp32."""
         cfg = (config or self.config).validate()
+        precision = resolve_precision(cfg.precision, self.compute_device)
         t0 = time.perf_counter()
-        need_frames = self.cost.needs_frames
-        roll = self.model.bind(current, need_frames=need_frames, need_states=self.cost.needs_states)
-        score_of = self.cost.bind(s0 if s0 is not None else current)
         spent = {"model": 0.0, "cost": 0.0}
+        with torch.inference_mode(), autocast(self.compute_device, precision):
+            roll = self.model.bind(current, need_frames=self.cost.needs_frames, need_states=self.cost.needs_states)
+            score_of = self.cost.bind(s0 if s0 is not None else current)
 
-        def score(actions):
-            t = time.perf_counter()
-            r = roll(actions)
-            spent["model"] += time.perf_counter() - t
-            t = time.perf_counter()
-            s = score_of(r)
-            spent["cost"] += time.perf_counter() - t
-            return s
+            def score(actions):
+                t = time.perf_counter()
+                r = roll(actions)
+                spent["model"] += time.perf_counter() - t
+                t = time.perf_counter()
+                s = score_of(r).float()
+                spent["cost"] += time.perf_counter() - t
+                return s
 
-        g = generator if generator is not None else torch.Generator().manual_seed(int(seed))
-        res = cem(score, cfg, generator=g, device=self.device)
-        frame = None
-        if with_frame:
-            # one more rollout of the winner, with frames even when the cost did not need them
-            r = self.model.bind(current, need_frames=True, need_states=False)(res.actions.unsqueeze(0))
-            frame = (r.frames[0].clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+            g = generator if generator is not None else torch.Generator().manual_seed(int(seed))
+            res = cem(score, cfg, generator=g, device=self.device)
+            frame = None
+            if with_frame:
+                # one more rollout of the winner, with frames even when the cost did not need them
+                r = self.model.bind(current, need_frames=True, need_states=False)(res.actions.unsqueeze(0))
+                frame = (r.frames[0].float().clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
         total = time.perf_counter() - t0
         return PlanResult(
             actions=res.actions.cpu().numpy().astype(np.float32), score=res.score, final_frame=frame,
             iteration_best=res.iteration_best,
             timing={"total_s": total, "model_s": spent["model"], "cost_s": spent["cost"]},
             versions={"model": f"{self.model.name}:{self.model.version}", "cost": self.cost.version},
-            config=cfg.to_dict(),
+            config={**cfg.to_dict(), "precision": precision},  # what ran: "auto" resolved
         )
 
 

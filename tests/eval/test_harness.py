@@ -170,3 +170,35 @@ def test_a_retrained_model_makes_old_trial_rows_stale_and_they_are_refused(tmp_p
     a = PlannerSpec("oracle", "simulator", "oracle")
     b = PlannerSpec("oracle", "simulator", "oracle", cem=PRESETS["sim"].with_options(samples=50))
     assert method_fingerprint(a) != method_fingerprint(b)
+
+
+def test_bf16_and_fp32_planner_trials_have_different_fingerprints_and_fp32_keeps_the_old_one(tmp_path):
+    import hashlib
+    from dataclasses import asdict
+
+    from lorel.core.precision import resolve_precision
+    from lorel.eval.specs import method_fingerprint
+
+    ck = tmp_path / "reward"
+    ck.mkdir()
+    (ck / "model.safetensors").write_bytes(b"weights")
+    (ck / "config.json").write_text("{}")
+
+    def spec(precision, model="simulator", cost="lorel"):
+        return PlannerSpec("m", model, cost, reward=str(ck) if cost == "lorel" else None,
+                           cem=PRESETS["sim"].with_options(precision=precision))
+
+    fp32, bf16 = method_fingerprint(spec("fp32")), method_fingerprint(spec("bf16"))
+    assert fp32 != bf16
+    assert method_fingerprint(spec("auto")) == (bf16 if resolve_precision("auto", "cpu") == "bf16" else fp32)
+    # the fingerprint of an fp32 method is the one it had before the precision switch existed, so the trials
+    # of earlier (all fp32) runs still count; recomputed here the way the code did then
+    from lorel.plan.factory import checkpoint_hash
+
+    cem = asdict(PRESETS["sim"])
+    del cem["precision"]
+    ident = {"model": "simulator", "cost": "lorel", "dynamics": None, "reward": checkpoint_hash(ck),
+             "lpips_weights": None, "cem": cem, "kind": "planner"}
+    assert fp32 == hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
+    # with no network in the method (simulator and oracle) the precision changes nothing, nor the fingerprint
+    assert method_fingerprint(spec("bf16", cost="oracle")) == method_fingerprint(spec("fp32", cost="oracle"))

@@ -271,3 +271,29 @@ def test_a_running_plan_stops_at_the_next_iteration_once_cancelled():
     with pytest.raises(PlanCancelled):
         planner.plan(Observation(np.zeros((1, 8, 8, 3), np.uint8)), with_frame=False)
     assert len(calls) == 1
+
+
+def test_the_service_precision_setting_reaches_the_planner_process(client, plan_dynamics_ckpt, plan_reward_run,
+                                                                   plan_scorer, start_view, png_b64, tmp_path):
+    """LOREL_PLAN_PRECISION: the default service plans in "auto" (resolved and reported in options); one set
+    to fp32 answers with the library's fp32 plan's score (the actions are not compared: the tiny reward is flat to
+    1e-7, so another thread count in the planner process may order the candidates differently)."""
+    from pydantic import ValidationError
+
+    from app.settings import Settings
+    from lorel.core.precision import resolve_precision
+    from lorel.plan import CEMConfig, LearnedDynamics, LorelRewardCost, Observation, Planner
+
+    img = start_view[0]
+    body = {"instruction": "open drawer", "images": [png_b64(img[0])], "options": {**SMALL, "seed": 2}}
+    assert client.post("/api/plan", json=body).json()["options"]["precision"] == resolve_precision("auto", "cpu")
+    app = _app(tmp_path, dynamics_checkpoint=plan_dynamics_ckpt, reward_checkpoint=plan_reward_run,
+               plan_precision="fp32")
+    with TestClient(app, headers=_token(app)) as c:
+        out = c.post("/api/plan", json=body).json()
+    assert out["options"]["precision"] == "fp32"
+    lib = Planner(LearnedDynamics.from_checkpoint(plan_dynamics_ckpt), LorelRewardCost(plan_scorer, "open drawer"),
+                  CEMConfig(**SMALL, precision="fp32")).plan(Observation(img), seed=2)
+    assert out["predicted_reward"] == pytest.approx(lib.score, abs=1e-5)
+    with pytest.raises(ValidationError):
+        Settings(data_dir=tmp_path, plan_precision="fp16")

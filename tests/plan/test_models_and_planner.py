@@ -89,8 +89,9 @@ def test_reward_cost_scores_the_returned_plan(plan_dynamics_ckpt, plan_scorer, s
     img = start_view[0]
     dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
     cost = LorelRewardCost(plan_scorer, "open drawer", "tiny")
-    planner = Planner(dyn, cost, CEMConfig(samples=16, iterations=2))
+    planner = Planner(dyn, cost, CEMConfig(samples=16, iterations=2, precision="fp32"))
     res = planner.plan(Observation(img), seed=0)
+    assert res.config["precision"] == "fp32"
     assert res.actions.shape == (20, 5) and np.abs(res.actions).max() <= 1
     assert 0.0 <= res.score <= 1.0
     assert res.final_frame.shape == (1, 64, 64, 3) and res.final_frame.dtype == np.uint8
