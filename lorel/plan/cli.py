@@ -20,20 +20,20 @@ def _config(args):
     return cfg
 
 
-def _reward(path, device):
+def _reward(path, device, compile=False):
     from ..cli import CLIError
     from .factory import load_reward_for_planning
 
     try:
-        return load_reward_for_planning(path, device=device)
+        return load_reward_for_planning(path, device=device, compile=compile)
     except ImportError as exc:
         raise CLIError(f"the reward model code is not available ({exc})") from exc
 
 
-def _model(spec: str, device: str):
+def _model(spec: str, device: str, compile: bool = False):
     from .factory import build_model
 
-    return build_model("simulator") if spec == "sim" else build_model("learned", spec, device)
+    return build_model("simulator") if spec == "sim" else build_model("learned", spec, device, compile=compile)
 
 
 def _tasks(args) -> int:
@@ -50,8 +50,8 @@ def _tasks(args) -> int:
     if args.cost == "reward":
         if not args.reward:
             raise CLIError("--cost reward needs --reward CHECKPOINT (train one with `lorel reward train`)")
-        reward = _reward(args.reward, args.device)
-    model = _model(args.model, args.device)
+        reward = _reward(args.reward, args.device, args.compile)
+    model = _model(args.model, args.device, args.compile)
     try:
         res = evaluate_tasks(model, cfg, args.cost, reward, tasks=args.tasks, trials=args.trials,
                              seed=args.seed, progress=not args.no_progress)
@@ -85,8 +85,8 @@ def _image(args) -> int:
         return np.stack(ims)
 
     cfg = _config(args)
-    dyn = _model(args.dynamics, args.device)
-    reward = _reward(args.reward, args.device)
+    dyn = _model(args.dynamics, args.device, args.compile)
+    reward = _reward(args.reward, args.device, args.compile)
     cur = read(args.image)
     first = read(args.initial) if args.initial else cur
     for name, x in (("--image", cur), ("--initial", first)):
@@ -117,6 +117,9 @@ def _cem_args(p):
     p.add_argument("--precision", choices=list(PRECISIONS),
                    help="arithmetic of the rollouts and the reward: auto (default: bf16 where the hardware has "
                         "bf16 matrix units, else fp32), bf16 or fp32")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the dynamics model and the reward (faster plans after tens of seconds of "
+                        "compiling; pays for many plans)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -76,26 +76,30 @@ def reward_version(config: dict, content_hash: str = "") -> str:
     return model_version(config) + (f"/sha:{content_hash[:12]}" if content_hash else "")
 
 
-def load_reward_for_planning(path: str | os.PathLike, device="cpu", cache_dir=None) -> LoadedReward:
+def load_reward_for_planning(path: str | os.PathLike, device="cpu", cache_dir=None,
+                             compile: bool = False) -> LoadedReward:
     """The LOReL reward as planners use it. The scorer is owned here, so its memory layout is set
     here, once: channels-last gives the same numbers and about twice the speed for the classifier's
-    convs on CPU (oneDNN)."""
+    convs on CPU (oneDNN). ``compile`` runs the classifier through torch.compile with its weights frozen
+    (fused conv + ReLU; tens of seconds of compiling per batch size and precision, see LearnedDynamics)."""
     from ..reward import load_reward
 
     scorer = load_reward(path, device=device, cache_dir=cache_dir)
     if scorer.device.type == "cpu":
         scorer.model.to(memory_format=torch.channels_last)
+    if compile:
+        scorer.model = torch.compile(scorer.model, options={"freezing": True})
     digest = checkpoint_hash(path)
     return LoadedReward(scorer, reward_version(scorer.config, digest), digest)
 
 
 def build_model(kind: str, dynamics: str | os.PathLike | None = None, device="cpu", image_size: int = 64,
-                cameras=("lorel_front",)):
+                cameras=("lorel_front",), compile: bool = False):
     """'learned' (a dynamics checkpoint) or 'simulator' (the true simulator, for diagnostics)."""
     if kind == "learned":
         if not dynamics:
             raise ValueError("the learned-dynamics planner needs a dynamics checkpoint")
-        return LearnedDynamics.from_checkpoint(dynamics, device)
+        return LearnedDynamics.from_checkpoint(dynamics, device, compile=compile)
     if kind == "simulator":
         return SimulatorModel(image_size=image_size, cameras=cameras)
     raise ValueError(f"unknown rollout model {kind!r}; choose from {list(MODEL_KINDS)}")

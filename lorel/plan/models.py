@@ -63,7 +63,7 @@ class LearnedDynamics:
 
     name = "learned"
 
-    def __init__(self, loaded, device="cpu", chunk: int = 256, content_hash: str = ""):
+    def __init__(self, loaded, device="cpu", chunk: int = 256, content_hash: str = "", compile: bool = False):
         self.loaded = loaded
         self.model = loaded.model.to(device).eval()
         self.device = torch.device(device)
@@ -74,14 +74,20 @@ class LearnedDynamics:
         self.image_size = self.model.cfg.image_size
         self.action_dim = self.model.cfg.action_dim
         self.chunk = chunk
+        # torch.compile (inductor, weights frozen as constants) fuses the decoder's elementwise work into its
+        # convolutions; it costs tens of seconds per candidate count and precision before the first plan
+        # (benchmarks/plan_latency.py prints both), so it is asked for, not the default
+        self.compiled = compile
+        self._predict = torch.compile(self.model.predict_final, options={"freezing": True}) if compile \
+            else self.model.predict_final
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, device="cpu") -> "LearnedDynamics":
+    def from_checkpoint(cls, path: str | os.PathLike, device="cpu", compile: bool = False) -> "LearnedDynamics":
         from ..dynamics import load_dynamics
         from .factory import checkpoint_hash
 
         loaded = load_dynamics(path, device)
-        return cls(loaded, device, content_hash=checkpoint_hash(getattr(loaded, "path", path)))
+        return cls(loaded, device, content_hash=checkpoint_hash(getattr(loaded, "path", path)), compile=compile)
 
     def bind(self, obs: Observation, need_frames: bool = True, need_states: bool = False) -> RolloutFn:
         if need_states:
@@ -96,8 +102,10 @@ class LearnedDynamics:
 
         def rollout(actions: Tensor) -> Rollout:
             actions = actions.to(self.device)
+            # one candidate (the winner's frame) runs eagerly: compiling that shape too costs more than it saves
+            predict = self._predict if actions.shape[0] > 1 else self.model.predict_final
             with torch.no_grad():
-                frames = torch.cat([self.model.predict_final(ctx, actions[i:i + self.chunk])
+                frames = torch.cat([predict(ctx, actions[i:i + self.chunk])
                                     for i in range(0, actions.shape[0], self.chunk)])
             return Rollout(frames=frames)
 

@@ -76,7 +76,8 @@ class Planner:
             if with_frame:
                 # one more rollout of the winner, with frames even when the cost did not need them
                 r = self.model.bind(current, need_frames=True, need_states=False)(res.actions.unsqueeze(0))
-                frame = (r.frames[0].float().clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+                frame = (r.frames[0].float().clamp(0, 1) * 255).round().to(torch.uint8)
+                frame = frame.permute(0, 2, 3, 1).cpu().numpy()
         total = time.perf_counter() - t0
         return PlanResult(
             actions=res.actions.cpu().numpy().astype(np.float32), score=res.score, final_frame=frame,

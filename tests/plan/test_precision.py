@@ -114,3 +114,23 @@ def test_learned_planner_runs_in_the_precision_asked_and_returns_fp32(plan_dynam
     c = planner.plan(obs, seed=1, config=planner.config.with_options(precision="fp32"))
     assert b.score != c.score  # the arithmetic did change
     assert abs(b.score - c.score) < 0.01
+
+
+def test_compiled_models_plan_as_the_eager_ones(plan_dynamics_ckpt, plan_reward_run, plan_text_cache, start_view):
+    """--compile changes how the networks run, not what they compute (fp32 here: fusion reorders float sums)."""
+    from lorel.plan.factory import build_cost, load_reward_for_planning
+
+    obs = Observation(start_view[0])
+    cfg = CEMConfig(samples=8, iterations=1, precision="fp32")
+    out = {}
+    for compile in (False, True):
+        dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt, compile=compile)
+        reward = load_reward_for_planning(plan_reward_run, cache_dir=plan_text_cache, compile=compile)
+        planner = Planner(dyn, build_cost("lorel", instruction="open drawer", reward=reward), cfg)
+        res = planner.plan(obs, seed=4)
+        g = torch.Generator().manual_seed(4)
+        cand = cfg.low + (cfg.high - cfg.low) * torch.rand(cfg.samples, cfg.horizon, cfg.action_dim, generator=g)
+        with torch.inference_mode():
+            out[compile] = res, dyn.bind(obs)(cand).frames
+    assert torch.allclose(out[True][1], out[False][1], atol=1e-5)
+    assert out[True][0].score == pytest.approx(out[False][0].score, abs=1e-5)
