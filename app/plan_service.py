@@ -146,6 +146,9 @@ class Cancellable:
 def _planner_process(conn, settings, cancel) -> None:
     """The planner process: load the models, report them, then plan one job at a time until told to
     stop or until the server goes away (its end of the pipe closes)."""
+    # before torch loads: at nice 19 on a busy machine, OpenMP threads spinning at barriers burn the slices the
+    # other thread needs; passive waits made a 2-thread plan 2-4x faster there (benchmarks/plan_latency.py)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     threads = getattr(settings, "plan_threads", None)
     if threads:
         import torch

@@ -247,7 +247,9 @@ def main(argv=None) -> int:
 
     res = {"plan": f"{args.samples} x {args.horizon} x {args.iterations}", "models": models,
            "dynamics": dyn.version, "reward": cost.version, "cpu_count": os.cpu_count(),
-           "cpu_bf16": list(cpu_bf16_flags()), "fast_precision": fast_precision, "threads": {}}
+           "cpu_bf16": list(cpu_bf16_flags()), "fast_precision": fast_precision, "threads": {},
+           # with 2 threads on a busy machine, OpenMP's spinning waits cost more than the plan (PASSIVE helps)
+           "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(default)")}
     flops = plan_flops(planner, obs, paths["fp32"][1])
     res["gflop_per_plan"] = flops / 1e9
     if "compiled" in paths:
@@ -311,7 +313,8 @@ def main(argv=None) -> int:
                           "server_plan_p50_s": pct(server_plan, 50)}
 
     print(f"plan {res['plan']} (M x H x iterations); models: {models}; {os.cpu_count()} CPUs, bf16 units: "
-          f"{', '.join(res['cpu_bf16']) or 'none'}; fast path precision: {fast_precision}")
+          f"{', '.join(res['cpu_bf16']) or 'none'}; fast path precision: {fast_precision}; "
+          f"OMP_WAIT_POLICY={res['omp_wait_policy']}")
     print(f"FLOPs of one plan (FlopCounterMode): {res['gflop_per_plan']:.1f} GFLOP")
     if "compile_s" in res:
         print(f"torch.compile: the first compiled plan took {res['compile_s']:.0f} s (compiling both models)")
