@@ -25,6 +25,11 @@ timing is that of trained models; the printed output says which were used.
 
     .venv/bin/python benchmarks/plan_latency.py
     .venv/bin/python benchmarks/plan_latency.py --dynamics RUN/dynamics --reward RUN/reward --service
+
+--ranking REWARD runs a different check instead: does bf16 keep a trained reward's ranking of the candidates
+CEM sees? From each task's start, --samples uniform candidates rolled through the true simulator are scored in
+fp32 and bf16 (the same frames): largest and mean bf16 error, correlation, overlap of the 10% elites, and the
+fp32 score of the candidate bf16 picks against the fp32 best.
 """
 
 from __future__ import annotations
@@ -127,6 +132,45 @@ def plan_flops(planner, obs, cfg) -> float:
     return float(fc.get_total_flops())
 
 
+def ranking_parity(reward_path: str, samples: int, horizon: int) -> dict:
+    from lorel.core.precision import autocast
+    from lorel.envs import TASKS, LorelTabletopEnv
+    from lorel.plan import Observation, SimulatorModel
+    from lorel.plan.factory import build_cost, load_reward_for_planning
+
+    reward = load_reward_for_planning(reward_path)
+    sim, env = SimulatorModel(), LorelTabletopEnv()
+    out = {}
+    print(f"bf16 vs fp32 scores of {reward.version} on {samples} true-simulator candidates a task")
+    print(f"  {'task':22}{'fp32 range':>14}{'err max':>9}{'err mean':>9}{'corr':>8}{'elites':>8}"
+          f"{'bf16 pick':>10}{'best':>8}")
+    try:
+        for name, task in TASKS.items():
+            obs, info = env.reset(seed=0, options={"layout": task.start(np.random.default_rng(0))})
+            o = Observation(obs["image"], env.get_state(), info["state"])
+            cost = build_cost("lorel", instruction=task.instruction, reward=reward)
+            cand = torch.rand(samples, horizon, 5, generator=torch.Generator().manual_seed(0)) * 2 - 1
+            frames = sim.bind(o)(cand)
+            s = {}
+            for p in ("fp32", "bf16"):
+                with torch.inference_mode(), autocast("cpu", p):
+                    s[p] = cost.bind(o)(frames).float()
+            err = (s["bf16"] - s["fp32"]).abs()
+            k = max(2, samples // 10)
+            overlap = len(set(s["bf16"].topk(k).indices.tolist()) & set(s["fp32"].topk(k).indices.tolist()))
+            r = {"fp32_min": float(s["fp32"].min()), "fp32_max": float(s["fp32"].max()),
+                 "err_max": float(err.max()), "err_mean": float(err.mean()),
+                 "corr": float(torch.corrcoef(torch.stack([s["bf16"], s["fp32"]]))[0, 1]),
+                 "elite_overlap": overlap, "elites": k, "fp32_of_bf16_pick": float(s["fp32"][s["bf16"].argmax()])}
+            out[name] = r
+            print(f"  {name:22}{r['fp32_min']:7.3f}-{r['fp32_max']:.3f}{r['err_max']:9.4f}{r['err_mean']:9.4f}"
+                  f"{r['corr']:8.4f}{overlap:5d}/{k:<2d}{r['fp32_of_bf16_pick']:10.4f}{r['fp32_max']:8.4f}")
+    finally:
+        sim.close()
+        env.close()
+    return out
+
+
 def planner_token(data: Path) -> str:
     sys.path.insert(0, str(ROOT))
     from app.db import Store, upgrade
@@ -216,7 +260,11 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to time")
     p.add_argument("--service", action="store_true", help="also time POST /api/plan on a real uvicorn")
     p.add_argument("--json", help="also write the figures here")
+    p.add_argument("--ranking", metavar="REWARD", help="only the bf16 ranking check with this trained reward")
     args = p.parse_args(argv)
+    if args.ranking:
+        write_figures(args.json, {"ranking": ranking_parity(args.ranking, args.samples, args.horizon)})
+        return 0
 
     from lorel.core.precision import cpu_bf16_flags, resolve_precision
     from lorel.plan import CEMConfig, LearnedDynamics, Observation, Planner
