@@ -252,7 +252,7 @@ def bench_family(name, args, threads, rates, tmp) -> dict:
     for h in clocks.values():
         for x in h.handles:
             x.remove()
-    if args.compile:
+    if args.compile and getattr(built["fast"][0], "compile_pays", False):  # what --compile auto would compile
         c = compiled_rate(name, args, threads, tmp)
         gflops = flops["fast"] / (c["step_ms"] / 1e3) / 1e9
         out["compiled"] = {**c, "gflop_per_s": gflops, "of_bf16_matmul": gflops / rates["bf16"]}
@@ -305,7 +305,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--families", nargs="+", default=["reward", "dynamics", "lcbc", "lcrl"])
     ap.add_argument("--side-by-side", action="store_true")
-    ap.add_argument("--compile", action="store_true", help="also time the fast path under torch.compile")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time the fast path under torch.compile, for the families that compile by default")
     ap.add_argument("--json", help="also write the figures here")
     ap.add_argument("--json-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()

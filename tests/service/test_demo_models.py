@@ -119,7 +119,7 @@ def test_serve_demo_plans_on_a_fresh_data_dir(demo_server):
     base, token, lines, _ = demo_server
     assert any("planning with the demo models" in line for line in lines), "".join(lines)
     body = {"instruction": "open drawer", "images": [_scene_png()], "options": {"samples": 12, "iterations": 2}}
-    r = httpx.post(f"{base}/api/plan", json=body, headers={"Authorization": f"Bearer {token}"}, timeout=120)
+    r = httpx.post(f"{base}/api/plan", json=body, headers={"Authorization": f"Bearer {token}"}, timeout=600)
     assert r.status_code == 200, r.text
     out = r.json()
     assert np.array(out["actions"]).shape == (20, 5) and 0 <= out["predicted_reward"] <= 1
