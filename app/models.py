@@ -16,6 +16,8 @@ ASSIGNMENT_STATES = ("leased", "submitted", "released")
 REVIEW_ACTIONS = ("exclude", "restore")
 PLATFORMS = ("mturk", "prolific", "other")
 PROCEDURAL_ANNOTATOR = "procedural"
+GOLD_SOURCES = ("procedural", "admin")
+LABEL_ORDERS = ("default", "informative")
 
 
 def utcnow() -> dt.datetime:
@@ -110,6 +112,13 @@ class Study(Base):
     # New worker ids beyond this many are refused (docs/service.md: what a study link trusts).
     max_participants: Mapped[int] = mapped_column(Integer, default=100, server_default="100")
     active: Mapped[bool] = mapped_column(Boolean, default=True)
+    # Gold episodes (app.gold): the share of a worker's tasks that are gold, and the mean gold agreement below
+    # which a worker with at least gold_min_labels gold labels is paused (None: never paused).
+    gold_rate: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
+    gold_pause_below: Mapped[float | None] = mapped_column(Float)
+    gold_min_labels: Mapped[int] = mapped_column(Integer, default=3, server_default="3")
+    # None: the service's LOREL_QUEUE_ORDER; "informative": app.label_order's priorities first
+    label_order: Mapped[str | None] = mapped_column(String(20))
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
@@ -235,4 +244,51 @@ class TextEmbedding(Base):
     text_sha256: Mapped[str] = mapped_column(String(64), primary_key=True)
     dim: Mapped[int] = mapped_column(Integer)
     vec: Mapped[bytes] = mapped_column(LargeBinary)  # float32, unit length
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class LabelScore(Base):
+    """The reward model's view of one label (app.qc): R(s0, sT, label) on its own episode and on K others."""
+
+    __tablename__ = "label_scores"
+    __table_args__ = (UniqueConstraint("annotation_id", "model"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    annotation_id: Mapped[int] = mapped_column(ForeignKey("annotations.id", ondelete="CASCADE"), index=True)
+    model: Mapped[str] = mapped_column(String(200))  # app.qc.model_key of the checkpoint
+    own_score: Mapped[float] = mapped_column(Float)
+    other_max: Mapped[float] = mapped_column(Float)
+    other_mean: Mapped[float] = mapped_column(Float)
+    others: Mapped[int] = mapped_column(Integer)  # episodes scored besides its own
+    other_episode_id: Mapped[int | None] = mapped_column(ForeignKey("episodes.id", ondelete="SET NULL"))
+    higher_elsewhere: Mapped[int] = mapped_column(Integer)  # of the others, how many scored above own
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class GoldEpisode(Base):
+    """An episode whose label is known; crowd workers get it like any other (app.gold)."""
+
+    __tablename__ = "gold_episodes"
+    __table_args__ = (CheckConstraint(_one_of("source", GOLD_SOURCES), name="source"),)
+    episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"), primary_key=True)
+    instruction: Mapped[str] = mapped_column(Text)
+    source: Mapped[str] = mapped_column(String(20))
+    created_by: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class GoldAssignment(Base):
+    """Leases handed out by the gold path: their submit takes no slot of the episode (app.gold)."""
+
+    __tablename__ = "gold_assignments"
+    assignment_id: Mapped[int] = mapped_column(ForeignKey("assignments.id", ondelete="CASCADE"), primary_key=True)
+
+
+class EpisodePriority(Base):
+    """How much an episode's label is expected to teach the reward (app.label_order); higher is served first."""
+
+    __tablename__ = "episode_priorities"
+    episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"), primary_key=True)
+    priority: Mapped[float] = mapped_column(Float, index=True)
+    reason: Mapped[str] = mapped_column(String(200), default="")
+    method: Mapped[str] = mapped_column(String(200))
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
