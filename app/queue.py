@@ -127,7 +127,10 @@ def _statements(by_dataset: bool) -> dict:
     # Progress in one round trip: labels done (overall, or in a study) and episodes available.
     progress = select(_DONE.scalar_subquery(), available)
     progress_in_study = select(_DONE_IN_STUDY.scalar_subquery(), available)
-    return {"live": live, "candidate": candidate, "progress": progress, "progress_in_study": progress_in_study}
+    from .label_order import prioritised  # the optional "informative" order (app.label_order)
+
+    return {"live": live, "candidate": candidate, "candidate_informative": prioritised(candidate),
+            "progress": progress, "progress_in_study": progress_in_study}
 
 
 def _lock_annotator(s: Session, annotator_id: int) -> None:
@@ -140,8 +143,10 @@ def _lock_episode(s: Session, episode_id: int) -> Episode | None:
 
 def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: float,
               dataset_id: int | None = None, study: Study | None = None,
-              external_assignment_id: str | None = None, now: dt.datetime | None = None) -> Task | None:
-    """The annotator's live lease if any, else a new lease on an episode that still needs labels; None if none."""
+              external_assignment_id: str | None = None, now: dt.datetime | None = None,
+              order: str = "default") -> Task | None:
+    """The annotator's live lease if any, else a new lease on an episode that still needs labels; None if none.
+    order "informative": episodes with the highest app.label_order priority first."""
     fixed = now
     me = annotator.id
     st = _statements(dataset_id is not None)
@@ -154,7 +159,8 @@ def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: f
 
     tried: list[int] = []
     while True:
-        ep = s.scalar(st["candidate"], {**params, "tried": tried})
+        ep = s.scalar(st["candidate_informative" if order == "informative" else "candidate"],
+                      {**params, "tried": tried})
         if ep is None:
             return None
         # The search ran on the statement's snapshot; recount now that the row is ours.

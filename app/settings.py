@@ -45,6 +45,9 @@ class Settings(BaseSettings):
     plan_max_iterations: int = Field(5, ge=1, le=50)
     plan_threads: int | None = Field(None, ge=1, le=256, description="torch threads of the planner (default: torch's)")
     plan_nice: int = Field(19, ge=0, le=19, description="niceness of the planner process (annotators go first)")
+    queue_order: Literal["default", "informative"] = Field(
+        "default", description="informative: serve first the episodes with the highest priority from "
+                               "`lorel qc priorities` (a study's label_order overrides it)")
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     public_url: str = Field("", description="base URL printed in sign-in links; default http://host:port")

@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Body, Path, Response
 
-from .. import queue
+from .. import gold, label_order, queue
 from ..deps import CallerDep, SettingsDep, StoreDep
 from ..schemas import Message, NextTaskIn, NextTaskOut, SubmitIn, SubmitOut, TaskOut
 from .common import annotation_out, episode_out, progress_out
@@ -26,6 +26,8 @@ def next_task(caller: CallerDep, store: StoreDep, settings: SettingsDep,
     dataset_id = study.dataset_id if study is not None else body.dataset_id
     target = settings.annotations_per_episode
     lease = settings.lease_seconds
+    opts = gold.study_options(store, study.id if study is not None else None)  # gold and order options
+    gold.check_not_paused(store, caller.user, opts)  # 403 for a paused worker (app.gold); reads, so not inside
     with store.writing() as s:
         prog = queue.progress(s, caller.user, target=target, dataset_id=dataset_id, study=study)
         if prog.goal is not None and prog.done >= prog.goal:
@@ -34,9 +36,13 @@ def next_task(caller: CallerDep, store: StoreDep, settings: SettingsDep,
         if study is not None and prog.done == 0:
             # An identity that has not submitted yet may be invented: it holds one episode, briefly.
             lease = min(lease, settings.crowd_first_lease_seconds)
-        task = queue.next_task(s, caller.user, target=target, lease_seconds=lease,
-                               dataset_id=dataset_id, study=study,
-                               external_assignment_id=body.external_assignment_id)
+        task = None if opts is None else gold.next_gold_task(
+            s, caller.user, opts, lease_seconds=lease, external_assignment_id=body.external_assignment_id)
+        if task is None:
+            task = queue.next_task(s, caller.user, target=target, lease_seconds=lease,
+                                   dataset_id=dataset_id, study=study,
+                                   external_assignment_id=body.external_assignment_id,
+                                   order=label_order.order_for(settings.queue_order, opts))
         if task is None:
             return NextTaskOut(task=None, progress=progress_out(prog),
                                message="No episodes need labels right now. Thank you!")
@@ -55,9 +61,11 @@ def submit(assignment_id: Annotated[int, Path(ge=1, le=2**31 - 1)], body: Submit
     """Store the label of a leased episode. Repeating the same submit (retry, double click) stores nothing new."""
     target = settings.annotations_per_episode
     with store.writing() as s:
-        ann, created = queue.submit(s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing,
-                                    cant_tell=body.cant_tell, target=target,
-                                    max_chars=settings.max_instruction_chars)
+        done = gold.submit_gold(s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing,
+                                cant_tell=body.cant_tell, max_chars=settings.max_instruction_chars)
+        ann, created = done if done is not None else queue.submit(
+            s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing,
+            cant_tell=body.cant_tell, target=target, max_chars=settings.max_instruction_chars)
         study = caller.study
         prog = queue.progress(s, caller.user, target=target,
                               dataset_id=study.dataset_id if study is not None else None, study=study)
