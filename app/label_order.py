@@ -3,10 +3,11 @@
 Two measures of how much an episode's label should teach the reward model, both computed by
 `lorel qc priorities` and stored in episode_priorities (higher first):
 
-* ``rarity``: how rare the episode's change is in its dataset. Each episode's first and last simulator
-  states give the changes it shows (the procedural labeller's phrases: "open drawer", "move white mug left",
-  ...); an episode scores the surprisal -log2 p of its rarest change, so the few episodes that open the
-  drawer come before the many that nudge a mug. Needs the tabletop's 15-value state (lorel.envs).
+* ``rarity``: rare changes first, covered evenly. Each episode's first and last simulator states give the
+  changes it shows (the procedural labeller's phrases: "open drawer", "move white mug left", ...); episodes
+  are ordered greedily by the surprisal (-log2 p) of their changes, discounted by how often the episodes
+  already chosen show them (coverage_order), so the few that open the drawer come early without the order
+  taking all of them before anything else. Needs the tabletop's 15-value state (lorel.envs).
 * ``uncertainty``: where the current reward model is least certain. R(s0, sT, l) over a bank of instructions
   (the dataset's labels so far); an episode scores the mean binary entropy of those scores.
 
@@ -62,16 +63,37 @@ def changes(s0: np.ndarray, sT: np.ndarray) -> list[str]:
     return sorted(out) or ["no change"]
 
 
-def rarity_scores(signatures: list[list[str]]) -> tuple[list[float], list[str]]:
-    """Per episode: surprisal (bits) of its rarest change, and that change."""
-    counts = collections.Counter(c for sig in signatures for c in set(sig))
-    n = max(len(signatures), 1)
-    out, why = [], []
-    for sig in signatures:
-        best = max(set(sig), key=lambda c: (-counts[c], c))
-        out.append(-math.log2(counts[best] / n))
-        why.append(f"rare change: {best} ({counts[best]} of {n} episodes)")
-    return out, why
+def coverage_order(signatures: list[list[str]]) -> tuple[list[int], list[str]]:
+    """A labelling order that covers rare changes first without piling on one: greedily the episode whose
+    changes add the most surprisal (-log2 p of each change in the dataset), each change's worth divided by
+    1 + the number of chosen episodes that show it already. Returns (episode positions in order, the reason
+    for each position's choice). Lazy greedy: gains only fall as episodes are chosen, so a stale heap entry
+    is recomputed only when it reaches the top."""
+    import heapq
+
+    n = len(signatures)
+    sigs = [sorted(set(sig)) for sig in signatures]
+    counts = collections.Counter(c for sig in sigs for c in sig)
+    bits = {c: -math.log2(k / max(n, 1)) for c, k in counts.items()}
+    chosen: collections.Counter = collections.Counter()
+
+    def gain(i: int) -> float:
+        return sum(bits[c] / (1 + chosen[c]) for c in sigs[i])
+
+    heap = [(-gain(i), i) for i in range(n)]
+    heapq.heapify(heap)
+    order, why = [], {}
+    while heap:
+        _, i = heapq.heappop(heap)
+        g = gain(i)
+        if heap and g < -heap[0][0] - 1e-12:
+            heapq.heappush(heap, (-g, i))
+            continue
+        rarest = min(sigs[i], key=lambda c: (counts[c], c))
+        why[i] = f"{rarest} ({counts[rarest]} of {n} episodes; {chosen[rarest]} before it)"
+        order.append(i)
+        chosen.update(sigs[i])
+    return order, [why[i] for i in range(n)]
 
 
 def _episode_states(path: str) -> tuple[np.ndarray, np.ndarray]:
@@ -111,7 +133,10 @@ def compute_priorities(store: Store, dataset: str | int, *, method: str = "rarit
                 raise OrderError(f"episode {e.id} has a {s0.shape[0]}-value state, not the tabletop's 15: "
                                  f"use --method uncertainty with a reward checkpoint")
             sigs.append(changes(s0, sT))
-        values, reasons = rarity_scores(sigs)
+        order, why = coverage_order(sigs)
+        values, reasons = [0.0] * len(eps), why
+        for rank, i in enumerate(order):
+            values[i] = float(len(eps) - rank)  # the first in the coverage order gets the highest priority
         label = "rarity"
     else:
         from .qc import EndFrames, QCError, load_scorer, model_key
