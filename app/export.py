@@ -237,3 +237,31 @@ def export_dataset(store: Store, dataset: str | int, out: str | Path, filters: E
     return _record(store, out, snap, lambda s: Export(
         dataset_id=ds.id, created_by_id=created_by_id, created_by=created_by, path=str(out.resolve()),
         filters=recorded, counts=snap.manifest["counts"], content_hash=snap.content_hash))
+
+
+def lerobot_of_export(store: Store, export_id: int, *, keep_flagged: bool = False) -> dict:
+    """Write the LeRobot v3 dataset of a recorded export beside its snapshot (``<snapshot>-lerobot``), once: a
+    second call returns the dataset already there. The snapshot must still be the one recorded."""
+    from lorel.data.lerobot import LeRobotError, export_lerobot
+
+    with store.reading() as s:
+        rec = s.get(Export, export_id)
+    if rec is None:
+        raise LookupError(f"no export {export_id}")
+    out = Path(f"{rec.path}-lerobot")
+    if (out / "meta" / "info.json").is_file():
+        return {"export_id": rec.id, "out": str(out), "created": False}
+    try:
+        snap = Snapshot(rec.path)
+    except SnapshotError as exc:
+        raise ExportError(f"export {rec.id}: its snapshot cannot be read ({exc})") from exc
+    if snap.content_hash != rec.content_hash:
+        raise ExportError(f"export {rec.id}: the snapshot at {rec.path} is not the one recorded (content hash "
+                          f"{snap.content_hash[:12]}, recorded {rec.content_hash[:12]})")
+    try:
+        res = export_lerobot(rec.path, out, keep_flagged=keep_flagged, progress=False)
+    except LeRobotError as exc:
+        raise ExportError(f"export {rec.id}: {exc}") from exc
+    except OSError as exc:
+        raise ExportError(f"{out}: cannot write the LeRobot dataset ({exc})") from exc
+    return {"export_id": rec.id, **res, "created": True}

@@ -157,7 +157,7 @@ def compute_priorities(store: Store, dataset: str | int, *, method: str = "rarit
                 s0, sT = frames.get(e.id, e.path, list(e.cameras), e.num_frames)
             except QCError as exc:
                 raise OrderError(str(exc)) from exc
-            p = scorer.score(s0[None], sT[None], emb).float().cpu().numpy().clip(1e-6, 1 - 1e-6)
+            p = scorer.score(s0[None], np.repeat(sT[None], len(bank), 0), emb).float().cpu().numpy().clip(1e-6, 1 - 1e-6)
             h = float(np.mean(-(p * np.log2(p) + (1 - p) * np.log2(1 - p))))
             values.append(h)
             reasons.append(f"reward entropy {h:.3f} bits over {len(bank)} instructions")

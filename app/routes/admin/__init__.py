@@ -2,8 +2,8 @@
 
 from fastapi import APIRouter
 
-from . import agreement, annotations, config, datasets, qc, stats, studies, users
+from . import agreement, annotations, config, datasets, lerobot, qc, stats, studies, users
 
 router = APIRouter()
-for _m in (datasets, annotations, stats, agreement, users, studies, config, qc):
+for _m in (datasets, annotations, stats, agreement, users, studies, config, qc, lerobot):
     router.include_router(_m.router)
