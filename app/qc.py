@@ -247,7 +247,8 @@ def scored_labels(store: Store, *, model: str | None = None, dataset_id: int | N
         own, other = LabelScore.own_score, LabelScore.other_max
         flag = (own < threshold) | (other > own + margin)
         base = (select(LabelScore, Annotation.text, Annotation.episode_id, Annotation.excluded, Episode.key,
-                       Episode.dataset_id, Annotator.id.label("annotator_id"), Annotator.name)
+                       Episode.dataset_id, Annotator.id.label("annotator_id"), Annotator.name, Episode.num_frames,
+                       Episode.frame_width, Episode.frame_height, Episode.cameras)
                 .join(Annotation, Annotation.id == LabelScore.annotation_id)
                 .join(Episode, Episode.id == Annotation.episode_id)
                 .join(Annotator, Annotator.id == Annotation.annotator_id)
@@ -268,8 +269,10 @@ def scored_labels(store: Store, *, model: str | None = None, dataset_id: int | N
                   own_score=round(ls.own_score, 4), other_max=round(ls.other_max, 4),
                   other_mean=round(ls.other_mean, 4), others=ls.others, other_episode_id=ls.other_episode_id,
                   higher_elsewhere=ls.higher_elsewhere,
-                  reasons=flag_reasons(ls.own_score, ls.other_max, threshold, margin))
-             for ls, text, ep_id, ex, key, ds, aid, name in rows]
+                  reasons=flag_reasons(ls.own_score, ls.other_max, threshold, margin),
+                  frames_url=f"/api/episodes/{ep_id}/frames.png", num_frames=nf, frame_width=fw, frame_height=fh,
+                  views=len(cams))
+             for ls, text, ep_id, ex, key, ds, aid, name, nf, fw, fh, cams in rows]
     for it in items:
         it["flagged"] = bool(it["reasons"])
     return {"model": model, "total": total, "flagged": flagged, "items": items}

@@ -1,10 +1,10 @@
 // The admin page: progress, the annotation table with filters and bulk review, statistics, agreement, export,
 // users and studies. All data comes from /api/admin/...; every string from the store goes in via textContent.
-import { $, $$, Player, api, clearToken, el, setToken, takeTokenFromUrl, toast } from "./common.js";
+import { $, $$, Player, api, clearToken, el, fetchImage, setToken, takeTokenFromUrl, toast } from "./common.js";
 
 const TOKEN_KEY = "lorel.admin.token";
 const state = { token: null, config: null, datasets: [], page: 0, pageSize: 50, total: 0, selected: new Set(),
-                filters: {}, users: [] };
+                filters: {}, users: [], qcSort: "own_score", qcDesc: false, studies: [] };
 const call = (method, path, body) => api(state.token, method, path, body);
 const fmtTime = (iso) => new Date(iso).toLocaleString();
 
@@ -13,7 +13,7 @@ function showTab(name) {
   for (const b of $$("#tabs button")) b.classList.toggle("active", b.dataset.tab === name);
   for (const p of $$("[data-pane]")) p.classList.toggle("hidden", p.dataset.pane !== name);
   const load = { overview: loadDatasets, annotations: loadAnnotations, stats: loadStats, export: loadExports,
-                 people: loadPeople }[name];
+                 people: loadPeople, checks: loadChecks }[name];
   if (load) load().catch((e) => toast(e.message, "error"));
 }
 
@@ -160,6 +160,85 @@ async function loadAgreement() {
   } finally { $("#ag-load").disabled = false; }
 }
 
+// --- checks: flagged labels, gold agreement, study options ----------------------------------------------------------
+// First and last frame of each camera, cut from the episode's frame sheet (column 0 and column T-1).
+async function drawEnds(canvas, row) {
+  const sheet = await fetchImage(state.token, row.frames_url);
+  const w = row.frame_width, h = row.frame_height, k = 2;
+  canvas.width = 2 * w * k + 4;
+  canvas.height = row.views * h * k;
+  const g = canvas.getContext("2d");
+  g.imageSmoothingEnabled = false;
+  for (let v = 0; v < row.views; v++) {
+    g.drawImage(sheet, 0, v * h, w, h, 0, v * h * k, w * k, h * k);
+    g.drawImage(sheet, (row.num_frames - 1) * w, v * h, w, h, w * k + 4, v * h * k, w * k, h * k);
+  }
+  canvas.dataset.drawn = "1";
+}
+
+async function loadFlags() {
+  const q = new URLSearchParams({ threshold: $("#qc-threshold").value || "0.5", margin: $("#qc-margin").value || "0.3",
+    flagged: $("#qc-flagged").checked, sort: state.qcSort, desc: state.qcDesc, limit: 100 });
+  if ($("#qc-ds").value) q.set("dataset_id", $("#qc-ds").value);
+  const r = await call("GET", `/api/admin/qc/labels?${q}`);
+  $("#qc-summary").textContent = r.model ? `${r.flagged} of ${r.total} scored labels flagged (model ${r.model})`
+    : "No scores yet: run `lorel qc score --checkpoint RUN`.";
+  for (const th of $$("#qc-table th[data-sort]")) {
+    th.classList.toggle("sorted", th.dataset.sort === state.qcSort);
+    th.dataset.dir = th.dataset.sort === state.qcSort ? (state.qcDesc ? "desc" : "asc") : "";
+  }
+  const tb = $("#qc-table tbody");
+  tb.replaceChildren();
+  for (const it of r.items) {
+    const canvas = el("canvas", { class: "ends", "aria-label": `first and last frame of ${it.episode_key}` });
+    const ep = el("a", { href: "#", text: it.episode_key, onclick: (e) => { e.preventDefault(); preview(it.episode_id); } });
+    tb.append(el("tr", { "data-id": it.annotation_id, class: it.excluded ? "excluded" : "" },
+      el("td", {}, canvas, el("div", { class: "small" }, ep)),
+      el("td", { class: "num", text: it.annotation_id }), el("td", { text: it.annotator }),
+      el("td", { class: "text", text: it.instruction }),
+      el("td", { class: "num", text: it.own_score.toFixed(3) }),
+      el("td", { class: "num", text: it.other_max.toFixed(3), title: `episode ${it.other_episode_id}` }),
+      el("td", { class: "num", text: (it.other_max - it.own_score).toFixed(3) }),
+      el("td", { class: "badges" }, ...it.reasons.map((x) => el("span", { class: "badge np", text: x })))));
+    drawEnds(canvas, it).catch((e) => toast(e.message, "error"));
+  }
+  if (!r.items.length) tb.append(el("tr", {}, el("td", { colspan: 8, class: "muted", text: "No labels to show." })));
+}
+
+async function loadGold() {
+  const [rows, gold] = await Promise.all([call("GET", "/api/admin/gold/annotators"), call("GET", "/api/admin/gold")]);
+  $("#gold-count").textContent = `${gold.length} gold episode${gold.length === 1 ? "" : "s"}`;
+  const tb = $("#gold-table tbody");
+  tb.replaceChildren(...rows.map((r) => el("tr", { "data-annotator": r.annotator_id, class: r.paused ? "excluded" : "" },
+    el("td", { text: r.annotator }), el("td", { text: r.platform || "" }), el("td", { class: "num", text: r.gold_labels }),
+    el("td", { class: "num", text: r.mean_similarity.toFixed(3) }), el("td", { class: "num", text: r.min_similarity.toFixed(3) }),
+    el("td", { class: "num", text: r.mean_reward === null ? "" : r.mean_reward.toFixed(3) }),
+    el("td", {}, r.paused ? el("span", { class: "badge ex", text: "paused" }) : "active"))));
+  if (!rows.length) tb.append(el("tr", {}, el("td", { colspan: 7, class: "muted", text: "No labels on gold episodes yet." })));
+}
+
+async function loadStudyChecks() {
+  state.studies = await call("GET", "/api/admin/studies");
+  const sel = $("#sc-study");
+  const keep = sel.value;
+  sel.replaceChildren(...state.studies.map((s) => el("option", { value: s.id, text: s.name })));
+  if (keep) sel.value = keep;
+  await showStudyChecks();
+}
+
+async function showStudyChecks() {
+  const id = $("#sc-study").value;
+  if (!id) { $("#sc-now").textContent = "no studies yet"; return; }
+  const c = await call("GET", `/api/admin/studies/${id}/checks`);
+  $("#sc-now").textContent = `now: gold rate ${c.gold_rate}, pause below ${c.gold_pause_below ?? "none"}, ` +
+    `min ${c.gold_min_labels}, order ${c.label_order ?? "the service's"}`;
+}
+
+async function loadChecks() {
+  if (!state.datasets.length) await loadDatasets();
+  await Promise.all([loadFlags(), loadGold(), loadStudyChecks()]);
+}
+
 // --- export ----------------------------------------------------------------------------------------------------
 async function loadExports() {
   if (!state.datasets.length) await loadDatasets();
@@ -169,7 +248,21 @@ async function loadExports() {
     el("td", { class: "num", text: x.id }), el("td", { class: "small", text: fmtTime(x.created_at) }),
     el("td", { text: x.created_by }), el("td", { text: name[x.dataset_id] || x.dataset_id }),
     el("td", { class: "num", text: x.counts.episodes }), el("td", { class: "num", text: x.counts.labels }),
-    el("td", { class: "small", text: x.content_hash.slice(0, 12) }), el("td", { class: "small text", text: x.path }))));
+    el("td", { class: "small", text: x.content_hash.slice(0, 12) }), el("td", { class: "small text", text: x.path }),
+    el("td", {}, el("button", { type: "button", text: "Write LeRobot", "data-export": x.id,
+      onclick: (e) => lerobot(x.id, e.target).catch((err) => toast(err.message, "error")) })))));
+}
+
+// The export's LeRobot v3 dataset, written beside its snapshot (once; a second click shows where it is).
+async function lerobot(id, button) {
+  button.disabled = true;
+  try {
+    const r = await call("POST", `/api/admin/exports/${id}/lerobot`);
+    const out = $("#export-result");
+    out.classList.remove("hidden");
+    out.textContent = JSON.stringify(r, null, 2);
+    toast(r.created ? `LeRobot dataset written: ${r.episodes} episode(s)` : "This export's LeRobot dataset exists already");
+  } finally { button.disabled = false; }
 }
 
 async function doExport(e) {
@@ -270,6 +363,38 @@ function wire() {
   $("#st-ds").addEventListener("change", () => loadStats());
   $("#st-src").addEventListener("change", () => loadStats());
   $("#ag-load").addEventListener("click", () => loadAgreement().catch((e) => toast(e.message, "error")));
+  $("#qc-form").addEventListener("submit", (e) => { e.preventDefault(); loadFlags().catch((err) => toast(err.message, "error")); });
+  for (const th of $$("#qc-table th[data-sort]")) {
+    th.addEventListener("click", () => {
+      state.qcDesc = state.qcSort === th.dataset.sort ? !state.qcDesc : false;
+      state.qcSort = th.dataset.sort;
+      loadFlags().catch((err) => toast(err.message, "error"));
+    });
+  }
+  $("#gold-add").addEventListener("submit", async (e) => {
+    e.preventDefault();
+    const f = Object.fromEntries(new FormData(e.target));
+    try {
+      const r = await call("POST", "/api/admin/gold", { dataset_id: Number(f.dataset_id), count: Number(f.count) });
+      toast(`${r.added} episode(s) marked gold; ${r.gold_episodes} in all`);
+      await loadGold();
+    } catch (err) { toast(err.message, "error"); }
+  });
+  $("#sc-study").addEventListener("change", () => showStudyChecks().catch((e) => toast(e.message, "error")));
+  $("#study-checks").addEventListener("submit", async (e) => {
+    e.preventDefault();
+    const f = Object.fromEntries(new FormData(e.target));
+    const body = {};
+    if (f.gold_rate !== "") body.gold_rate = Number(f.gold_rate);
+    if (f.gold_pause_below !== "") body.gold_pause_below = Number(f.gold_pause_below);
+    if (f.gold_min_labels !== "") body.gold_min_labels = Number(f.gold_min_labels);
+    if (f.label_order) body.label_order = f.label_order;
+    try {
+      await call("PATCH", `/api/admin/studies/${f.study_id}/checks`, body);
+      toast("Study options saved");
+      await Promise.all([showStudyChecks(), loadGold()]);
+    } catch (err) { toast(err.message, "error"); }
+  });
   $("#export-form").addEventListener("submit", (e) => doExport(e).catch((err) => toast(err.message, "error")));
   $("#user-form").addEventListener("submit", async (e) => {
     e.preventDefault();

@@ -34,6 +34,11 @@ class ScoredLabel(BaseModel):
     higher_elsewhere: int = Field(description="other episodes that score above the label's own")
     flagged: bool
     reasons: list[str]
+    frames_url: str = Field(description="the episode's frame sheet (row = camera, column = frame)")
+    num_frames: int
+    frame_width: int
+    frame_height: int
+    views: int
 
 
 class ScoredPage(BaseModel):
