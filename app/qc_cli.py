@@ -12,9 +12,13 @@ def _score(args) -> int:
     from .cli import _settings, _store
     from .qc import QCError, score_labels
 
-    store = _store(_settings(args))
+    settings = _settings(args)
+    checkpoint = args.checkpoint or settings.reward_checkpoint
+    if checkpoint is None:
+        raise CLIError("give --checkpoint RUN (or set LOREL_REWARD_CHECKPOINT)")
+    store = _store(settings)
     try:
-        rep = score_labels(store, args.checkpoint, dataset=args.dataset, others=args.others, seed=args.seed,
+        rep = score_labels(store, checkpoint, dataset=args.dataset, others=args.others, seed=args.seed,
                            rescore=args.rescore, device=args.device, progress=not args.quiet,
                            sources=tuple(args.source))
     except QCError as exc:
@@ -91,7 +95,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q = qsub.add_parser("score", help="score labels with a reward checkpoint on their own and K other episodes "
                                       "(resumable; the admin page lists the flagged ones)")
     _common(q)
-    q.add_argument("--checkpoint", required=True, help="reward run folder (its best/) or checkpoint folder")
+    q.add_argument("--checkpoint", help="reward run folder (its best/) or checkpoint folder; default: "
+                                        "LOREL_REWARD_CHECKPOINT")
     q.add_argument("--dataset", help="only this dataset (default: all)")
     q.add_argument("--others", type=int, default=DEFAULT_OTHERS, help="other episodes each label is scored on")
     q.add_argument("--seed", type=int, default=0, help="draws the other episodes")

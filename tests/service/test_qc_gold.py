@@ -7,6 +7,7 @@ import pytest
 from sqlalchemy import select
 
 from .conftest import bearer, seed
+from .qc_fixtures import reward_run  # noqa: F401 (a fixture)
 
 
 def _worker(client, key, wid) -> dict:
@@ -158,3 +159,23 @@ def test_gold_without_a_procedural_label_is_refused_whole(seeded, store):
             add_gold(s, _episode_ids(store)[:2], created_by="t")
     with store.reading() as s:
         assert s.scalars(select(GoldEpisode)).all() == []
+
+
+def test_agreement_shows_the_reward_score_once_labels_are_scored(client, seeded, store, reward_run):  # noqa: F811
+    from app.models import LabelScore
+    from app.qc import score_labels
+
+    admin = bearer(seeded.admin_token)
+    gold = _episode_ids(store)[:2]
+    client.post("/api/admin/gold", headers=admin, json={"episode_ids": gold, "instruction": "open the drawer"})
+    key, sid = _make_study(client, admin, seeded.dataset_id, gold_rate=1.0)
+    tok = _worker(client, key, "R1")
+    for t in ("open drawer", "close the drawer"):
+        task = client.post("/api/tasks/next", headers=tok).json()["task"]
+        client.post(f"/api/assignments/{task['assignment_id']}/submit", headers=tok, json={"instruction": t})
+    assert client.get("/api/admin/gold/annotators", headers=admin).json()[0]["mean_reward"] is None
+    score_labels(store, reward_run, others=2, progress=False)
+    with store.reading() as s:
+        own = [x.own_score for x in s.scalars(select(LabelScore))]
+    row = client.get("/api/admin/gold/annotators", headers=admin, params={"study_id": sid}).json()[0]
+    assert row["reward_labels"] == 2 and row["mean_reward"] == pytest.approx(sum(own) / 2, abs=1e-4)
