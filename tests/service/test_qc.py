@@ -258,3 +258,33 @@ def test_admin_writes_a_lerobot_dataset_of_an_export(labelled, client, store, tm
     assert client.post("/api/admin/exports/999999/lerobot", headers=admin).status_code == 404
     assert client.post(f"/api/admin/exports/{ex['id']}/lerobot",
                        headers=bearer(labelled.annotator_tokens[0])).status_code == 403
+
+
+def test_cli_marks_gold_and_computes_priorities(tmp_path, sqlite_url, small_episode_dir):
+    import subprocess
+    import sys
+
+    from app.db import Store
+    from app.models import EpisodePriority, GoldEpisode
+
+    store = Store(make_settings(sqlite_url, tmp_path / "data"))
+    seed(store, small_episode_dir, procedural=True)
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "lorel.cli", "qc", *args, "--database-url", sqlite_url],
+                              capture_output=True, text=True)
+
+    r = run("gold", "add", "--dataset", "sim", "--count", "3")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["added"] == 3
+    r = run("gold", "add", "--dataset", "sim")
+    assert r.returncode == 2 and "--dataset needs --count" in r.stderr
+    r = run("priorities", "--dataset", "sim", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["episodes"] == 8
+    r = run("priorities", "--dataset", "nope", "--quiet")
+    assert r.returncode == 2 and "no dataset 'nope'" in r.stderr
+    with store.reading() as s:
+        assert len(s.scalars(select(GoldEpisode)).all()) == 3
+        assert len(s.scalars(select(EpisodePriority)).all()) == 8
+    store.dispose()
