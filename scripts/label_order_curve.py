@@ -7,7 +7,7 @@ instruction negatives, lorel.reward.eval_pairs). The informative order is app.la
 coverage order, the one `lorel qc priorities` stores for the queue. Runs are resumable (one folder each);
 prints the table, writes summary.json and label_order_curve.png.
 
-    python scripts/label_order_curve.py --pool POOL --test TEST --out results/label_order --budgets 50 100 200
+    python scripts/label_order_curve.py --pool POOL --test TEST --out OUT --budgets 40 80 160 --seeds 0 1
 """
 
 from __future__ import annotations
@@ -83,7 +83,8 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=800)
     p.add_argument("--conv-width", type=float, default=0.5)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0, help="the random order and the trainings")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="one run per seed: the random order and the "
+                                                                     "training's seed")
     args = p.parse_args(argv)
 
     from lorel.reward import TrainConfig, train
@@ -95,35 +96,36 @@ def main(argv=None) -> int:
     files, keys, labels, sigs = read_pool(Path(args.pool))
     tfiles, tkeys, tlabels, _ = read_pool(Path(args.test))
     test_snap = write_subset(out / "test-snapshot", tfiles, tkeys, tlabels, range(len(tfiles)))
-    orders = {"random": [int(i) for i in np.random.default_rng(args.seed).permutation(len(files))],
-              "informative": coverage_order(sigs)[0]}
+    informative = coverage_order(sigs)[0]
+    names = ("random", "informative")
     results = []
-    for budget in sorted(args.budgets):
-        if budget > len(files):
-            print(f"budget {budget} exceeds the pool's {len(files)} episodes", file=sys.stderr)
-            return 2
-        for name, order in orders.items():
-            run = out / "runs" / f"{name}-{budget}"
-            done = run / "result.json"
-            if done.is_file():
-                results.append(json.loads(done.read_text()))
-                continue
-            idx = sorted(order[:budget])
-            snap = write_subset(run / "snapshot", files, keys, labels, idx)
-            cfg = TrainConfig(snapshot=str(snap), out=str(run / "reward"), steps=args.steps, seed=args.seed,
-                              threads=args.threads, conv_width=args.conv_width, val_fraction=0.1,
-                              test_fraction=0.0, eval_every=max(args.steps // 4, 1), progress=True,
-                              resume=(run / "reward" / "last").exists())
-            train(cfg)
-            res = {"order": name, "labels": budget,
-                   "distinct_changes": len({c for i in idx for c in sigs[i]}),
-                   "instructions": len({labels[i] for i in idx}), "held_out": held_out_accuracy(run / "reward",
-                                                                                                 test_snap)}
-            done.write_text(json.dumps(res, indent=2) + "\n")
-            results.append(res)
-            print(json.dumps(res))
+    if max(args.budgets) > len(files):
+        print(f"budget {max(args.budgets)} exceeds the pool's {len(files)} episodes", file=sys.stderr)
+        return 2
+    for budget, seed, name in [(b, s, n) for b in sorted(args.budgets) for s in args.seeds for n in names]:
+        order = informative if name == "informative" else \
+            [int(i) for i in np.random.default_rng(seed).permutation(len(files))]
+        run = out / "runs" / f"{name}-{budget}-seed{seed}"
+        done = run / "result.json"
+        if done.is_file():
+            results.append({**json.loads(done.read_text()), "seed": seed})
+            continue
+        idx = sorted(order[:budget])
+        snap = write_subset(run / "snapshot", files, keys, labels, idx)
+        cfg = TrainConfig(snapshot=str(snap), out=str(run / "reward"), steps=args.steps, seed=seed,
+                          threads=args.threads, conv_width=args.conv_width, val_fraction=0.1,
+                          test_fraction=0.0, eval_every=max(args.steps // 4, 1), progress=True,
+                          resume=(run / "reward" / "last").exists())
+        train(cfg)
+        res = {"order": name, "labels": budget, "seed": seed,
+               "distinct_changes": len({c for i in idx for c in sigs[i]}),
+               "instructions": len({labels[i] for i in idx}), "held_out": held_out_accuracy(run / "reward",
+                                                                                             test_snap)}
+        done.write_text(json.dumps(res, indent=2) + "\n")
+        results.append(res)
+        print(json.dumps(res))
     summary = {"pool": str(args.pool), "pool_episodes": len(files), "test": str(args.test),
-               "test_episodes": len(tfiles), "steps": args.steps, "conv_width": args.conv_width, "seed": args.seed,
+               "test_episodes": len(tfiles), "steps": args.steps, "conv_width": args.conv_width, "seeds": args.seeds,
                "results": results}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     import matplotlib
@@ -132,19 +134,22 @@ def main(argv=None) -> int:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for name in orders:
-        rs = sorted((r for r in results if r["order"] == name), key=lambda r: r["labels"])
-        ax.plot([r["labels"] for r in rs], [r["held_out"]["bal_acc"] for r in rs], "o-", label=name)
+    for k, name in enumerate(names):
+        rs = [r for r in results if r["order"] == name]
+        xs = sorted({r["labels"] for r in rs})
+        mean = [float(np.mean([r["held_out"]["bal_acc"] for r in rs if r["labels"] == x])) for x in xs]
+        line, = ax.plot(xs, mean, "-", label=f"{name} (mean of {len(args.seeds)} seed(s))")
+        ax.scatter([r["labels"] for r in rs], [r["held_out"]["bal_acc"] for r in rs], color=line.get_color(), s=14)
     ax.set_xlabel("labels")
     ax.set_ylabel("held-out balanced accuracy")
     ax.set_title(f"reward accuracy vs labels ({args.steps} steps a run)")
     ax.legend()
     fig.tight_layout()
     fig.savefig(out / "label_order_curve.png", dpi=120)
-    print(f"{'order':12s} {'labels':>6s} {'bal_acc':>8s} {'acc':>6s} {'changes':>8s}")
-    for r in sorted(results, key=lambda r: (r["labels"], r["order"])):
-        print(f"{r['order']:12s} {r['labels']:6d} {r['held_out']['bal_acc']:8.3f} {r['held_out']['acc']:6.3f} "
-              f"{r['distinct_changes']:8d}")
+    print(f"{'order':12s} {'labels':>6s} {'seed':>4s} {'bal_acc':>8s} {'acc':>6s} {'auc':>6s} {'changes':>8s}")
+    for r in sorted(results, key=lambda r: (r["labels"], r["order"], r["seed"])):
+        print(f"{r['order']:12s} {r['labels']:6d} {r['seed']:4d} {r['held_out']['bal_acc']:8.3f} "
+              f"{r['held_out']['acc']:6.3f} {r['held_out']['auc']:6.3f} {r['distinct_changes']:8d}")
     return 0
 
 
