@@ -148,8 +148,10 @@ def _statements(by_dataset: bool) -> dict:
     # Progress in one round trip: labels done (overall, or in a study) and my labels on episodes that need labels.
     progress = select(_DONE.scalar_subquery(), mine)
     progress_in_study = select(_DONE_IN_STUDY.scalar_subquery(), mine)
-    return {"live": live, "candidate": candidate, "progress": progress, "progress_in_study": progress_in_study,
-            "need": need}
+    from .label_order import prioritised  # the optional "informative" order (app.label_order)
+
+    return {"live": live, "candidate": candidate, "candidate_informative": prioritised(candidate),
+            "progress": progress, "progress_in_study": progress_in_study, "need": need}
 
 
 _EXPIRES = bindparam("expires", type_=UTCDateTime())
@@ -209,10 +211,11 @@ def _lock_episode(s: Session, episode_id: int) -> Episode | None:
 def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: float,
               dataset_id: int | None = None, study: Study | None = None,
               external_assignment_id: str | None = None, now: dt.datetime | None = None,
-              locked: bool = False) -> Task | None:
+              locked: bool = False, order: str = "default") -> Task | None:
     """The annotator's live lease if any, else a new lease on an episode that still needs labels; None if none.
 
-    ``locked``: the caller has already locked the annotator's row in this transaction (app.deps.authenticate)."""
+    ``locked``: the caller has already locked the annotator's row in this transaction (app.deps.authenticate).
+    ``order`` "informative": episodes with the highest app.label_order priority first."""
     fixed = now
     me = annotator.id
     st = _statements(dataset_id is not None)
@@ -228,7 +231,8 @@ def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: f
     lease_if_room = _lease_if_room(conn.dialect.name)
     tried: list[int] = []
     while True:
-        ep = conn.execute(st["candidate"], {**params, "tried": tried}).first()
+        which = "candidate_informative" if order == "informative" else "candidate"
+        ep = conn.execute(st[which], {**params, "tried": tried}).first()
         if ep is None:
             return None
         now = fixed or utcnow()

@@ -47,6 +47,9 @@ class Settings(BaseSettings):
     plan_precision: Literal["auto", "bf16", "fp32"] = Field(
         "auto", description="arithmetic of the planner's networks: auto (bf16 where the hardware has it), bf16, fp32")
     plan_nice: int = Field(19, ge=0, le=19, description="niceness of the planner process (annotators go first)")
+    queue_order: Literal["default", "informative"] = Field(
+        "default", description="informative: serve first the episodes with the highest priority from "
+                               "`lorel qc priorities` (a study's label_order overrides it)")
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     public_url: str = Field("", description="base URL printed in sign-in links; default http://host:port")
