@@ -70,8 +70,10 @@ def submit(assignment_id: Annotated[int, Path(ge=1, le=2**31 - 1)], body: Submit
     target = settings.annotations_per_episode
     with store.writing() as s:
         caller = authenticate(s.connection(), token, lock=True)
-        done = gold.submit_gold(s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing,
-                                cant_tell=body.cant_tell, max_chars=settings.max_instruction_chars)
+        # Gold leases exist only in crowd studies (app.gold): other callers skip the lookup.
+        done = None if caller.study is None else gold.submit_gold(
+            s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing, cant_tell=body.cant_tell,
+            max_chars=settings.max_instruction_chars)
         ann, created = done if done is not None else queue.submit(
             s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing, cant_tell=body.cant_tell,
             target=target, max_chars=settings.max_instruction_chars, locked=True)

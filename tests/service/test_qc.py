@@ -124,7 +124,8 @@ def test_flagged_view_sorts_filters_and_is_admin_only(client, store, seeded, rew
     gap = client.get("/api/admin/qc/labels", headers=admin,
                      params={"threshold": 1, "margin": 1, "sort": "gap", "desc": True}).json()["items"]
     gaps = [i["other_max"] - i["own_score"] for i in gap]
-    assert gaps == sorted(gaps, reverse=True)
+    # sorted on the stored scores; the response rounds them, so neighbours may swap by a rounding step
+    assert all(a >= b - 2e-4 for a, b in zip(gaps, gaps[1:]))
     # threshold 0 and margin 1 flag nothing (no score is below 0 or more than 1 above another)
     none = client.get("/api/admin/qc/labels", headers=admin, params={"threshold": 0, "margin": 1}).json()
     assert none["flagged"] == 0 and none["items"] == []
