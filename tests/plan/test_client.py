@@ -28,7 +28,9 @@ def server(plan_dynamics_ckpt, plan_reward_run, plan_text_cache, tmp_path_factor
     port = _free_port()
     env = dict(os.environ, LOREL_DATA_DIR=str(data), LOREL_MIGRATE_ON_START="true", OMP_NUM_THREADS="1",
                LOREL_DYNAMICS_CHECKPOINT=str(plan_dynamics_ckpt), LOREL_REWARD_CHECKPOINT=str(plan_reward_run),
-               LOREL_CACHE_DIR=str(plan_text_cache))
+               LOREL_CACHE_DIR=str(plan_text_cache),
+               # room for one plan long enough to queue another behind it, however fast planning gets
+               LOREL_PLAN_MAX_SAMPLES="2000", LOREL_PLAN_MAX_ITERATIONS="10")
     log = open(data / "server.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory", "--host",
                              "127.0.0.1", "--port", str(port), "--log-level", "warning"],
@@ -107,7 +109,8 @@ def test_a_plan_whose_client_went_away_is_dropped(server, start_view, png_b64):
     long = {}
 
     def first():
-        body = _body(start_view, png_b64, samples=400, iterations=5, horizon=30)  # the largest the settings allow
+        # 10x the work of 400 x 5, with which the bf16 planner finished inside the second client's 1 s wait
+        body = _body(start_view, png_b64, samples=2000, iterations=10, horizon=30)  # the most a request may ask
         long["r"] = httpx.post(f"{url}/api/plan", json=body, headers=auth, timeout=300)
 
     t = threading.Thread(target=first)
