@@ -41,7 +41,6 @@ import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -115,15 +114,15 @@ def make(family: str, snapshot: str, out: str, fast: bool, threads: int, cache_d
 
 def _old_dynamics_fetch(fam):
     """The dynamics batch as it was made before: every frame of each episode gathered, then the decoded ones."""
-    from lorel.dynamics.data import EpisodeTensors
 
     def fetch(step, rng):
         cfg, g = fam.cfg, rng.torch
         rows = torch.randint(len(fam.data), (fam.local_batch,), generator=g)
         extra = torch.randperm(fam.steps_per_ep - 1, generator=g)[: cfg.decode_steps - 1] + 1
         decode = torch.cat([extra.sort().values, torch.tensor([fam.steps_per_ep])])
-        ctx, actions, targets = EpisodeTensors.batch(fam.data, rows)
-        first = fam.data.frames[rows][:, :, 0]  # uint8 again: train_step converts on the device
+        fr = fam.data.frames[rows]  # (B, V, T+1, H, W, 3): every frame of each episode, as before
+        first, targets = fr[:, :, 0], fr[:, :, 1:].transpose(1, 2)  # uint8: train_step converts on the device
+        actions = fam.data.actions[rows]
         return first, actions, targets[:, decode - 1], decode
     return fetch
 
@@ -148,7 +147,7 @@ class StageClock:
         """One training step; returns seconds per stage."""
         seed = step_seed(0, k)
         torch.manual_seed(seed)
-        rng = StepRNG(seed, torch.Generator().manual_seed(seed), np.random.default_rng(seed))
+        rng = StepRNG.of(seed)
         self.marks = {}
         t0 = time.perf_counter()
         fetch = getattr(fam, "fetch", None)
@@ -170,7 +169,7 @@ class StageClock:
 def step_flops(fam) -> float:
     """FLOPs of one training step (forward + backward) by torch's counter."""
     seed = step_seed(0, 10 ** 6)
-    rng = StepRNG(seed, torch.Generator().manual_seed(seed), np.random.default_rng(seed))
+    rng = StepRNG.of(seed)
     counter = FlopCounterMode(display=False)
     with counter:
         if getattr(fam, "fetch", None) is not None:
@@ -186,8 +185,7 @@ def run_block(fam, clock: StageClock, start: int, steps: int, prefetch: bool) ->
     pool = ThreadPoolExecutor(1) if prefetch and fetch is not None else None
 
     def submit(k):
-        s = step_seed(0, k)
-        return pool.submit(fetch, k, StepRNG(s, torch.Generator().manual_seed(s), np.random.default_rng(s)))
+        return pool.submit(fetch, k, StepRNG.of(step_seed(0, k)))
 
     nxt = submit(start) if pool else None
     for k in range(start, start + steps):
@@ -208,7 +206,7 @@ def compiled_rate(name, args, threads, tmp) -> dict:
     def step(k):
         s = step_seed(0, k)
         torch.manual_seed(s)
-        rng = StepRNG(s, torch.Generator().manual_seed(s), np.random.default_rng(s))
+        rng = StepRNG.of(s)
         if getattr(fam, "fetch", None) is not None:
             fam.train_step(net, k, rng, fam.fetch(k, rng))
         else:

@@ -21,44 +21,46 @@ def next_task(token: TokenDep, store: StoreDep, settings: SettingsDep,
               body: Annotated[NextTaskIn | None, Body()] = None) -> NextTaskOut:
     """Lease the next episode that still needs labels (or return the live lease this annotator holds)."""
     body = body or NextTaskIn()
-    target = settings.annotations_per_episode
-    checked = None  # a crowd worker's gold standing, checked outside the write transaction (app.gold)
+    checked = False  # a crowd worker's gold standing, checked outside the write transaction (app.gold)
     while True:
-        lease = settings.lease_seconds
         with store.writing() as s:
             # Signing in takes the queue's first lock (the annotator's row) in the same statement (app.queue).
             caller = authenticate(s.connection(), token, lock=True)
             study = caller.study
             opts = gold.study_options(s, study.id) if study is not None else None  # gold and order options
-            if opts is not None and opts.gold_pause_below is not None and checked != caller.user.id:
-                pass  # the pause check may store text embeddings: leave this transaction (nothing written) first
-            else:
-                # A crowd session works on its study's dataset (all open ones when it names none), whatever it asks.
-                dataset_id = study.dataset_id if study is not None else body.dataset_id
-                prog = queue.progress(s, caller.user, target=target, dataset_id=dataset_id, study=study)
-                if prog.goal is not None and prog.done >= prog.goal:
-                    return NextTaskOut(task=None, progress=progress_out(prog),
-                                       message="You have labelled all the episodes this study asks for.")
-                if study is not None and prog.done == 0:
-                    # An identity that has not submitted yet may be invented: it holds one episode, briefly.
-                    lease = min(lease, settings.crowd_first_lease_seconds)
-                task = None if opts is None else gold.next_gold_task(
-                    s, caller.user, opts, lease_seconds=lease, external_assignment_id=body.external_assignment_id)
-                if task is None:
-                    task = queue.next_task(s, caller.user, target=target, lease_seconds=lease,
-                                           dataset_id=dataset_id, study=study,
-                                           external_assignment_id=body.external_assignment_id, locked=True,
-                                           order=label_order.order_for(settings.queue_order, opts))
-                if task is None:
-                    return NextTaskOut(task=None, progress=progress_out(prog),
-                                       message="No episodes need labels right now. Thank you!")
-                out = TaskOut(assignment_id=task.assignment.id, lease_expires_at=task.assignment.lease_expires_at,
-                              resumed=task.resumed, episode=episode_out(task.episode, settings))
-                if not task.resumed:
-                    prog.available = max(0, prog.available - 1)
-                return NextTaskOut(task=out, progress=progress_out(prog))
+            if checked or opts is None or opts.gold_pause_below is None:
+                return _lease(s, caller, opts, body, settings)
+        # The pause check may store text embeddings, so it runs between transactions (nothing was written above).
         gold.check_not_paused(store, caller.user, opts)  # 403 for a paused worker
-        checked = caller.user.id
+        checked = True
+
+
+def _lease(s, caller, opts, body: NextTaskIn, settings) -> NextTaskOut:
+    """The body of next_task, in its write transaction, after sign-in."""
+    target, lease, study = settings.annotations_per_episode, settings.lease_seconds, caller.study
+    # A crowd session works on its study's dataset (all open ones when it names none), whatever it asks.
+    dataset_id = study.dataset_id if study is not None else body.dataset_id
+    prog = queue.progress(s, caller.user, target=target, dataset_id=dataset_id, study=study)
+    if prog.goal is not None and prog.done >= prog.goal:
+        return NextTaskOut(task=None, progress=progress_out(prog),
+                           message="You have labelled all the episodes this study asks for.")
+    if study is not None and prog.done == 0:
+        # An identity that has not submitted yet may be invented: it holds one episode, briefly.
+        lease = min(lease, settings.crowd_first_lease_seconds)
+    task = None if opts is None else gold.next_gold_task(
+        s, caller.user, opts, lease_seconds=lease, external_assignment_id=body.external_assignment_id)
+    if task is None:
+        task = queue.next_task(s, caller.user, target=target, lease_seconds=lease, dataset_id=dataset_id,
+                               study=study, external_assignment_id=body.external_assignment_id, locked=True,
+                               order=label_order.order_for(settings.queue_order, opts))
+    if task is None:
+        return NextTaskOut(task=None, progress=progress_out(prog),
+                           message="No episodes need labels right now. Thank you!")
+    out = TaskOut(assignment_id=task.assignment.id, lease_expires_at=task.assignment.lease_expires_at,
+                  resumed=task.resumed, episode=episode_out(task.episode, settings))
+    if not task.resumed:
+        prog.available = max(0, prog.available - 1)
+    return NextTaskOut(task=out, progress=progress_out(prog))
 
 
 @router.post("/assignments/{assignment_id}/submit", response_model=SubmitOut, status_code=201,

@@ -142,6 +142,11 @@ class StepRNG:
     torch: torch.Generator
     numpy: np.random.Generator
 
+    @classmethod
+    def of(cls, seed: int) -> "StepRNG":
+        """Fresh torch and numpy generators, both seeded with ``seed`` (lorel.core.dist.step_seed)."""
+        return cls(seed, torch.Generator().manual_seed(seed), np.random.default_rng(seed))
+
 
 @dataclass
 class RunContext:
@@ -230,16 +235,21 @@ def run_training(cfg: RunConfig, make_family: Callable[[RunContext], Family], *,
         torch.set_num_threads(threads_before)  # a library call must not leave the process single-threaded
 
 
-def build_family(cfg: RunConfig, make_family: Callable[[RunContext], Family]) -> tuple[Family, RunContext]:
-    """A family set up as a run would set it up (split, device, precision, channels-last), without the loop:
-    for benchmarks and tools that step it themselves. Sets the torch thread count if cfg.threads."""
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+def build_family(cfg: RunConfig, make_family: Callable[[RunContext], Family], info: DistInfo | None = None,
+                 device: torch.device | None = None) -> tuple[Family, RunContext]:
+    """A family set up as a run sets it up (split, seed, device, precision, channels-last, cudnn autotuning):
+    the training loop's own set-up, and for benchmarks and tools that step a family themselves (they leave out
+    info and device: then this process's, and cfg.threads torch threads if set)."""
+    if info is None:
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        info = dist_info()
+    device = device if device is not None else pick_device(cfg.device, info.local_rank)
     snap = Snapshot(cfg.snapshot)
-    info = dist_info()
-    device = pick_device(cfg.device, info.local_rank)
     split = split_episodes(len(snap), cfg.val_fraction, cfg.test_fraction, cfg.split_seed)
-    torch.manual_seed(cfg.seed)
+    torch.manual_seed(cfg.seed)  # the same initial weights on every rank
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True
     ctx = RunContext(cfg, snap, split, device, info, Path(cfg.out) if cfg.out else None,
                      resolve_precision(cfg.precision, device))
     fam = make_family(ctx)
@@ -252,15 +262,8 @@ class _Runner:
     def __init__(self, cfg: RunConfig, make_family, info: DistInfo, device: torch.device):
         self.cfg, self.info, self.device = cfg, info, device
         self.out = Path(cfg.out)
-        self.snap = Snapshot(cfg.snapshot)
-        self.split = split_episodes(len(self.snap), cfg.val_fraction, cfg.test_fraction, cfg.split_seed)
-        torch.manual_seed(cfg.seed)  # the same initial weights on every rank
-        self.precision = resolve_precision(cfg.precision, device)
-        if device.type == "cuda":
-            torch.backends.cudnn.benchmark = True
-        self.fam = make_family(RunContext(cfg, self.snap, self.split, device, info, self.out, self.precision))
-        if cfg.channels_last:
-            self.fam.model.to(memory_format=torch.channels_last)
+        self.fam, ctx = build_family(cfg, make_family, info, device)
+        self.snap, self.split, self.precision = ctx.snapshot, ctx.split, ctx.precision
         self.log = MetricsLog(self.out / METRICS, ["step", "examples", "elapsed_s", *self.fam.train_fields,
                                                    *(f"val_{k}" for k in self.fam.val_fields)])
         self.step, self.elapsed0 = 0, 0.0
@@ -406,7 +409,7 @@ class _Runner:
 
         def prepare(k: int):
             s = step_seed(cfg.seed, k, info.rank)
-            r = StepRNG(s, torch.Generator().manual_seed(s), np.random.default_rng(s))
+            r = StepRNG.of(s)
             return r, (pool.submit(fetch, k, r) if pool else None)
 
         try:
@@ -414,7 +417,7 @@ class _Runner:
                 seed = step_seed(cfg.seed, self.step, info.rank)
                 torch.manual_seed(seed)
                 if fetch is None:
-                    rng = StepRNG(seed, torch.Generator().manual_seed(seed), np.random.default_rng(seed))
+                    rng = StepRNG.of(seed)
                     metrics = self._train_step(rng)
                 else:
                     rng, fut = ahead.pop(self.step, None) or prepare(self.step)

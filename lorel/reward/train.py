@@ -285,7 +285,7 @@ class Trainer:
 
         seed = step_seed(self.family.cfg.seed, self.step)
         torch.manual_seed(seed)
-        rng = StepRNG(seed, torch.Generator().manual_seed(seed), np.random.default_rng(seed))
+        rng = StepRNG.of(seed)
         out = self.family.train_step(self.family.model, self.step, rng, self.family.fetch(self.step, rng))
         self.step += 1
         return out
