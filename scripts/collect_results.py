@@ -42,7 +42,7 @@ def main(argv=None):
                 target.parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(p, target)
                 copied.append(str(target.relative_to(dest)))
-    for name in ("stage_times.txt", "snapshot.json"):
+    for name in ("stage_times.txt", "snapshot.json", "steps.txt"):
         if (run / name).exists():
             shutil.copy2(run / name, dest / name)
     ck = run / "checkpoints"

@@ -1,14 +1,16 @@
 #!/usr/bin/env bash
 # The whole chain, collection to tables: scripts/reproduce.sh --scale small|paper [--out DIR]
 #
-#   small  fits about 2 hours of background running on a 2-core CPU:
-#          2,000 episodes; LOReL reward 4,000 steps, the -PM and no-different-negatives rewards 1,200 each,
-#          the no-flipped-negatives reward 2,500; dynamics 2,000 steps; LCBC/LCRL 1,000 steps each
-#          (sized for the bf16/torch.compile training path of benchmarks/train_speed.py, about 2-3x the
-#          steps of the fp32 path in the same time; two trainings at a time, one thread each; every
-#          training also stops at a wall-time cap and says so in its log, and the last stage prints the
-#          steps each model got);
-#          6 trials per task per seed, 2 seeds (true-simulator planners 3; rephrasings 3 per category).
+#   small  fits about 2 hours of a 2-core CPU:
+#          2,000 episodes; five rewards of 3,000 steps each: LOReL at training seeds 0 and 1, -PM, without
+#          different-instruction negatives and without flipped negatives (this one at lr 3e-4); dynamics
+#          3,000 steps; LCBC/LCRL 2,000 steps each (the bf16/torch.compile training path of
+#          benchmarks/train_speed.py, about 0.35-0.45 s a step at one thread here; two trainings at a time,
+#          one thread each; every training also stops at a wall-time cap and says so in its log, and the
+#          last stage prints the steps each model got);
+#          evaluation: 50 trials per task per seed, 2 seeds (600 a method; seed s plans with reward
+#          training seed s), true-simulator planners 15 per task per seed (180 a method), rephrasings
+#          6 per task, category and seed, ablations 25 per task per seed.
 #          Results are copied to results/small/.
 #   paper  the paper's sizes, for a GPU machine: 50,000 episodes, reward 400k steps at lr 1e-5,
 #          dynamics 300k steps, 3 seeds x 100 trials.
@@ -40,16 +42,16 @@ THREADS=${THREADS:-$(( $(nproc) > 1 ? $(nproc) / 2 : 1 ))}
 case "$SCALE" in
   small)
     EPISODES=2000
-    REWARD_ARGS="--steps 4000 --eval-every 250 --lr 1e-3 --max-minutes 40"
-    ABL_ARGS="--steps 1200 --eval-every 200 --lr 1e-3 --max-minutes 12"
+    REWARD_ARGS="--steps 3000 --eval-every 200 --lr 1e-3 --max-minutes 30"
+    ABL_ARGS=$REWARD_ARGS
     # Without flipped negatives neither the images nor the text alone tell positives from negatives; at
     # lr 1e-3 the image latent then collapses and the head's units die, and the run sits at the class
     # prior (1,200 steps in the first small run). lr 3e-4 keeps the image path and leaves the prior
     # (docs/protocol.md, "Training"); the summary's left_prior says whether it did.
-    NOFLIP_ARGS="--steps 2500 --eval-every 250 --lr 3e-4 --max-minutes 20"
-    DYN_ARGS="--steps 2000 --eval-every 250 --ckpt-every 250 --max-minutes 40"
-    BL_ARGS="--steps 1000 --lr 1e-4 --eval-every 200 --ckpt-every 200 --max-minutes 8"
-    EVAL_ARGS="--trials 6 --seeds 2 --sim-trials-factor 0.5 --gen-trials 3"
+    NOFLIP_ARGS="--steps 3000 --eval-every 200 --lr 3e-4 --max-minutes 30"
+    DYN_ARGS="--steps 3000 --eval-every 150 --ckpt-every 150 --max-minutes 30"
+    BL_ARGS="--steps 2000 --lr 1e-4 --eval-every 200 --ckpt-every 200 --max-minutes 10"
+    EVAL_ARGS="--trials 50 --seeds 2 --sim-trials-factor 0.3 --gen-trials 6 --ablation-trials 25"
     ;;
   paper)
     EPISODES=50000
@@ -81,12 +83,14 @@ stage() {  # name, then a function or command
   echo "== $name: ${dt}s"
 }
 
-both() {  # two stages side by side (one per core pair); fails if either fails
-  local rc=0
-  stage "$1" "$1" & local a=$!
-  stage "$2" "$2" & local b=$!
-  wait $a || rc=1
-  wait $b || rc=1
+pool() {  # stages on two slots, longest first: a free slot takes the next one; fails if any fails
+  local rc=0 running=0 name
+  for name in "$@"; do
+    if [ $running -ge 2 ]; then wait -n || rc=1; running=$((running - 1)); fi
+    stage "$name" "$name" &
+    running=$((running + 1))
+  done
+  while [ $running -gt 0 ]; do wait -n || rc=1; running=$((running - 1)); done
   return $rc
 }
 
@@ -101,7 +105,9 @@ train_reward() {  # run name, step flags, extra flags
   $LOREL reward train --snapshot "$SNAP" --out "$CK/$name" --threads "$THREADS" --resume --quiet $args "$@" \
     > "$OUT/$name.log" 2>&1
 }
-reward() { train_reward reward "$REWARD_ARGS"; }
+reward() { train_reward reward "$REWARD_ARGS" --seed 0; }
+reward_s1() { train_reward reward_s1 "$REWARD_ARGS" --seed 1; }  # the second training seed
+reward_s2() { train_reward reward_s2 "$REWARD_ARGS" --seed 2; }  # the third (paper scale)
 reward_pm() { train_reward reward_pm "$ABL_ARGS" --no-pretrained-lm; }
 reward_no_flipped() { train_reward reward_no_flipped "$NOFLIP_ARGS" --no-flipped-negatives; }
 reward_no_diff() { train_reward reward_no_diff "$ABL_ARGS" --no-different-negatives; }
@@ -119,9 +125,11 @@ lcrl() {
 }
 reward_report() { $LOREL reward report --checkpoint "$CK/reward" --out "$OUT/reward_report" --quiet > "$OUT/reward_report.log" 2>&1; }
 dynamics_report() { $LOREL dynamics report --checkpoint "$CK/dynamics" --out "$OUT/dynamics_report" > "$OUT/dynamics_report.log" 2>&1; }
-evaluate() {
+evaluate() {  # seed s of the evaluation plans with reward training seed s
+  local REWARDS="$CK/reward $CK/reward_s1"
+  [ "$SCALE" = paper ] && REWARDS="$REWARDS $CK/reward_s2"
   $LOREL evaluate --experiment all --out "$OUT/eval" --workers "$WORKERS" $EVAL_ARGS \
-    --reward "$CK/reward" --reward-pm "$CK/reward_pm" --reward-no-flipped "$CK/reward_no_flipped" \
+    --reward $REWARDS --reward-pm "$CK/reward_pm" --reward-no-flipped "$CK/reward_no_flipped" \
     --reward-no-diff "$CK/reward_no_diff" --dynamics "$CK/dynamics" --lcbc "$CK/lcbc" --lcrl "$CK/lcrl"
 }
 
@@ -132,10 +140,10 @@ steps_report() {  # what each training got: its steps against the steps asked fo
 
 stage collect collect
 stage snapshot snapshot
-both reward dynamics
-both reward_pm reward_no_flipped
-both reward_no_diff lcbc
-both lcrl reward_report
+TRAININGS="dynamics reward reward_s1"
+[ "$SCALE" = paper ] && TRAININGS="$TRAININGS reward_s2"
+pool $TRAININGS reward_no_flipped reward_pm reward_no_diff lcbc lcrl
+stage reward_report reward_report
 stage dynamics_report dynamics_report
 stage evaluate evaluate
 

@@ -21,8 +21,11 @@ def _evaluate(args) -> int:
     cfg = EvalConfig(out=args.out, checkpoints=ck, trials=args.trials, seeds=args.seeds, workers=args.workers,
                      experiments=exps, methods=tuple(args.methods) if args.methods else None, cem=cem,
                      replan_every=args.replan_every, sim_trials_factor=args.sim_trials_factor,
-                     generalisation_trials=args.gen_trials)
-    summary = evaluate(cfg)
+                     generalisation_trials=args.gen_trials, ablation_trials=args.ablation_trials)
+    try:
+        summary = evaluate(cfg)
+    except ValueError as exc:  # e.g. rewards and seeds that do not pair up
+        raise CLIError(str(exc)) from exc
     for name in exps:
         print(summary[name]["markdown"])
     for k, v in summary["skipped"].items():
@@ -34,7 +37,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="run the six-task evaluation, rephrasings and ablations")
     p.add_argument("--experiment", choices=["main", "generalisation", "ablations", "all"], default="main")
     p.add_argument("--out", required=True, help="results folder (trials.jsonl there makes reruns resume)")
-    p.add_argument("--reward", help="LOReL reward checkpoint")
+    p.add_argument("--reward", nargs="+", help="LOReL reward checkpoint, or one per training seed (evaluation "
+                   "seed s plans with the s-th; their number must equal --seeds)")
     p.add_argument("--reward-pm", help="reward checkpoint trained without the pretrained LM (-PM)")
     p.add_argument("--reward-no-flipped", help="reward checkpoint trained without flipped negatives")
     p.add_argument("--reward-no-diff", help="reward checkpoint trained without different-instruction negatives")
@@ -46,6 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trials", type=int, default=10, help="trials per task per seed")
     p.add_argument("--gen-trials", type=int, help="trials per task, category and seed in the generalisation "
                    "experiment (default: --trials)")
+    p.add_argument("--ablation-trials", type=int, help="trials per task and seed for the ablations "
+                   "(default: --trials)")
     p.add_argument("--seeds", type=int, default=2)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--cem", help='planner options as JSON, e.g. \'{"samples": 200, "iterations": 3}\'')

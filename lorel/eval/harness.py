@@ -26,7 +26,9 @@ def rephrasings() -> dict[str, dict[str, list[str]]]:
 
 @dataclass
 class Checkpoints:
-    reward: str | None = None
+    # One LOReL reward, or one per training seed: evaluation seed s then plans with reward[s] (the paper's
+    # seeds are training seeds). The other models were trained once; every seed uses them.
+    reward: str | list[str] | None = None
     reward_pm: str | None = None
     reward_no_flipped: str | None = None
     reward_no_diff: str | None = None
@@ -49,10 +51,34 @@ class EvalConfig:
     replan_every: int | None = None
     sim_trials_factor: float = 1.0  # fewer trials for the slow true-simulator methods if < 1
     generalisation_trials: int | None = None  # per task, category and seed (default: trials)
+    ablation_trials: int | None = None  # per task and seed for the ablations (default: trials)
+
+
+def reward_seeds(ck: Checkpoints, seeds: int) -> list[str | None]:
+    """The LOReL reward checkpoint of each evaluation seed. Several rewards are training seeds and must
+    match --seeds one to one, so no seed silently reuses another's model."""
+    r = ck.reward
+    if r is None or isinstance(r, str):
+        return [r] * seeds
+    r = list(r)
+    if len(r) == 1:
+        return r * seeds
+    if len(r) != seeds:
+        raise ValueError(f"{len(r)} reward checkpoints (one per training seed) but {seeds} evaluation seeds; "
+                         "give one reward per seed or set --seeds to the number of rewards")
+    return r
 
 
 def _exists(p) -> bool:
+    if isinstance(p, (list, tuple)):
+        return bool(p) and all(_exists(x) for x in p)
     return bool(p) and Path(p).exists()
+
+
+def _per_seed(make, rewards: list) -> list:
+    """One method spec per evaluation seed, built from that seed's reward (the same spec when they agree)."""
+    built = {}
+    return [built.setdefault(r, make(r)) for r in rewards]
 
 
 def cem_config(cfg: EvalConfig) -> CEMConfig:
@@ -67,15 +93,18 @@ def cem_config(cfg: EvalConfig) -> CEMConfig:
 def main_methods(ck: Checkpoints, cfg: EvalConfig) -> tuple[dict[str, MethodSpec], dict[str, str]]:
     """Method specs for the main table, and the methods that cannot run here with the reason."""
     cem = cem_config(cfg)
+    rewards = reward_seeds(ck, cfg.seeds)
     specs, skipped = {}, {}
     specs["random"] = RandomSpec()
     specs["oracle"] = PlannerSpec("oracle", "simulator", "oracle", cem=cem)
     if _exists(ck.reward):
-        specs["lorel_sim"] = PlannerSpec("lorel_sim", "simulator", "lorel", reward=ck.reward, cem=cem)
+        specs["lorel_sim"] = _per_seed(lambda r: PlannerSpec("lorel_sim", "simulator", "lorel", reward=r, cem=cem),
+                                       rewards)
     else:
         skipped["lorel_sim"] = "no reward checkpoint"
     if _exists(ck.reward) and _exists(ck.dynamics):
-        specs["lorel"] = PlannerSpec("lorel", "learned", "lorel", reward=ck.reward, dynamics=ck.dynamics, cem=cem)
+        specs["lorel"] = _per_seed(lambda r: PlannerSpec("lorel", "learned", "lorel", reward=r, dynamics=ck.dynamics,
+                                                         cem=cem), rewards)
     else:
         skipped["lorel"] = "needs reward and dynamics checkpoints"
     if _exists(ck.dynamics):
@@ -102,7 +131,9 @@ def main_methods(ck: Checkpoints, cfg: EvalConfig) -> tuple[dict[str, MethodSpec
 
 
 def _trials(experiment, method, cfg, instructions_by_task, categories=("original",), factor=1.0):
+    """``method``: one spec for every seed, or a list with one spec per seed."""
     n = max(1, round(cfg.trials * factor))
+    per_seed = method if isinstance(method, list) else [method] * cfg.seeds
     out = []
     for task in TASKS:
         for cat in categories:
@@ -110,7 +141,8 @@ def _trials(experiment, method, cfg, instructions_by_task, categories=("original
             for seed in range(cfg.seeds):
                 for trial in range(n):
                     # Several rephrasings per category: trials cycle through them.
-                    out.append(TrialSpec(experiment, method, task, seed, trial, phrases[trial % len(phrases)], cat))
+                    out.append(TrialSpec(experiment, per_seed[seed], task, seed, trial,
+                                         phrases[trial % len(phrases)], cat))
     return out
 
 
@@ -123,15 +155,21 @@ def plan_experiments(cfg: EvalConfig) -> tuple[dict[str, list[TrialSpec]], dict[
         specs, skipped = main_methods(ck, cfg)
         rows = []
         for name, spec in specs.items():
-            slow = isinstance(spec, PlannerSpec) and spec.slow
+            first = spec[0] if isinstance(spec, list) else spec
+            slow = isinstance(first, PlannerSpec) and first.slow
             rows += _trials("main", spec, cfg, original, factor=cfg.sim_trials_factor if slow else 1.0)
         experiments["main"] = rows
     cem = cem_config(cfg)
+
+    def planner(name, rewards):
+        return _per_seed(lambda r: PlannerSpec(name, "learned", "lorel", reward=r, dynamics=ck.dynamics, cem=cem),
+                         rewards)
+
     if "generalisation" in cfg.experiments:
         rows = []
         for name, reward in (("lorel", ck.reward), ("lorel_pm", ck.reward_pm)):
             if _exists(reward) and _exists(ck.dynamics):
-                spec = PlannerSpec(name, "learned", "lorel", reward=reward, dynamics=ck.dynamics, cem=cem)
+                spec = planner(name, reward_seeds(Checkpoints(reward=reward), cfg.seeds))
                 factor = (cfg.generalisation_trials or cfg.trials) / cfg.trials
                 rows += _trials("generalisation", spec, cfg, reph, categories=CATEGORIES, factor=factor)
             else:
@@ -142,8 +180,9 @@ def plan_experiments(cfg: EvalConfig) -> tuple[dict[str, list[TrialSpec]], dict[
         for name, reward in (("lorel", ck.reward), ("lorel_no_flipped_negatives", ck.reward_no_flipped),
                              ("lorel_no_diff_instr_negatives", ck.reward_no_diff)):
             if _exists(reward) and _exists(ck.dynamics):
-                spec = PlannerSpec(name, "learned", "lorel", reward=reward, dynamics=ck.dynamics, cem=cem)
-                rows += _trials("ablations", spec, cfg, original)
+                spec = planner(name, reward_seeds(Checkpoints(reward=reward), cfg.seeds))
+                factor = (cfg.ablation_trials or cfg.trials) / cfg.trials
+                rows += _trials("ablations", spec, cfg, original, factor=factor)
             else:
                 skipped[f"ablations/{name}"] = "needs its reward checkpoint and the dynamics checkpoint"
         experiments["ablations"] = rows
@@ -163,15 +202,26 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     done = {_identity(s): r for s, r in zip(unique.values(),
                                             run_trials(list(unique.values()), out / "trials.jsonl",
                                                        workers=cfg.workers, progress=progress))}
+    rewards = ck_rewards(cfg)
     summary = {"skipped": skipped, "config": {"trials_per_task_per_seed": cfg.trials, "seeds": cfg.seeds,
+                                             "generalisation_trials": cfg.generalisation_trials,
+                                             "ablation_trials": cfg.ablation_trials,
+                                             "sim_trials_factor": cfg.sim_trials_factor,
+                                             "reward_per_seed": rewards,
+                                             "training_seeds": len(set(rewards)) if any(rewards) else 0,
                                              "cem": cfg.cem, "replan_every": cfg.replan_every}}
     rows_of = {name: [dict(done[_identity(s)], experiment=name, category=s.category) for s in specs]
                for name, specs in experiments.items()}
     refs = references(rows_of)
     for name, rows in rows_of.items():
-        summary[name] = write_experiment(name, rows, out, skipped, refs)
+        summary[name] = write_experiment(name, rows, out, skipped, refs,
+                                         training_seeds=summary["config"]["training_seeds"])
     report.write_json(summary, out / "summary.json")
     return summary
+
+
+def ck_rewards(cfg: EvalConfig) -> list[str | None]:
+    return [str(r) if r else None for r in reward_seeds(cfg.checkpoints, cfg.seeds)]
 
 
 def _identity(s: TrialSpec):
@@ -193,14 +243,14 @@ def references(rows_of: dict[str, list[dict]]) -> dict[str, list[dict]]:
 
 
 def write_experiment(name: str, rows: list[dict], out: Path, skipped: dict,
-                     refs: dict[str, list[dict]] | None = None) -> dict:
+                     refs: dict[str, list[dict]] | None = None, training_seeds: int = 1) -> dict:
     refs = refs if refs is not None else references({name: rows})
     with open(out / f"{name}_trials.json", "w") as f:
         json.dump(rows, f)
     if name == "main":
         table = report.success_table(rows)
         compared = report.comparisons(rows, refs)
-        md = report.markdown_main(table, MAIN_ORDER, compared)
+        md = report.markdown_main(table, MAIN_ORDER, compared, training_seeds=training_seeds)
         report.bar_chart(table, MAIN_ORDER, out / "main_average.png", "Six-task average success",
                          paper=report.PAPER_AVERAGE)
         report.per_task_chart(table, MAIN_ORDER, out / "main_per_task.png", "Success per task")
@@ -215,7 +265,8 @@ def write_experiment(name: str, rows: list[dict], out: Path, skipped: dict,
             col = 0 if method == "lorel" else 1
             paper = {k: v[col] for k, v in report.PAPER_GENERALISATION.items()}
             md_parts.append(f"### {method}\n\n" + report.markdown_grouped(t, CATEGORIES, paper,
-                                                                          compared=compared[method]))
+                                                                          compared=compared[method],
+                                                                          training_seeds=training_seeds))
             report.bar_chart(t, CATEGORIES, out / f"generalisation_{method}.png",
                              f"Rephrased instructions: {method}", paper=paper)
         md = "\n\n".join(md_parts)
@@ -224,7 +275,8 @@ def write_experiment(name: str, rows: list[dict], out: Path, skipped: dict,
         table = report.success_table(rows)
         compared = report.comparisons(rows, refs)
         order = ["lorel", "lorel_no_flipped_negatives", "lorel_no_diff_instr_negatives"]
-        md = report.markdown_grouped(table, order, report.PAPER_ABLATIONS, compared=compared)
+        md = report.markdown_grouped(table, order, report.PAPER_ABLATIONS, compared=compared,
+                                     training_seeds=training_seeds)
         report.bar_chart(table, order, out / "ablations.png", "Ablations", paper=report.PAPER_ABLATIONS)
     notes = [f"- {k}: not run ({v})" for k, v in skipped.items() if k.startswith(f"{name}/") or
              (name == "main" and "/" not in k)]

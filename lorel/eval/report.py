@@ -144,11 +144,16 @@ def _fmt_cmp(c: dict | None) -> str:
     return f"{c['diff']:+.0f} [{lo:+.0f}, {hi:+.0f}] p={ps} (n={c['n']})"
 
 
-def comparison_note(references) -> str:
+def comparison_note(references, training_seeds: int = 1) -> str:
     names = " and ".join(references)
+    if training_seeds > 1:
+        seeds = (f"± is the standard error over seeds. LOReL's reward was trained {training_seeds} times: its seed s "
+                 "plans with reward training seed s, so for lorel and lorel_sim (and lorel's rephrasings) ± spans "
+                 "trainings; every other model was trained once, and its seeds are start-state streams only.")
+    else:
+        seeds = "± is the standard error over evaluation seeds of one trained model, not over trainings."
     return (f"Δ vs {names}: paired difference in success points over the trials both ran from the same start "
-            "states (task, seed, trial), 95 % Newcombe score interval, exact McNemar p; n = pairs. "
-            "± is the standard error over evaluation seeds of one trained model, not over trainings.")
+            f"states (task, seed, trial), 95 % Newcombe score interval, exact McNemar p; n = pairs. {seeds}")
 
 
 def _sem(x) -> float | None:
@@ -163,7 +168,7 @@ def _fmt(ms) -> str:
 
 
 def markdown_main(table: dict, order: list[str], compared: dict | None = None,
-                  references: tuple[str, ...] = ("random", "lorel")) -> str:
+                  references: tuple[str, ...] = ("random", "lorel"), training_seeds: int = 1) -> str:
     tasks = TASK_ORDER
     compared = compared or {}
     head = ("| method | " + " | ".join(TASK_SHORT[t] for t in tasks) + " | average | paper average | trials | "
@@ -181,13 +186,14 @@ def markdown_main(table: dict, order: list[str], compared: dict | None = None,
     for m, per in PAPER_PER_TASK.items():
         lines.append(f"| paper: {m} | " + " | ".join(str(v) for v in per) + f" | {PAPER_AVERAGE[m]} | | |"
                      + " |" * len(references))
-    return "\n".join(lines) + "\n\n" + comparison_note(references)
+    return "\n".join(lines) + "\n\n" + comparison_note(references, training_seeds)
 
 
 def markdown_grouped(table: dict, order: list[str], paper: dict | None = None, paper_cols=("paper",),
-                     compared: dict | None = None, references: tuple[str, ...] = ("random", "lorel")) -> str:
+                     compared: dict | None = None, references: tuple[str, ...] = ("random", "lorel"),
+                     training_seeds: int = 1) -> str:
     compared = compared or {}
-    lines = ["| condition | success % (mean ± s.e. over evaluation seeds) | " + " | ".join(paper_cols)
+    lines = ["| condition | success % (mean ± s.e. over seeds) | " + " | ".join(paper_cols)
              + " | trials | " + " | ".join(f"Δ vs {r} [95 % CI] p" for r in references) + " |",
              "| --- | --- |" + " --- |" * (len(paper_cols) + 1 + len(references))]
     for g in order:
@@ -199,7 +205,7 @@ def markdown_grouped(table: dict, order: list[str], paper: dict | None = None, p
         vs = [_fmt_cmp(compared.get(g, {}).get(r)) for r in references]
         lines.append(f"| {g} | {_fmt(table[g]['average'])} | " + " | ".join(cells) + f" | {table[g]['n']} | "
                      + " | ".join(vs) + " |")
-    return "\n".join(lines) + "\n\n" + comparison_note(references)
+    return "\n".join(lines) + "\n\n" + comparison_note(references, training_seeds)
 
 
 def bar_chart(table: dict, order: list[str], path: str | Path, title: str, paper: dict | None = None) -> None:

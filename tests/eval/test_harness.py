@@ -202,3 +202,57 @@ def test_bf16_and_fp32_planner_trials_have_different_fingerprints_and_fp32_keeps
     assert fp32 == hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
     # with no network in the method (simulator and oracle) the precision changes nothing, nor the fingerprint
     assert method_fingerprint(spec("bf16", cost="oracle")) == method_fingerprint(spec("fp32", cost="oracle"))
+
+
+def test_reward_training_seeds_pair_with_evaluation_seeds_and_must_match_in_number(tmp_path):
+    """Two reward checkpoints are two training seeds: evaluation seed s plans with the s-th, wherever LOReL's
+    reward is used (main, rephrasings, the ablations' reference row); the models trained once serve every seed;
+    a count that does not pair up is refused instead of silently reusing a model."""
+    from lorel.eval.specs import method_fingerprint
+
+    def folder(name, content):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "model.safetensors").write_bytes(content)
+        (d / "config.json").write_text("{}")
+        return str(d)
+
+    r0, r1, pm, dyn = folder("r0", b"seed 0"), folder("r1", b"seed 1"), folder("pm", b"pm"), folder("dyn", b"d")
+    ck = Checkpoints(reward=[r0, r1], reward_pm=pm, reward_no_flipped=pm, dynamics=dyn)
+    cfg = EvalConfig(out=str(tmp_path / "eval"), checkpoints=ck, trials=4, seeds=2, generalisation_trials=2,
+                     ablation_trials=2, sim_trials_factor=0.5)
+    exps, skipped = plan_experiments(cfg)
+    for exp in ("main", "generalisation", "ablations"):
+        lorel_rows = [s for s in exps[exp] if s.method.name in ("lorel", "lorel_sim")]
+        assert lorel_rows, exp
+        for s in lorel_rows:
+            assert s.method.reward == (r0, r1)[s.seed], (exp, s)
+    # different models, different trial identities
+    fps = {s.seed: method_fingerprint(s.method) for s in exps["main"] if s.method.name == "lorel"}
+    assert fps[0] != fps[1]
+    for s in exps["generalisation"] + exps["ablations"]:
+        if s.method.name in ("lorel_pm", "lorel_no_flipped_negatives"):
+            assert s.method.reward == pm
+    n_main = {m: sum(1 for s in exps["main"] if s.method.name == m) for m in ("random", "lorel", "lorel_sim")}
+    assert n_main == {"random": 6 * 2 * 4, "lorel": 6 * 2 * 4, "lorel_sim": 6 * 2 * 2}
+    assert sum(1 for s in exps["ablations"] if s.method.name == "lorel_no_flipped_negatives") == 6 * 2 * 2
+    assert "ablations/lorel_no_diff_instr_negatives" in skipped
+    # the ablations' LOReL trials are the main table's first ones: the same identity, so they run once
+    main_ids = {(s.method.reward, s.task, s.seed, s.trial) for s in exps["main"] if s.method.name == "lorel"}
+    assert all((s.method.reward, s.task, s.seed, s.trial) in main_ids
+               for s in exps["ablations"] if s.method.name == "lorel")
+
+    # one reward serves every seed; a single-item list is the same thing
+    one = plan_experiments(EvalConfig(out=str(tmp_path), checkpoints=Checkpoints(reward=[r0], dynamics=dyn),
+                                      trials=1, seeds=3, experiments=("main",)))[0]["main"]
+    assert {s.method.reward for s in one if s.method.name == "lorel"} == {r0}
+    with pytest.raises(ValueError, match="2 reward checkpoints .* but 3 evaluation seeds"):
+        plan_experiments(EvalConfig(out=str(tmp_path), checkpoints=ck, trials=1, seeds=3))
+    with pytest.raises(ValueError, match="2 reward checkpoints"):
+        plan_experiments(EvalConfig(out=str(tmp_path), checkpoints=ck, trials=1, seeds=1))
+
+
+def test_the_seed_note_says_when_seeds_are_trainings():
+    one = report.comparison_note(("random",), training_seeds=1)
+    two = report.comparison_note(("random",), training_seeds=2)
+    assert "one trained model" in one and "trained 2 times" in two and "start-state streams" in two
