@@ -62,6 +62,11 @@ def resolve_model(name_or_path: str | os.PathLike | None) -> tuple[str, Path]:
     if name_or_path is None or str(name_or_path) in _DEFAULT_ALIASES:
         return DEFAULT_MODEL, bundled_model_dir()
     name = str(name_or_path)
+    from .text_bundles import resolve_bundle  # the optional "encoders" extra (all-mpnet-base-v2)
+
+    bundled = resolve_bundle(name)
+    if bundled is not None:
+        return bundled
     p = Path(name).expanduser()
     if p.is_dir():
         if not (p / "config.json").is_file():
