@@ -7,6 +7,9 @@ output folder so a rerun reuses them (docs/rephrasing_auc.md):
     python scripts/rephrasing_auc.py --checkpoint RUN_A --checkpoint RUN_B --label seed0 --label seed1 \\
         --out results/rephrasings/main --episodes 600
 
+Labels GROUP/NAME group checkpoints (training seeds of one method): each group is reported as
+its mean, and each later group minus the first with a paired CI (e.g. minilm/s0 minilm/s1 mpnet/s0 mpnet/s1).
+
 Writes rephrasing_auc.md (tables), rephrasing_auc.json, rephrasing_auc.png and phrase_auc.csv.
 """
 
@@ -25,7 +28,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", action="append", required=True,
                     help="reward run folder or checkpoint folder (repeat for several)")
-    ap.add_argument("--label", action="append", help="name of each checkpoint in the tables (repeat, same order)")
+    ap.add_argument("--label", action="append", help="name of each checkpoint in the tables (repeat, same order); GROUP/NAME groups seeds")
     ap.add_argument("--out", required=True, help="output folder (episodes are cached in OUT/episodes)")
     ap.add_argument("--episodes", type=int, default=600)
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED, help="first episode seed")

@@ -9,6 +9,8 @@ the file lists them in the same style order). The difference from the original
 instructions has a 95 % CI from a paired bootstrap over episodes: every resample redraws
 the episodes once and recomputes all AUCs of all checkpoints on it, so the
 checkpoints, categories and the original are compared on the same draws.
+Checkpoints labelled GROUP/NAME (e.g. minilm/seed0) are averaged per group (training
+seeds of one method), and each later group is compared with the first.
 docs/rephrasing_auc.md describes the protocol and the figures.
 """
 
@@ -203,6 +205,10 @@ def _r(x) -> float | None:
     return None if x is None or not np.isfinite(x) else round(float(x), 4)
 
 
+def group_of(label: str) -> str:
+    return label.split("/", 1)[0] if "/" in label else "all"
+
+
 def analyse(scores: dict[str, np.ndarray], success: np.ndarray, table, *, bootstrap: int = 1000, seed: int = 0,
             progress: bool = True) -> dict:
     """scores: label -> (P, N) rewards of each phrase of ``table``; success: (N, 6) bool."""
@@ -248,17 +254,28 @@ def analyse(scores: dict[str, np.ndarray], success: np.ndarray, table, *, bootst
         diffs[name] = {k: {"auc": _r(point[name][k]), "minus_original": _r(point[name][k] - point[name]["original"]),
                            "ci95": _ci(boot[name][k] - boot[name]["original"])} for k in keys}
         diffs[name]["original"] = {"auc": _r(point[name]["original"]), "ci95_auc": _ci(boot[name]["original"])}
-    if len(names) > 1:
-        mean_point = {k: float(np.mean([point[nm][k] for nm in names])) for k in keys + ["original"]}
-        mean_boot = {k: np.mean([boot[nm][k] for nm in names], axis=0) for k in keys + ["original"]}
-        diffs["mean"] = {k: {"auc": _r(mean_point[k]), "minus_original": _r(mean_point[k] - mean_point["original"]),
-                             "ci95": _ci(mean_boot[k] - mean_boot["original"])} for k in keys}
-        diffs["mean"]["original"] = {"auc": _r(mean_point["original"]), "ci95_auc": _ci(mean_boot["original"])}
-        # Each later checkpoint against the first, per category, on the same resamples.
-        res["versus_first"] = {
-            nm: {k: {"difference": _r(point[nm][k] - point[names[0]][k]),
-                     "ci95": _ci(boot[nm][k] - boot[names[0]][k])} for k in ["original"] + keys}
-            for nm in names[1:]}
+    # Groups: a label "GROUP/NAME" puts checkpoints (training seeds of one method) into one group, reported
+    # as their mean; labels without "/" form one group. Later groups are compared with the first.
+    groups: dict[str, list[str]] = {}
+    for nm in names:
+        groups.setdefault(group_of(nm), []).append(nm)
+    gpoint = {g: {k: float(np.mean([point[nm][k] for nm in m])) for k in keys + ["original"]}
+              for g, m in groups.items()}
+    gboot = {g: {k: np.mean([boot[nm][k] for nm in m], axis=0) for k in keys + ["original"]}
+             for g, m in groups.items()}
+    res["groups"] = groups
+    res["group_means"] = {}
+    for g, m in groups.items():
+        if len(m) > 1:
+            gp, gb = gpoint[g], gboot[g]
+            res["group_means"][g] = {k: {"auc": _r(gp[k]), "minus_original": _r(gp[k] - gp["original"]),
+                                         "ci95": _ci(gb[k] - gb["original"])} for k in keys}
+            res["group_means"][g]["original"] = {"auc": _r(gp["original"]), "ci95_auc": _ci(gb["original"])}
+    g0 = names and group_of(names[0])
+    res["group_differences"] = {
+        g: {"versus": g0, **{k: {"difference": _r(gpoint[g][k] - gpoint[g0][k]),
+                                 "ci95": _ci(gboot[g][k] - gboot[g0][k])} for k in ["original"] + keys}}
+        for g in groups if g != g0}
     res["differences"] = diffs
     res["episodes"] = int(n)
     res["successes"] = {t: int(success[:, i].sum()) for t, i in task_col.items()}
@@ -290,19 +307,19 @@ def markdown(res: dict) -> str:
         p = d[POOLED]
         lines += [f"| rephrased, pooled | {p['auc']:.3f} | | | {p['minus_original']:+.3f} "
                   f"[{p['ci95'][0]:+.3f}, {p['ci95'][1]:+.3f}] |", ""]
-    if "mean" in res["differences"]:
-        d = res["differences"]["mean"]
-        lines += [f"### mean of {len(res['checkpoints'])} checkpoints", "", "| category | AUC | − original [95 % CI] |",
-                  "|---|---|---|", f"| original | {d['original']['auc']:.3f} | |"]
+    for g, d in res["group_means"].items():
+        lines += [f"### {g}: mean of {len(res['groups'][g])} checkpoints ({', '.join(res['groups'][g])})", "",
+                  "| category | AUC | − original [95 % CI] |", "|---|---|---|",
+                  f"| original | {d['original']['auc']:.3f} | |"]
         for k in REPHRASED + [POOLED]:
             lines.append(f"| {k} | {d[k]['auc']:.3f} | {d[k]['minus_original']:+.3f} "
                          f"[{d[k]['ci95'][0]:+.3f}, {d[k]['ci95'][1]:+.3f}] |")
-        first = next(iter(res["checkpoints"]))
-        for nm, v in res["versus_first"].items():
-            lines += ["", f"#### {nm} − {first} (same episodes, paired)", "", "| category | difference [95 % CI] |",
-                      "|---|---|"]
-            for k in ["original"] + REPHRASED + [POOLED]:
-                lines.append(f"| {k} | {v[k]['difference']:+.3f} [{v[k]['ci95'][0]:+.3f}, {v[k]['ci95'][1]:+.3f}] |")
+        lines.append("")
+    for g, v in res["group_differences"].items():
+        lines += [f"### {g} − {v['versus']} (group means, same episodes, paired)", "",
+                  "| category | difference [95 % CI] |", "|---|---|"]
+        for k in ["original"] + REPHRASED + [POOLED]:
+            lines.append(f"| {k} | {v[k]['difference']:+.3f} [{v[k]['ci95'][0]:+.3f}, {v[k]['ci95'][1]:+.3f}] |")
         lines.append("")
     return "\n".join(lines)
 

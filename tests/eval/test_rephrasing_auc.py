@@ -75,10 +75,25 @@ def test_analyse_against_a_hand_computation():
                                                          ck["categories"]["original"]["auc"], abs=2e-4)
         lo, hi = d[cat]["ci95"]
         assert lo <= hi
-    # Two identical checkpoints: their paired difference is exactly zero on every resample.
-    for k, v in res["versus_first"]["b"].items():
-        assert v["difference"] == 0 and v["ci95"] == [0.0, 0.0], k
-    assert res["differences"]["mean"]["unseen_noun"]["auc"] == d["unseen_noun"]["auc"]
+    # Labels without "/" are one group: the mean of two identical checkpoints is either of them.
+    assert res["groups"] == {"all": ["a", "b"]} and res["group_differences"] == {}
+    assert res["group_means"]["all"]["unseen_noun"] == d["unseen_noun"]
+    # Two groups of identical checkpoints: their paired difference is exactly zero on every resample,
+    # and a group mean is the mean of its members.
+    b = a + 0.3 * success[:, [col[t] for t, *_ in table]].T  # follows success: a higher AUC
+    res = ra.analyse({"x/a": a, "y/a": a.copy(), "y/b": b}, success, table, bootstrap=40, progress=False)
+    assert res["groups"] == {"x": ["x/a"], "y": ["y/a", "y/b"]}
+    ya = res["checkpoints"]["y/a"]["categories"]["unseen_verb"]["auc"]
+    yb = res["checkpoints"]["y/b"]["categories"]["unseen_verb"]["auc"]
+    assert res["group_means"]["y"]["unseen_verb"]["auc"] == pytest.approx((ya + yb) / 2, abs=2e-4)
+    diff = res["group_differences"]["y"]
+    assert diff["versus"] == "x"
+    assert diff["unseen_verb"]["difference"] == pytest.approx((yb - ya) / 2, abs=2e-4)
+    assert diff["unseen_verb"]["ci95"][0] > 0
+    res = ra.analyse({"x/a": a, "y/a": a.copy()}, success, table, bootstrap=40, progress=False)
+    for k, v in res["group_differences"]["y"].items():
+        if k != "versus":
+            assert v["difference"] == 0 and v["ci95"] == [0.0, 0.0], k
 
 
 def test_paired_bootstrap_separates_a_real_gap():
@@ -128,7 +143,7 @@ def test_run_end_to_end_with_cache_and_hand_check(tiny_reward, tmp_path, monkeyp
         mine = {(r["task"], r["category"], r["phrase"]) for r in rows if r["checkpoint"] == lab}
         assert mine == {(t, c, p) for t in TASKS for c in CATEGORIES for p in reph[t][c]}
     md = (out / "rephrasing_auc.md").read_text()
-    assert all(c in md for c in CATEGORIES) and "mean of 2 checkpoints" in md
+    assert all(c in md for c in CATEGORIES) and "all: mean of 2 checkpoints" in md
     # Hand check: score the cached episodes with the ordinary scorer and rank them ourselves.
     eps = ra.fresh_episodes(out / "episodes", 7, chunk=4, progress=False)
     assert eps.meta["seeds"] == [ra.DEFAULT_SEED, ra.DEFAULT_SEED + 6]
