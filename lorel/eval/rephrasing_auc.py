@@ -205,6 +205,21 @@ def _r(x) -> float | None:
     return None if x is None or not np.isfinite(x) else round(float(x), 4)
 
 
+def specificity(scores: np.ndarray, success: np.ndarray, table) -> dict:
+    """How much the reward reads the instruction: per task, the AUC of its own original instruction minus the
+    mean AUC of the other five tasks' original instructions, both against this task's success. A reward that
+    ignores the text scores 0 here, and then cannot lose anything on rephrasings either."""
+    rows = {t: i for i, (t, c, _, _) in enumerate(table) if c == "original"}
+    tasks = list(TASKS)
+    per_task = {}
+    for k, t in enumerate(tasks):
+        lab = np.broadcast_to(success[:, k], (len(tasks), success.shape[0]))
+        auc = auc_rows(scores[[rows[u] for u in tasks]], lab)
+        per_task[t] = _r(auc[k] - _nanmean(np.delete(auc, k)))
+    vals = [v for v in per_task.values() if v is not None]
+    return {"mean": _r(np.mean(vals)) if vals else None, "tasks": per_task}
+
+
 def group_of(label: str) -> str:
     return label.split("/", 1)[0] if "/" in label else "all"
 
@@ -237,6 +252,7 @@ def analyse(scores: dict[str, np.ndarray], success: np.ndarray, table, *, bootst
                                "tasks": {t: _r(_nanmean(v)) for t, v in per_task[c].items()}}
                            for c in CATEGORIES},
             "rephrased_pooled_auc": _r(point[name][POOLED]),
+            "text_specificity": specificity(sc, success, table),
         }
     names = list(scores)
     rng = np.random.default_rng(seed)
@@ -305,8 +321,13 @@ def markdown(res: dict) -> str:
             lines.append(f"| {c} | {s['auc']:.3f} | {spread} | [{s['phrase_min']:.3f}, {s['phrase_max']:.3f}] "
                          f"| {diff} |")
         p = d[POOLED]
+        sp = ck["text_specificity"]
         lines += [f"| rephrased, pooled | {p['auc']:.3f} | | | {p['minus_original']:+.3f} "
-                  f"[{p['ci95'][0]:+.3f}, {p['ci95'][1]:+.3f}] |", ""]
+                  f"[{p['ci95'][0]:+.3f}, {p['ci95'][1]:+.3f}] |", "",
+                  f"Text specificity (own original instruction's AUC − the other tasks' instructions' AUC, on "
+                  f"each task's success; 0 = the reward ignores the text): mean "
+                  f"{'n/a' if sp['mean'] is None else format(sp['mean'], '+.3f')}; " +
+                  ", ".join(f"{t} {'n/a' if v is None else format(v, '+.3f')}" for t, v in sp["tasks"].items()), ""]
     for g, d in res["group_means"].items():
         lines += [f"### {g}: mean of {len(res['groups'][g])} checkpoints ({', '.join(res['groups'][g])})", "",
                   "| category | AUC | − original [95 % CI] |", "|---|---|---|",

@@ -96,6 +96,25 @@ def test_analyse_against_a_hand_computation():
             assert v["difference"] == 0 and v["ci95"] == [0.0, 0.0], k
 
 
+def test_text_specificity():
+    table = ra.phrase_table()
+    rng = np.random.default_rng(2)
+    n = 80
+    success = rng.random((n, len(TASKS))) < 0.3
+    orig = {t: i for i, (t, c, _, _) in enumerate(table) if c == "original"}
+    # Text-blind: every phrase gets the same score for an episode.
+    blind = np.repeat(rng.random((1, n)), len(table), axis=0)
+    sp = ra.specificity(blind, success, table)
+    assert sp["mean"] == 0 and set(sp["tasks"]) == set(TASKS)
+    s = rng.random((len(table), n))
+    sp = ra.specificity(s, success, table)
+    tasks = list(TASKS)
+    for k, t in enumerate(tasks):
+        own = _pairwise_auc(s[orig[t]], success[:, k])
+        other = np.mean([_pairwise_auc(s[orig[u]], success[:, k]) for u in tasks if u != t])
+        assert sp["tasks"][t] == pytest.approx(own - other, abs=1e-4)
+
+
 def test_paired_bootstrap_separates_a_real_gap():
     """Original scores follow success, the rephrasings' are noise: the CI of the difference sits below 0."""
     table = ra.phrase_table()
@@ -143,7 +162,7 @@ def test_run_end_to_end_with_cache_and_hand_check(tiny_reward, tmp_path, monkeyp
         mine = {(r["task"], r["category"], r["phrase"]) for r in rows if r["checkpoint"] == lab}
         assert mine == {(t, c, p) for t in TASKS for c in CATEGORIES for p in reph[t][c]}
     md = (out / "rephrasing_auc.md").read_text()
-    assert all(c in md for c in CATEGORIES) and "all: mean of 2 checkpoints" in md
+    assert all(c in md for c in CATEGORIES) and "all: mean of 2 checkpoints" in md and "Text specificity" in md
     # Hand check: score the cached episodes with the ordinary scorer and rank them ourselves.
     eps = ra.fresh_episodes(out / "episodes", 7, chunk=4, progress=False)
     assert eps.meta["seeds"] == [ra.DEFAULT_SEED, ra.DEFAULT_SEED + 6]
