@@ -211,13 +211,15 @@ def specificity(scores: np.ndarray, success: np.ndarray, table) -> dict:
     ignores the text scores 0 here, and then cannot lose anything on rephrasings either."""
     rows = {t: i for i, (t, c, _, _) in enumerate(table) if c == "original"}
     tasks = list(TASKS)
-    per_task = {}
+    per_task, cross = {}, {}
     for k, t in enumerate(tasks):
         lab = np.broadcast_to(success[:, k], (len(tasks), success.shape[0]))
         auc = auc_rows(scores[[rows[u] for u in tasks]], lab)
         per_task[t] = _r(auc[k] - _nanmean(np.delete(auc, k)))
+        cross[t] = {u: _r(a) for u, a in zip(tasks, auc)}
     vals = [v for v in per_task.values() if v is not None]
-    return {"mean": _r(np.mean(vals)) if vals else None, "tasks": per_task}
+    # cross[task][u]: AUC of task u's original instruction against ``task``'s success.
+    return {"mean": _r(np.mean(vals)) if vals else None, "tasks": per_task, "cross_auc": cross}
 
 
 def group_of(label: str) -> str:

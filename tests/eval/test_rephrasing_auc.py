@@ -113,6 +113,7 @@ def test_text_specificity():
         own = _pairwise_auc(s[orig[t]], success[:, k])
         other = np.mean([_pairwise_auc(s[orig[u]], success[:, k]) for u in tasks if u != t])
         assert sp["tasks"][t] == pytest.approx(own - other, abs=1e-4)
+        assert sp["cross_auc"][t][t] == pytest.approx(own, abs=1e-4)
 
 
 def test_paired_bootstrap_separates_a_real_gap():
