@@ -90,8 +90,9 @@ def cem_config(cfg: EvalConfig) -> CEMConfig:
         raise ValueError(f"planner options {cfg.cem} (replan every {cfg.replan_every}): {exc}") from exc
 
 
-def main_methods(ck: Checkpoints, cfg: EvalConfig) -> tuple[dict[str, MethodSpec], dict[str, str]]:
-    """Method specs for the main table, and the methods that cannot run here with the reason."""
+def main_methods(ck: Checkpoints, cfg: EvalConfig) -> tuple[dict[str, MethodSpec | list[MethodSpec]], dict[str, str]]:
+    """Method specs for the main table (a list of one spec per seed where the spec depends on the seed's
+    reward), and the methods that cannot run here with the reason."""
     cem = cem_config(cfg)
     rewards = reward_seeds(ck, cfg.seeds)
     specs, skipped = {}, {}
