@@ -78,7 +78,10 @@ def _exists(p) -> bool:
 def _per_seed(make, rewards: list) -> list:
     """One method spec per evaluation seed, built from that seed's reward (the same spec when they agree)."""
     built = {}
-    return [built.setdefault(r, make(r)) for r in rewards]
+    for r in rewards:
+        if r not in built:
+            built[r] = make(r)
+    return [built[r] for r in rewards]
 
 
 def cem_config(cfg: EvalConfig) -> CEMConfig:

@@ -31,7 +31,7 @@ from ..core.atomic import atomic_path, atomic_write_text, save_figure
 from ..envs import TASKS
 from ..reward.report import _fresh_episodes
 from ..reward.scorer import RewardScorer, load_reward, to_model_images
-from ..reward.train import roc_auc
+from ..reward.train import roc_auc_rows as auc_rows  # one AUC per row (tasks x phrases)
 from .harness import CATEGORIES, rephrasings
 
 # Collection uses episode seeds 0..49,999 (lorel/data/collect.py) and the reward report's fresh
@@ -150,19 +150,6 @@ def score_phrases(scorer: RewardScorer, eps: Episodes, phrases: list[str], chunk
     if not np.allclose(ref, out[0, :m], atol=1e-4):
         raise RuntimeError("split scoring disagrees with RewardScorer.score (the classifier's forward changed?)")
     return out
-
-
-def auc_rows(scores: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    """Mann-Whitney AUC (average ranks for ties) of each row of ``scores`` (R, N) against ``labels`` (R, N)
-    bool; NaN where a row has one class only. Vectorised form of lorel.reward.train.roc_auc."""
-    from scipy.stats import rankdata
-
-    ranks = rankdata(scores, axis=1)
-    pos = labels.sum(1).astype(np.float64)
-    neg = labels.shape[1] - pos
-    u = (ranks * labels).sum(1) - pos * (pos + 1) / 2
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where((pos > 0) & (neg > 0), u / (pos * neg), np.nan)
 
 
 def _nanmean(x) -> float:

@@ -76,23 +76,23 @@ class TrainConfig(RunConfig):
 METRIC_KINDS = ((POSITIVE, "positive"), (DIFFERENT, "different"), (FLIPPED, "flipped"))
 
 
+def roc_auc_rows(scores: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Mann-Whitney AUC (average ranks for ties) of each row of ``scores`` (R, N) against ``labels`` (R, N)
+    bool; NaN where a row has one class only."""
+    from scipy.stats import rankdata
+
+    scores, labels = np.asarray(scores, np.float64), np.asarray(labels).astype(bool)
+    ranks = rankdata(scores, axis=1)
+    pos = labels.sum(1).astype(np.float64)
+    neg = labels.shape[1] - pos
+    u = (ranks * labels).sum(1) - pos * (pos + 1) / 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where((pos > 0) & (neg > 0), u / (pos * neg), np.nan)
+
+
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
     """Mann-Whitney AUC with average ranks for ties; NaN when one class is absent."""
-    scores, labels = np.asarray(scores, np.float64), np.asarray(labels).astype(bool)
-    n_pos, n_neg = labels.sum(), (~labels).sum()
-    if n_pos == 0 or n_neg == 0:
-        return float("nan")
-    order = np.argsort(scores, kind="mergesort")
-    ranks = np.empty(len(scores))
-    s = scores[order]
-    i = 0
-    while i < len(s):  # average rank over each run of equal scores
-        j = i
-        while j + 1 < len(s) and s[j + 1] == s[i]:
-            j += 1
-        ranks[order[i:j + 1]] = (i + j) / 2 + 1
-        i = j + 1
-    return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+    return float(roc_auc_rows(np.asarray(scores)[None], np.asarray(labels)[None])[0])
 
 
 def binary_metrics(logits: torch.Tensor, labels: torch.Tensor, kinds: torch.Tensor | None = None) -> dict:
