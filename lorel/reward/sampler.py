@@ -9,7 +9,11 @@ test. Kinds (docs/protocol.md, "Sampler"):
   j >= (1-alpha)*(T-1) (alpha < 0.5, so always i < j);
 * different-instruction negative: frames of an episode that does *not*
   carry l among its labels, with l;
-* flipped negative: (s_j, s_i, l) of an episode labelled l.
+* flipped negative: (s_j, s_i, l) of an episode labelled l;
+* near-miss negatives (``hard_negatives``, off by default; not in the paper): a share of the
+  different-instruction negatives taken from episodes whose instruction shares the most words with l
+  without containing all of them ("open drawer" for "close drawer", "move black mug down" for "move white
+  mug down"), so that the verb, the colour and the direction have to be read (lorel.reward.sampler.near_misses).
 
 Every ablation switch of the paper maps onto a constructor flag; the negative
 quota (2 x positives, as the original 32 + 64) is shared by the enabled kinds.
@@ -18,6 +22,7 @@ quota (2 x positives, as the original 32 + 64) is shared by the enabled kinds.
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -146,13 +151,48 @@ class RewardData:
         return out
 
 
+# Words that carry no meaning for the near-miss match (crowd text has articles; procedural text joins with "and").
+_STOP = frozenset({"a", "an", "the", "and", "to", "of", "then", "please"})
+
+
+def _words(text: str) -> frozenset[str]:
+    return frozenset(w for w in re.findall(r"[a-z0-9]+", text.lower()) if w not in _STOP)
+
+
+def near_misses(instructions: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(near, covers), two (n, n) bool matrices over the instruction list.
+
+    covers[i, j]: instruction j's words include all of i's ("close drawer and turn faucet left" covers "close
+    drawer"): an episode labelled j may well have done i, so it is never i's near miss. near[i, j]: among the
+    instructions that do not cover i, j shares the most words with i (at least one). Word sets, not embeddings:
+    the point is to contrast the words that differ, and a text encoder would rank "open drawer" as a synonym."""
+    words = [_words(t) for t in instructions]
+    vocab = {w: k for k, w in enumerate(sorted(set().union(*words)))}
+    m = np.zeros((len(words), max(len(vocab), 1)), np.int32)
+    for i, ws in enumerate(words):
+        m[i, [vocab[w] for w in ws]] = 1
+    shared = m @ m.T
+    size = m.sum(1)
+    covers = shared >= size[:, None]
+    open_ = np.where(covers, -1, shared)
+    best = open_.max(1, keepdims=True)
+    near = (open_ == best) & (best > 0)
+    return near, covers
+
+
 class PairSampler:
-    """Balanced batches from one split: ``n_pos`` positives + ``2 * n_pos`` negatives."""
+    """Balanced batches from one split: ``n_pos`` positives + ``2 * n_pos`` negatives.
+
+    ``hard_negatives`` in [0, 1]: the share of the different-instruction negatives drawn as near misses
+    (module docstring); an instruction with no near-miss episode in the split falls back to a uniform one."""
 
     def __init__(self, data: RewardData, split: str = "train", *, n_pos: int = 32, alpha: float = 0.0,
-                 flipped_negatives: bool = True, different_negatives: bool = True, seed: int = 0):
+                 flipped_negatives: bool = True, different_negatives: bool = True, hard_negatives: float = 0.0,
+                 seed: int = 0):
         if not 0.0 <= alpha < 0.5:
             raise ValueError(f"alpha must be in [0, 0.5), got {alpha}")
+        if not 0.0 <= hard_negatives <= 1.0:
+            raise ValueError(f"hard_negatives must be in [0, 1], got {hard_negatives}")
         if not (flipped_negatives or different_negatives):
             raise ValueError("at least one kind of negative (flipped or different-instruction) must be enabled")
         self.data = data
@@ -171,6 +211,38 @@ class PairSampler:
         w = int(np.floor(alpha * last))
         self.first_range = (0, w)  # inclusive
         self.second_range = (last - w, last)
+        self.hard_negatives = hard_negatives if different_negatives else 0.0
+        self.near_episodes = self._near_episodes() if self.hard_negatives > 0 else None
+
+    def _near_episodes(self) -> list[np.ndarray]:
+        """For each instruction, the pool episodes labelled with one of its near misses and with nothing that
+        covers it."""
+        d = self.data
+        near, covers = near_misses(d.instructions)
+        rows = self.rows
+        pool_index = {int(e): k for k, e in enumerate(self.pool)}
+        carry = np.zeros((len(self.pool), len(d.instructions)), np.int32)  # episode x instruction, this split
+        carry[[pool_index[int(e)] for e in d.row_episode[rows]], d.row_instruction[rows]] = 1
+        has_near = carry @ near.T.astype(np.int32) > 0  # (episodes, instructions)
+        has_cover = carry @ covers.T.astype(np.int32) > 0
+        ok = has_near & ~has_cover
+        return [self.pool[np.flatnonzero(ok[:, i])] for i in range(len(d.instructions))]
+
+    def near_miss_coverage(self) -> float:
+        """Share of this split's label rows whose instruction has at least one near-miss episode."""
+        if self.near_episodes is None:
+            return 0.0
+        instr = self.data.row_instruction[self.rows]
+        return float(np.mean([len(self.near_episodes[i]) > 0 for i in instr]))
+
+    def _near_or_other(self, instruction: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Near-miss episodes where the instruction has some, uniform different-instruction ones elsewhere."""
+        out = self._other_episodes(instruction, rng)
+        for k, i in enumerate(instruction):
+            cand = self.near_episodes[i]
+            if len(cand):
+                out[k] = cand[rng.integers(0, len(cand))]
+        return out
 
     def _check_negatives_exist(self) -> None:
         d = self.data
@@ -220,7 +292,12 @@ class PairSampler:
             i, j = self._windows(m, rng)
             instr = d.row_instruction[rows]
             if kind == DIFFERENT:
-                parts.append((self._other_episodes(instr, rng), i, j, instr, 0.0, DIFFERENT))
+                eps = self._other_episodes(instr, rng)
+                if self.hard_negatives > 0:
+                    hard = rng.random(m) < self.hard_negatives
+                    if hard.any():
+                        eps[hard] = self._near_or_other(instr[hard], rng)
+                parts.append((eps, i, j, instr, 0.0, DIFFERENT))
             else:
                 parts.append((d.row_episode[rows], j, i, instr, 0.0, FLIPPED))
         return _concat(parts)

@@ -48,6 +48,7 @@ class TrainConfig(RunConfig):
     alpha: float = 0.0  # noisy-positive window; 0 in simulation, 0.25 on robot data
     flipped_negatives: bool = True
     different_negatives: bool = True
+    hard_negatives: float = 0.0  # share of different-instruction negatives drawn as near misses (not the paper's)
     filter_do_nothing: str = "auto"  # drop flagged label rows: auto (crowd rows only), on, off
     pretrained_lm: bool = True  # False = "-PM": a scratch text encoder trained with the classifier
     text_encoder: str | None = None  # HF name or folder; default all-MiniLM-L6-v2 from its wheel
@@ -148,7 +149,8 @@ class RewardFamily:
         self.data = RewardData(ctx.snapshot, filter_do_nothing=cfg.filter_do_nothing, split=ctx.split)
         self.sampler = PairSampler(self.data, "train", n_pos=cfg.n_pos, alpha=cfg.alpha,
                                    flipped_negatives=cfg.flipped_negatives,
-                                   different_negatives=cfg.different_negatives, seed=cfg.seed)
+                                   different_negatives=cfg.different_negatives,
+                                   hard_negatives=cfg.hard_negatives, seed=cfg.seed)
         self.examples_per_step = self.sampler.batch_size * info.world
         if not len(self.data.split_rows["val"]):
             raise RewardDataError(f"{self.data.snapshot.path}: the validation split ({len(self.data.val_episodes)} "

@@ -10,7 +10,7 @@ import pytest
 
 from lorel.data.snapshot import EpisodeRef, LabelRow, Snapshot, write_snapshot
 from lorel.reward.sampler import (DIFFERENT, FLIPPED, POSITIVE, PairSampler, RewardData, RewardDataError,
-                                  eval_pairs, gather_frames)
+                                  eval_pairs, gather_frames, near_misses)
 
 
 @pytest.fixture(scope="module")
@@ -83,6 +83,53 @@ def test_ablation_switches(data, sim_snapshot_path):
     assert np.array_equal(filtered.test_episodes, data.test_episodes)  # same split for every ablation
     assert np.array_equal(filtered.val_episodes, data.val_episodes)
     assert RewardData(sim_snapshot_path, filter_do_nothing=True, test_fraction=0.25).filter_do_nothing == "on"
+
+
+def test_near_misses_contrast_the_words_that_differ():
+    texts = ["close drawer", "open drawer", "close drawer and turn faucet left", "move white mug down",
+             "move black mug down", "move white mug up", "move the white mug down and left", "do nothing",
+             "turn faucet right"]
+    near, covers = near_misses(texts)
+    ix = {t: i for i, t in enumerate(texts)}
+
+    def nm(t):
+        return {texts[j] for j in np.flatnonzero(near[ix[t]])}
+
+    assert nm("close drawer") == {"open drawer"}  # the compound covers it: it may have closed the drawer too
+    assert covers[ix["close drawer"], ix["close drawer and turn faucet left"]]
+    assert nm("move white mug down") == {"move black mug down", "move white mug up"}
+    assert covers[ix["move white mug down"], ix["move the white mug down and left"]]  # articles ignored
+    assert nm("open drawer") == {"close drawer", "close drawer and turn faucet left"}
+    assert nm("do nothing") == set()  # no shared word: the uniform negatives serve it
+    assert all(covers[i, i] and not near[i, i] for i in range(len(texts)))
+
+
+def test_hard_negatives_are_near_misses(data):
+    near, covers = near_misses(data.instructions)
+    s = PairSampler(data, "train", n_pos=32, hard_negatives=1.0, seed=4)
+    uniform = PairSampler(data, "train", n_pos=32, seed=4)
+    assert 0 < s.near_miss_coverage() <= 1 and uniform.near_miss_coverage() == 0
+    hits, tried, shared = 0, 0, {"hard": [], "uniform": []}
+    words = [set(t.split()) for t in data.instructions]
+    for _ in range(10):
+        for name, sampler in (("hard", s), ("uniform", uniform)):
+            b = sampler.sample()
+            _check_batch(data, b)  # kinds, counts and "never shares the instruction" hold as before
+            assert np.bincount(b.kind, minlength=3).tolist() == [32, 32, 32]
+            for ep, ins, k in zip(b.episode, b.instruction, b.kind):
+                if k != DIFFERENT:
+                    continue
+                labels = [data.instructions.index(t) for t in _labels_of(data, ep)]
+                shared[name].append(max(len(words[ins] & words[j]) for j in labels))
+                if name == "hard" and len(s.near_episodes[ins]):
+                    tried += 1
+                    hits += any(near[ins, j] for j in labels) and not any(covers[ins, j] for j in labels)
+    assert tried > 0 and hits == tried  # every hard negative that could be a near miss is one
+    assert np.mean(shared["hard"]) > np.mean(shared["uniform"]) + 0.5
+    with pytest.raises(ValueError, match="hard_negatives"):
+        PairSampler(data, "train", hard_negatives=1.5)
+    # with the different-instruction negatives off there is nothing to make hard
+    assert PairSampler(data, "train", different_negatives=False, hard_negatives=1.0).near_episodes is None
 
 
 def test_sampler_is_reproducible_and_resumable(data):

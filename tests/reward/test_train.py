@@ -111,11 +111,13 @@ def test_resume_is_exact(sim_snapshot_path, text_cache_dir, tmp_path, tiny_confi
 def test_ablations_and_scratch_text_encoder(sim_snapshot_path, text_cache_dir, tmp_path, tiny_config):
     run = tmp_path / "pm"
     train(tiny_config(sim_snapshot_path, run, text_cache_dir, steps=2, eval_every=2, pretrained_lm=False,
-                      flipped_negatives=False, filter_do_nothing="off", alpha=0.2, augment=False))
+                      flipped_negatives=False, filter_do_nothing="off", alpha=0.2, augment=False,
+                      hard_negatives=0.5))
     cfg = json.loads((run / "best" / "config.json").read_text())
     assert cfg["text_encoder"]["kind"] == "scratch" and "do" in cfg["text_encoder"]["vocab"]
     hp = cfg["train"]
     assert (hp["pretrained_lm"], hp["flipped_negatives"], hp["filter_do_nothing"]) == (False, False, "off")
+    assert hp["hard_negatives"] == 0.5
     scorer = load_reward(run)
     assert scorer.text_encoder is None  # no pretrained model involved
     emb = scorer.encode(["open drawer", "do nothing", "spin the nozzle"])
