@@ -93,15 +93,24 @@ def load_plan_models(settings) -> PlanModels:
     from lorel.plan.factory import load_reward_for_planning
 
     device = "cuda" if torch.cuda.is_available() else "cpu"
+    compile = bool(getattr(settings, "plan_compile", False))  # LOREL_PLAN_COMPILE
+    if compile and device == "cpu":
+        from lorel.core.loop import compiler_found
+
+        if not compiler_found():
+            log.warning("LOREL_PLAN_COMPILE is set but no C++ compiler is on PATH (torch.compile's CPU backend "
+                        "needs one): planning eagerly")
+            compile = False
     if settings.dynamics_checkpoint:
         try:
-            pm.dynamics = LearnedDynamics.from_checkpoint(settings.dynamics_checkpoint, device)
+            pm.dynamics = LearnedDynamics.from_checkpoint(settings.dynamics_checkpoint, device, compile=compile)
         except (ValueError, OSError) as exc:
             pm.problems.append(f"dynamics model {settings.dynamics_checkpoint} could not be loaded ({exc}); "
                                f"train one with `{TRAIN_DYNAMICS}`")
     if settings.reward_checkpoint:
         try:
-            pm.reward = load_reward_for_planning(settings.reward_checkpoint, device, cache_dir=settings.cache_dir)
+            pm.reward = load_reward_for_planning(settings.reward_checkpoint, device, cache_dir=settings.cache_dir,
+                                                 compile=compile)
         except (ValueError, OSError, ImportError) as exc:
             pm.problems.append(f"reward model {settings.reward_checkpoint} could not be loaded ({exc}); "
                                f"train one with `{TRAIN_REWARD}`")
@@ -160,8 +169,24 @@ def _planner_process(conn, settings, cancel) -> None:
     conn.send(("loaded", model_info(pm)))
     if pm.problems:
         return
-    from lorel.plan import Observation, Planner
+    from lorel.plan import PRESETS, Observation, Planner
     from lorel.plan.factory import build_cost
+
+    precision = getattr(settings, "plan_precision", "auto")  # LOREL_PLAN_PRECISION
+    if pm.dynamics.compiled:
+        # compiling happens at the first call of each shape: pay it now for the default plan of this camera
+        # count, not in the first caller's request (requests sent meanwhile wait in the queue)
+        views, size = pm.dynamics.views, pm.dynamics.image_size
+        blank = Observation(np.zeros((views, size, size, 3), np.uint8))
+        cfg = PRESETS["robot" if views > 1 else "sim"].with_options(precision=precision)
+        t = time.perf_counter()
+        try:
+            Planner(pm.dynamics, build_cost("lorel", instruction="warm up", reward=pm.reward), cfg,
+                    device=pm.dynamics.device).plan(blank, blank, seed=0, config=cfg)
+            log.info("planner compiled and warmed up in %.0f s", time.perf_counter() - t)
+        except Exception as exc:  # noqa: BLE001 - a compiler problem must not cost the service its planner
+            log.warning("compiling the planner failed (%s: %s): planning eagerly", type(exc).__name__, exc)
+            pm = load_plan_models(settings.model_copy(update={"plan_compile": False}))
 
     costs: collections.OrderedDict = collections.OrderedDict()
     while True:
@@ -179,11 +204,12 @@ def _planner_process(conn, settings, cancel) -> None:
                 if len(costs) > _TEXT_CACHE:
                     costs.popitem(last=False)
             costs.move_to_end(instruction)
-            cfg = cfg.with_options(precision=getattr(settings, "plan_precision", "auto"))  # LOREL_PLAN_PRECISION
+            cfg = cfg.with_options(precision=precision)
             planner = Planner(pm.dynamics, Cancellable(cost, lambda: cancel.value == job_id), cfg,
                               device=pm.dynamics.device)
             # one step of lorel.plan's MPC loop: the robot client executes the actions and asks again
             res = planner.plan(Observation(current), Observation(first), seed=seed, config=cfg)
+            res.config["compiled"] = pm.dynamics.compiled
             conn.send(("done", job_id, res))
         except PlanCancelled:
             conn.send(("cancelled", job_id, None))

@@ -46,6 +46,10 @@ class Settings(BaseSettings):
     plan_threads: int | None = Field(None, ge=1, le=256, description="torch threads of the planner (default: torch's)")
     plan_precision: Literal["auto", "bf16", "fp32"] = Field(
         "auto", description="arithmetic of the planner's networks: auto (bf16 where the hardware has it), bf16, fp32")
+    plan_compile: bool = Field(
+        False, description="torch.compile the planner's networks when the planner process starts, and plan once "
+                           "before the first request (tens of seconds at start; then a 200x20x3 plan took 0.29-0.30 s "
+                           "against 0.44 s eager bf16 on the project's 2-core CPU, results/speed)")
     plan_nice: int = Field(19, ge=0, le=19, description="niceness of the planner process (annotators go first)")
     queue_order: Literal["default", "informative"] = Field(
         "default", description="informative: serve first the episodes with the highest priority from "

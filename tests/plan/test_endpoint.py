@@ -297,3 +297,29 @@ def test_the_service_precision_setting_reaches_the_planner_process(client, plan_
     assert out["predicted_reward"] == pytest.approx(lib.score, abs=1e-5)
     with pytest.raises(ValidationError):
         Settings(data_dir=tmp_path, plan_precision="fp16")
+
+
+def test_a_compiled_service_planner_warms_up_and_plans_as_the_eager_one(client, plan_dynamics_ckpt, plan_reward_run,
+                                                                        plan_scorer, start_view, png_b64, tmp_path):
+    """LOREL_PLAN_COMPILE: the planner process compiles both networks and plans once at start, so the first
+    request of the default shape finds them compiled; the answer says so and matches the eager fp32 plan's score
+    (fusion reorders float sums, so not to the bit)."""
+    from lorel.core.loop import compiler_found
+    from lorel.plan import PRESETS, LearnedDynamics, LorelRewardCost, Observation, Planner
+
+    if not compiler_found():
+        pytest.skip("torch.compile's CPU backend needs a C++ compiler on PATH")
+    img = start_view[0]
+    body = {"instruction": "open drawer", "images": [png_b64(img[0])], "options": {"seed": 3}}
+    eager = client.post("/api/plan", json=body).json()
+    assert eager["options"]["compiled"] is False
+    app = _app(tmp_path, dynamics_checkpoint=plan_dynamics_ckpt, reward_checkpoint=plan_reward_run,
+               plan_precision="fp32", plan_compile=True)
+    with TestClient(app, headers=_token(app)) as c:
+        out = c.post("/api/plan", json=body).json()
+    assert out["options"]["compiled"] is True and out["options"]["precision"] == "fp32"
+    cfg = PRESETS["sim"].with_options(precision="fp32")
+    lib = Planner(LearnedDynamics.from_checkpoint(plan_dynamics_ckpt), LorelRewardCost(plan_scorer, "open drawer"),
+                  cfg).plan(Observation(img), seed=3)
+    assert out["predicted_reward"] == pytest.approx(lib.score, abs=1e-4)
+    assert len(out["actions"]) == cfg.horizon
