@@ -16,11 +16,11 @@ def main() -> None:
     if len(sys.argv) != 2:
         raise SystemExit(__doc__)
     root = Path(sys.argv[1])
-    runs = sorted(root.glob("*/summary.json"))
+    runs = [(f, json.loads(f.read_text())) for f in sorted(root.glob("*/summary.json"))]
+    runs = [(f, s) for f, s in runs if "family" in s and "step" in s]  # an evaluation's summary.json is not one
     if not runs:
-        raise SystemExit(f"{root}: no */summary.json (no finished training there)")
-    for f in runs:
-        s = json.loads(f.read_text())
+        raise SystemExit(f"{root}: no */summary.json of a training (no finished training there)")
+    for f, s in runs:
         a = s.get("arithmetic", {})
         how = a.get("precision", "fp32") + (" compiled" if a.get("compiled") else "")
         print(f"  {f.parent.name:20s} {s['step']:>7} of {s['steps']:>7} steps, stopped by {s['stopped']:10s} "
