@@ -219,10 +219,9 @@ class PairSampler:
         covers it."""
         d = self.data
         near, covers = near_misses(d.instructions)
-        rows = self.rows
-        pool_index = {int(e): k for k, e in enumerate(self.pool)}
         carry = np.zeros((len(self.pool), len(d.instructions)), np.int32)  # episode x instruction, this split
-        carry[[pool_index[int(e)] for e in d.row_episode[rows]], d.row_instruction[rows]] = 1
+        # the pool is np.unique of these rows' episodes, so sorted: searchsorted finds each row's place in it
+        carry[np.searchsorted(self.pool, d.row_episode[self.rows]), d.row_instruction[self.rows]] = 1
         has_near = carry @ near.T.astype(np.int32) > 0  # (episodes, instructions)
         has_cover = carry @ covers.T.astype(np.int32) > 0
         ok = has_near & ~has_cover
