@@ -12,7 +12,10 @@ twice on an episode, every acknowledged label stored).
 
 Capacity mode: annotators who think (10 s a label by default) rather than hammer: how many one instance
 serves with p99 under 100 ms for next, frames and submit, and the server's CPU per label (the service
-process and, on PostgreSQL, the database's backends and writers), from /proc.
+process and, on PostgreSQL, the database's backends and writers), from /proc. The load generator runs on the
+same machine, so its own CPU per label is printed too: each simulated annotator holds one keep-alive connection
+(benchmarks/http_client.py, as a browser tab does); `--client httpx` brings back the first client (one shared
+httpx pool, about four times the generator's CPU a label), to compare in one run.
 
 Episodes: a few simulated episodes (collected once into --episode-cache) are ingested into several
 datasets, so there is more work than the annotators can finish in the time given.
@@ -241,10 +244,9 @@ def postgres_pids(database: str) -> list[int]:
 
 
 async def thinker(client, token: str, think: float, start: float, until: float, t_measure: float, lat: dict,
-                  codes: Counter, acked: set, rng) -> None:
-    """One annotator: next episode, its frames, `think` seconds watching and typing, submit; again."""
-    import httpx
-
+                  codes: Counter, acked: set, rng, errors: tuple) -> None:
+    """One annotator: next episode, its frames, `think` seconds watching and typing, submit; again.
+    `errors`: the client's transport exceptions (counted, then the annotator waits 1 s and goes on)."""
     h = {"Authorization": f"Bearer {token}"}
     await asyncio.sleep(max(0.0, start - time.perf_counter()))
     n = 0
@@ -271,36 +273,55 @@ async def thinker(client, token: str, think: float, start: float, until: float, 
                                                   json={"instruction": f"label {n} by {token[-6:]}"}))
             if r.status_code in (200, 201):
                 acked.add(r.json()["annotation"]["id"])
-        except httpx.HTTPError as exc:
+        except errors as exc:
             codes[("transport", type(exc).__name__)] += 1
             await asyncio.sleep(1)
 
 
-async def capacity_step(base: str, tokens: list[str], think: float, seconds: float, cpu_pids, acked: set) -> dict:
-    """len(tokens) annotators, started evenly over one think time; measured after that ramp, for `seconds`."""
+async def capacity_step(base: str, tokens: list[str], think: float, seconds: float, cpu_pids, acked: set,
+                        client_kind: str = "raw") -> dict:
+    """len(tokens) annotators, started evenly over one think time; measured after that ramp, for `seconds`.
+
+    client_kind "raw": each annotator its own keep-alive connection (benchmarks/http_client.py); "httpx": one
+    shared httpx.AsyncClient pool (the first client: 5.6 ms of the generator's CPU a label against 1.4, 30
+    annotators on SQLite)."""
+    import contextlib
     import random
 
     import httpx
 
+    from benchmarks.http_client import Connection, HTTPError
+
     lat: dict[str, list[float]] = defaultdict(list)
     codes: Counter = Counter()
     rng = random.Random(len(tokens))
-    limits = httpx.Limits(max_connections=len(tokens), max_keepalive_connections=len(tokens))
-    async with httpx.AsyncClient(base_url=base, limits=limits, timeout=60) as client:
+    async with contextlib.AsyncExitStack() as stack:
+        if client_kind == "httpx":
+            limits = httpx.Limits(max_connections=len(tokens), max_keepalive_connections=len(tokens))
+            shared = await stack.enter_async_context(httpx.AsyncClient(base_url=base, limits=limits, timeout=60))
+            clients, errors = [shared] * len(tokens), (httpx.HTTPError,)
+        else:
+            host, port = base.removeprefix("http://").rsplit(":", 1)
+            clients, errors = [Connection(host, int(port)) for _ in tokens], (HTTPError,)
+            for c in clients:
+                stack.push_async_callback(c.close)
         t0 = time.perf_counter()
         t_measure, until = t0 + think, t0 + think + seconds
         starts = [t0 + think * i / len(tokens) for i in range(len(tokens))]
-        tasks = [asyncio.create_task(thinker(client, t, think, st, until, t_measure, lat, codes, acked, rng))
-                 for t, st in zip(tokens, starts)]
+        tasks = [asyncio.create_task(thinker(c, t, think, st, until, t_measure, lat, codes, acked, rng, errors))
+                 for c, t, st in zip(clients, tokens, starts)]
         await asyncio.sleep(max(0.0, t_measure - time.perf_counter()))
         meter, service = CpuMeter(cpu_pids), CpuMeter(lambda: cpu_pids(service=True))
         load0 = os.getloadavg()[0]
+        gen0 = time.process_time()  # the load generator's own CPU (this process): not the server's
         labels0 = sum(n for (e, c), n in codes.items() if e == "submit" and c in (200, 201))
         await asyncio.gather(meter.run(until), service.run(until))
         labels = sum(n for (e, c), n in codes.items() if e == "submit" and c in (200, 201)) - labels0
+        gen_cpu = time.process_time() - gen0
         await asyncio.gather(*tasks)
     return {"annotators": len(tokens), "lat": lat, "codes": codes, "seconds": seconds, "labels": labels,
-            "cpu_s": meter.used(), "service_cpu_s": service.used(), "load": (load0 + os.getloadavg()[0]) / 2}
+            "cpu_s": meter.used(), "service_cpu_s": service.used(), "generator_cpu_s": gen_cpu,
+            "load": (load0 + os.getloadavg()[0]) / 2}
 
 
 def run_capacity(name: str, url: str, args, episodes: Path, work: Path, database: str | None,
@@ -321,15 +342,17 @@ def run_capacity(name: str, url: str, args, episodes: Path, work: Path, database
             # Each level brings annotators who have not labelled yet, so no one runs out of episodes to label.
             group = tokens[used:used + n] if used + n <= len(tokens) else tokens[:n]
             used += n
-            r = asyncio.run(capacity_step(base, group, args.think, args.seconds, pids, acked))
+            r = asyncio.run(capacity_step(base, group, args.think, args.seconds, pids, acked, args.client))
             p99 = {ep: pct(r["lat"][ep], .99) for ep in ENDPOINTS}
             per_label = 1000 * r["cpu_s"] / max(1, r["labels"])
             svc_label = 1000 * r["service_cpu_s"] / max(1, r["labels"])
+            gen_label = 1000 * r["generator_cpu_s"] / max(1, r["labels"])
             print(f"[{name}] {n:>5} annotators: {r['labels']:>5} labels in {r['seconds']:.0f}s, p99 ms "
                   + " ".join(f"{ep} {p99[ep]:.0f}" for ep in ENDPOINTS)
-                  + f", server CPU {per_label:.1f} ms/label (service {svc_label:.1f}), load avg {r['load']:.1f}",
-                  flush=True)
-            steps.append({**r, "p99": p99, "cpu_ms_per_label": per_label, "service_ms_per_label": svc_label})
+                  + f", server CPU {per_label:.1f} ms/label (service {svc_label:.1f}; load generator {gen_label:.1f}),"
+                  f" load avg {r['load']:.1f}", flush=True)
+            steps.append({**r, "p99": p99, "cpu_ms_per_label": per_label, "service_ms_per_label": svc_label,
+                          "generator_ms_per_label": gen_label})
     finally:
         stop_server(proc)
     check = integrity(url, acked)
@@ -344,9 +367,10 @@ GOAL_ANNOTATORS, GOAL_CPU_MS = 1000, 10.0  # issue 12: on PostgreSQL; CPU per la
 def report_capacity(results: dict[str, list[dict]], args) -> None:
     print(f"\ncapacity: annotators with {args.think:.0f} s think time a label, {args.seconds:.0f} s measured per "
           f"level after a {args.think:.0f} s ramp, {args.workers} service worker(s), loopback, "
-          f"{os.cpu_count()} CPU cores; goal p99 < {args.p99_ms:.0f} ms for next, frames and submit\n")
+          f"{os.cpu_count()} CPU cores, {args.client} client; goal p99 < {args.p99_ms:.0f} ms for next, frames "
+          f"and submit\n")
     print(f"{'backend':<18}{'annot.':>7}{'labels/s':>9}{'next p99':>9}{'frames':>8}{'submit':>8}"
-          f"{'CPU ms/label':>13}{'service':>8}{'load avg':>9}  errors")
+          f"{'CPU ms/label':>13}{'service':>8}{'generator':>10}{'load avg':>9}  errors")
     summary = {}
     for name, steps in results.items():
         best = 0
@@ -357,7 +381,8 @@ def report_capacity(results: dict[str, list[dict]], args) -> None:
                 best = max(best, st["annotators"])
             print(f"{name:<18}{st['annotators']:>7}{st['labels'] / st['seconds']:>9.1f}"
                   f"{st['p99']['next']:>9.1f}{st['p99']['frames']:>8.1f}{st['p99']['submit']:>8.1f}"
-                  f"{st['cpu_ms_per_label']:>13.1f}{st['service_ms_per_label']:>8.1f}{st['load']:>9.1f}  {errs or '-'}")
+                  f"{st['cpu_ms_per_label']:>13.1f}{st['service_ms_per_label']:>8.1f}"
+                  f"{st['generator_ms_per_label']:>10.1f}{st['load']:>9.1f}  {errs or '-'}")
         cpu = [st["cpu_ms_per_label"] for st in steps if st["labels"]]
         summary[name] = (best, max(cpu) if cpu else float("nan"), min(cpu) if cpu else float("nan"))
         print(f"{name:<18}served with p99 < {args.p99_ms:.0f} ms: {best} simultaneous annotators (highest level "
@@ -521,6 +546,9 @@ def main() -> int:
                         "another; reports p99 per endpoint and server CPU per label")
     p.add_argument("--think", type=float, default=10.0, help="capacity mode: seconds from frames to submit")
     p.add_argument("--p99-ms", type=float, default=100.0)
+    p.add_argument("--client", choices=["raw", "httpx"], default="raw",
+                   help="capacity mode: the annotators' HTTP client: raw (one keep-alive connection each, "
+                        "benchmarks/http_client.py) or httpx (one shared pool, the first client)")
     p.add_argument("--profile", metavar="PREFIX", help="capacity mode: run the service under py-spy and write its "
                                                         "collapsed stacks to PREFIX-<backend>.txt (CPU figures "
                                                         "then include the profiler's cost)")
