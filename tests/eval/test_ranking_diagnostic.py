@@ -1,0 +1,76 @@
+"""scripts/ranking_diagnostic.py: its AUC against the pairwise definition, and the script end to end on a tiny
+reward run (tables consistent with the rolled candidates it records)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lorel.envs import TASKS
+from lorel.reward.train import roc_auc
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "scripts"))
+import ranking_diagnostic as rd  # noqa: E402
+
+
+def test_auc_is_the_pairwise_auc_and_none_for_one_class():
+    rng = np.random.default_rng(3)
+    s = np.round(rng.random(50), 1)  # ties
+    y = rng.random(50) < 0.3
+    assert rd.auc(s, y) == pytest.approx(roc_auc(s, y))
+    assert rd.auc(s, np.zeros(50, bool)) is None and rd.auc(s, np.ones(50, bool)) is None
+    assert rd.auc(np.array([0.9, 0.1]), np.array([True, False])) == 1.0
+
+
+@pytest.fixture(scope="module")
+def tiny_reward(sim_snapshot_path, tmp_path_factory):
+    from lorel.reward.train import TrainConfig, train
+
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("rank") / "tiny"
+    cache = tmp_path_factory.mktemp("text-cache")
+    train(TrainConfig(snapshot=str(sim_snapshot_path), out=str(out), steps=2, n_pos=4, eval_every=2, eval_rows=16,
+                      threads=1, device="cpu", cache_dir=str(cache), progress=False, test_fraction=0.25))
+    return out, cache
+
+
+def test_end_to_end_tables_follow_the_rows(tiny_reward, tmp_path):
+    ckpt, cache = tiny_reward
+    out = tmp_path / "out"
+    env = {**os.environ, "LOREL_CACHE_DIR": str(cache), "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1",
+           "TRANSFORMERS_OFFLINE": "1"}
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "ranking_diagnostic.py"), "--checkpoint", str(ckpt),
+                        "--label", "a", "--checkpoint", str(ckpt), "--label", "b", "--starts", "2",
+                        "--candidates", "5", "--workers", "1", "--out", str(out)],
+                       capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    for name in ("ranking.json", "ranking.md", "ranking.png"):
+        assert (out / name).stat().st_size > 0
+    res = json.loads((out / "ranking.json").read_text())
+    rows = res["rows"]
+    assert sorted((r["task"], r["start"]) for r in rows) == sorted((t, k) for t in TASKS for k in range(2))
+    for r in rows:
+        assert len(r["success"]) == 5 and len(r["scores"]) == 2 and all(len(s) == 5 for s in r["scores"])
+        assert r["scores"][0] == pytest.approx(r["scores"][1], abs=1e-6)  # the same checkpoint twice
+    for t in TASKS:
+        mine = [r for r in rows if r["task"] == t]
+        v = res["table"][t]
+        assert v["base"] == pytest.approx(np.mean([np.mean(r["success"]) for r in mine]))
+        top = np.mean([r["success"][int(np.argmax(r["scores"][0]))] for r in mine])
+        assert v["rewards"]["a"]["top1"] == pytest.approx(top)
+    assert "| close_drawer |" in (out / "ranking.md").read_text()
+
+
+def test_a_missing_checkpoint_is_named(tmp_path):
+    missing = tmp_path / "nope"
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "ranking_diagnostic.py"), "--checkpoint",
+                        str(missing), "--out", str(tmp_path / "o")], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 2 and str(missing) in p.stderr
