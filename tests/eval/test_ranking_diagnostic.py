@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from lorel.envs import TASKS
 from lorel.reward.train import roc_auc
@@ -28,18 +27,6 @@ def test_auc_is_the_pairwise_auc_and_none_for_one_class():
     assert rd.auc(s, y) == pytest.approx(roc_auc(s, y))
     assert rd.auc(s, np.zeros(50, bool)) is None and rd.auc(s, np.ones(50, bool)) is None
     assert rd.auc(np.array([0.9, 0.1]), np.array([True, False])) == 1.0
-
-
-@pytest.fixture(scope="module")
-def tiny_reward(sim_snapshot_path, tmp_path_factory):
-    from lorel.reward.train import TrainConfig, train
-
-    torch.set_num_threads(1)
-    out = tmp_path_factory.mktemp("rank") / "tiny"
-    cache = tmp_path_factory.mktemp("text-cache")
-    train(TrainConfig(snapshot=str(sim_snapshot_path), out=str(out), steps=2, n_pos=4, eval_every=2, eval_rows=16,
-                      threads=1, device="cpu", cache_dir=str(cache), progress=False, test_fraction=0.25))
-    return out, cache
 
 
 def test_end_to_end_tables_follow_the_rows(tiny_reward, tmp_path):

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from lorel.envs import TASKS
 from lorel.eval import rephrasing_auc as ra
@@ -131,18 +130,6 @@ def test_paired_bootstrap_separates_a_real_gap():
     for cat in ra.REPHRASED:
         assert d[cat]["ci95"][1] < 0
         assert abs(d[cat]["auc"] - 0.5) < 0.1  # noise
-
-
-@pytest.fixture(scope="module")
-def tiny_reward(sim_snapshot_path, tmp_path_factory):
-    from lorel.reward.train import TrainConfig, train
-
-    torch.set_num_threads(1)
-    out = tmp_path_factory.mktemp("reph") / "tiny"
-    cache = tmp_path_factory.mktemp("text-cache")
-    train(TrainConfig(snapshot=str(sim_snapshot_path), out=str(out), steps=4, n_pos=4, eval_every=2, eval_rows=16,
-                      threads=1, device="cpu", cache_dir=str(cache), progress=False, test_fraction=0.25))
-    return out, cache
 
 
 def test_run_end_to_end_with_cache_and_hand_check(tiny_reward, tmp_path, monkeypatch):
