@@ -44,6 +44,7 @@ def _init(checkpoints: list[str], cameras: tuple[str, ...]):
     _W["env"] = LorelTabletopEnv(cameras=cameras)
     _W["model"] = build_model("simulator", cameras=cameras)
     _W["rewards"] = [load_reward_for_planning(c) for c in checkpoints]
+    _W["costs"] = {}  # (reward index, task) -> its LorelRewardCost: the instruction encoded once a worker
 
 
 def _one(job: tuple[str, int, int, int]) -> dict:
@@ -67,18 +68,20 @@ def _one(job: tuple[str, int, int, int]) -> dict:
     success = np.array([bool(task.success(q0, s.numpy())) for s in roll.states])
     scores = []
     with torch.no_grad():
-        for r in _W["rewards"]:
-            cost = LorelRewardCost(r.scorer, task.instruction, r.version)
+        for i, r in enumerate(_W["rewards"]):
+            cost = _W["costs"].get((i, task_name))
+            if cost is None:
+                cost = _W["costs"][(i, task_name)] = LorelRewardCost(r.scorer, task.instruction, r.version)
             scores.append(cost.bind(obs)(roll).numpy().astype(float).tolist())
     return {"task": task_name, "start": start, "success": success.tolist(), "scores": scores}
 
 
 def auc(scores: np.ndarray, labels: np.ndarray) -> float | None:
-    pos, neg = scores[labels], scores[~labels]
-    if len(pos) == 0 or len(neg) == 0:
-        return None
-    greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
-    return float(greater / (len(pos) * len(neg)))
+    """The rank AUC (lorel.reward.train.roc_auc); None when one outcome is absent."""
+    from lorel.reward.train import roc_auc
+
+    a = roc_auc(scores, labels)
+    return None if np.isnan(a) else a
 
 
 def main() -> int:
