@@ -107,6 +107,7 @@ class Store:
 
     def __init__(self, settings: Settings, *, pool_size: int = POOL_SIZE, max_overflow: int = POOL_OVERFLOW):
         self.settings = settings
+        self._pool_size, self._max_overflow = pool_size, max_overflow
         self.engine = make_engine(settings.database_url, pool_size=pool_size, max_overflow=max_overflow,
                                   synchronous=settings.sqlite_synchronous)
         self.is_sqlite = self.engine.dialect.name == "sqlite"
@@ -115,6 +116,8 @@ class Store:
         # One-statement reads on PostgreSQL skip BEGIN and ROLLBACK (two round trips). Not on SQLite: its driver
         # would be put back to its own implicit transactions afterwards, which app.db's BEGIN IMMEDIATE rules out.
         self._quick = self.engine if self.is_sqlite else self.engine.execution_options(isolation_level="AUTOCOMMIT")
+        # (event loop, AsyncEngine, its AUTOCOMMIT view): PostgreSQL's hot routes (run_write, run_read)
+        self._async: tuple | None = None
 
     @contextmanager
     def writing(self):
@@ -131,8 +134,78 @@ class Store:
         """A connection for one read statement (its result is consistent on its own; no transaction around it)."""
         return self._quick.connect()
 
+    # --- the annotators' hot routes on PostgreSQL: no thread hand-off ----------------------------------------------
+    # A sync route runs in a worker thread, and under load those threads and the event loop fight over the GIL:
+    # next, frames and submit cost about 30 % more service CPU that way than the same code run in the event loop
+    # over psycopg's async driver (benchmarks/load_service.py --capacity --baseline). The route's body stays the
+    # sync code it always was: SQLAlchemy runs it in a greenlet on the loop, and each statement's wait goes back to
+    # the loop, so a lock wait or a slow database holds no thread and blocks nobody else. SQLite keeps threads:
+    # its driver blocks (a BEGIN IMMEDIATE may wait for the write lock), which must not happen on the loop.
+
+    def _async_engine(self):
+        import asyncio
+
+        from sqlalchemy.ext.asyncio import create_async_engine
+
+        loop = asyncio.get_running_loop()
+        if self._async is None or self._async[0] is not loop:
+            # One engine per event loop: a pooled async connection belongs to the loop that opened it. A service
+            # has one loop; a second one (a test client started again) gets its own pool, the old one is dropped.
+            if self._async is not None:
+                self._async[1].sync_engine.dispose(close=False)
+            engine = create_async_engine(self.settings.database_url, pool_size=self._pool_size,
+                                         max_overflow=self._max_overflow)
+            _ping_when_idle(engine.sync_engine)
+            engine.sync_engine.pool.lorel_counts_with = self.engine  # app.queue.NeedCount: one store, one count
+            self._async = (loop, engine, engine.execution_options(isolation_level="AUTOCOMMIT"))
+        return self._async[1:]
+
+    async def run_write(self, fn, *args):
+        """``fn(session, *args)`` in a write transaction (as ``writing``), from a coroutine: committed when it
+        returns, rolled back when it raises."""
+        if self.is_sqlite:
+            import anyio.to_thread
+
+            return await anyio.to_thread.run_sync(self._write_sync, fn, args)
+        from sqlalchemy.ext.asyncio import AsyncSession
+
+        async with AsyncSession(self._async_engine()[0], expire_on_commit=False) as s, s.begin():
+            return await s.run_sync(fn, *args)
+
+    async def run_read(self, fn, *args):
+        """``fn(connection, *args)`` on a connection for one read statement (as ``quick_read``), from a coroutine."""
+        if self.is_sqlite:
+            import anyio.to_thread
+
+            return await anyio.to_thread.run_sync(self._read_sync, fn, args)
+        async with self._async_engine()[1].connect() as conn:
+            return await conn.run_sync(fn, *args)
+
+    def _write_sync(self, fn, args):
+        with self.writing() as s:
+            return fn(s, *args)
+
+    def _read_sync(self, fn, args):
+        with self.quick_read() as conn:
+            return fn(conn, *args)
+
+    def engines(self) -> list[Engine]:
+        """The engines this store sends statements through (the async one's sync face, once a hot route made it):
+        for event listeners such as the tests' statement counts."""
+        return [self.engine] + ([self._async[1].sync_engine] if self._async is not None else [])
+
+    async def aclose(self):
+        """Close the async pool's connections (the service's shutdown: they belong to its event loop)."""
+        if self._async is not None:
+            engine = self._async[1]
+            self._async = None
+            await engine.dispose()
+
     def dispose(self):
         self.engine.dispose()
+        if self._async is not None:  # outside its loop: drop the pool, the connections close when collected
+            self._async[1].sync_engine.dispose(close=False)
+            self._async = None
 
     def secret(self, name: str) -> bytes:
         """A per-deployment secret kept in the store, made on first use (the same for every worker and host)."""

@@ -74,11 +74,14 @@ REQUEST_THREADS = POOL_SIZE
 
 
 @asynccontextmanager
-async def _request_threads(_app):
+async def _lifespan(app_):
     import anyio.to_thread
 
     anyio.to_thread.current_default_thread_limiter().total_tokens = REQUEST_THREADS
-    yield
+    try:
+        yield
+    finally:
+        await app_.state.store.aclose()  # the hot routes' async connections belong to this event loop
 
 
 def create_app(settings: Settings | None = None, store: Store | None = None) -> FastAPI:
@@ -92,7 +95,7 @@ def create_app(settings: Settings | None = None, store: Store | None = None) -> 
                   description="Episodes in, crowd labels out: assignment queue, annotator and admin pages, export "
                               "to dataset snapshots. Pages at /annotate and /admin.",
                   max_body_size=settings.max_body_bytes,  # larger bodies get 413, with or without Content-Length
-                  lifespan=_request_threads)
+                  lifespan=_lifespan)
     app.state.settings = settings
     app.state.store = store
     for name in ROUTE_MODULES:

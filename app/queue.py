@@ -469,8 +469,12 @@ def _rolled_back(session: Session) -> None:
 
 
 def _store_key(conn) -> int:
-    """One key per engine's pool (a Store), never reused: tests and tools open several stores on one URL."""
+    """One key per engine's pool (a Store), never reused: tests and tools open several stores on one URL. A Store's
+    async engine (its hot routes on PostgreSQL) counts with its sync engine: one process, one set of counts."""
     pool = conn.engine.pool
+    twin = getattr(pool, "lorel_counts_with", None)
+    if twin is not None:
+        pool = twin.pool
     key = getattr(pool, "_lorel_need_key", None)
     if key is None:
         key = pool._lorel_need_key = next(_STORE_KEYS)

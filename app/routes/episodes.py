@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections import namedtuple
 from typing import Annotated
 
+import anyio.to_thread
 from fastapi import APIRouter, HTTPException, Path, Request
 from fastapi.responses import Response
 from sqlalchemy import and_, bindparam, exists, or_, select
@@ -12,7 +13,7 @@ from sqlalchemy import and_, bindparam, exists, or_, select
 from lorel.data.episode import EpisodeFileError
 
 from ..deps import Caller, SettingsDep, StoreDep, TokenDep, unauthorized
-from ..media import sheet_bytes
+from ..media import sheet_bytes, sheet_in_memory
 from ..models import Annotator, Assignment, Episode, Token
 from ..schemas import EpisodeOut, Message
 from ..users import TOKEN_COLUMNS, TOKEN_JOIN, caller_from_row, hash_token, token_ok
@@ -43,7 +44,21 @@ def visible(store, token: str, episode_id: int) -> tuple[Caller, EpisodeRow]:
     if not token_ok(token):
         raise unauthorized()
     with store.quick_read() as conn:
-        row = conn.execute(_VISIBLE, {"ep": episode_id, "h": hash_token(token)}).first()
+        return _visible_row(_visible_query(conn, token, episode_id), episode_id)
+
+
+async def visible_async(store, token: str, episode_id: int) -> tuple[Caller, EpisodeRow]:
+    """visible() from a coroutine (the frames route: no thread hand-off on PostgreSQL, app.db.Store.run_read)."""
+    if not token_ok(token):
+        raise unauthorized()
+    return _visible_row(await store.run_read(_visible_query, token, episode_id), episode_id)
+
+
+def _visible_query(conn, token: str, episode_id: int):
+    return conn.execute(_VISIBLE, {"ep": episode_id, "h": hash_token(token)}).first()
+
+
+def _visible_row(row, episode_id: int) -> tuple[Caller, EpisodeRow]:
     found = None if row is None else caller_from_row(row)
     if found is None:
         raise unauthorized()
@@ -64,16 +79,18 @@ SHEET_CACHE = "private, max-age=86400, immutable"
 @router.get("/{episode_id}/frames.png", response_class=Response,
             responses={200: {"content": {"image/png": {}}, "description": "frame sheet"},
                        304: {"description": "not modified"}, 410: {"model": Message}, **ERRORS})
-def frames(episode_id: EpisodeId, token: TokenDep, store: StoreDep, settings: SettingsDep, request: Request):
+async def frames(episode_id: EpisodeId, token: TokenDep, store: StoreDep, settings: SettingsDep, request: Request):
     """All frames of all cameras as one PNG: row = camera (episode order), column = frame."""
-    _, ep = visible(store, token, episode_id)
+    _, ep = await visible_async(store, token, episode_id)
     etag = f'"{ep.content_hash}"'
     headers = {"ETag": etag, "Cache-Control": SHEET_CACHE,
                "X-Frame-Layout": f"rows=cameras;cols=frames;tile={ep.frame_width}x{ep.frame_height}"}
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
     try:
-        data = sheet_bytes(settings.cache_dir, ep.content_hash, ep.path)
+        data = sheet_in_memory(settings.cache_dir, ep.content_hash)  # the usual case: no file, no thread
+        if data is None:  # read from the disk cache, or made from the episode file (seconds): in a thread
+            data = await anyio.to_thread.run_sync(sheet_bytes, settings.cache_dir, ep.content_hash, ep.path)
     except EpisodeFileError as exc:
         raise HTTPException(410, f"episode {episode_id}: its file cannot be read ({exc.problem})") from exc
     return Response(data, media_type="image/png", headers=headers)

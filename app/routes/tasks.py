@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
+import anyio.to_thread
 from fastapi import APIRouter, Body, Path, Response
 
 from .. import gold, label_order, queue
@@ -17,22 +18,32 @@ ERRORS = {401: {"model": Message}, 403: {"model": Message}, 404: {"model": Messa
 
 
 @router.post("/tasks/next", response_model=NextTaskOut, responses=ERRORS)
-def next_task(token: TokenDep, store: StoreDep, settings: SettingsDep,
-              body: Annotated[NextTaskIn | None, Body()] = None) -> NextTaskOut:
+async def next_task(token: TokenDep, store: StoreDep, settings: SettingsDep,
+                    body: Annotated[NextTaskIn | None, Body()] = None) -> NextTaskOut:
     """Lease the next episode that still needs labels (or return the live lease this annotator holds)."""
     body = body or NextTaskIn()
     checked = False  # a crowd worker's gold standing, checked outside the write transaction (app.gold)
     while True:
-        with store.writing() as s:
-            # Signing in takes the queue's first lock (the annotator's row) in the same statement (app.queue).
-            caller = authenticate(s.connection(), token, lock=True)
-            study = caller.study
-            opts = gold.study_options(s, study.id) if study is not None else None  # gold and order options
-            if checked or opts is None or opts.gold_pause_below is None:
-                return _lease(s, caller, opts, body, settings)
-        # The pause check may store text embeddings, so it runs between transactions (nothing was written above).
-        gold.check_not_paused(store, caller.user, opts)  # 403 for a paused worker
+        done = await store.run_write(_next_in_transaction, token, body, settings, checked)
+        if isinstance(done, NextTaskOut):
+            return done
+        # The pause check may store text embeddings, so it runs between transactions (nothing was written) and in
+        # a thread (it may encode texts).
+        user, opts = done
+        await anyio.to_thread.run_sync(gold.check_not_paused, store, user, opts)  # 403 for a paused worker
         checked = True
+
+
+def _next_in_transaction(s, token: str, body: NextTaskIn, settings, checked: bool):
+    """next_task's write transaction: the answer, or (user, study options) when the gold pause check must run
+    first."""
+    # Signing in takes the queue's first lock (the annotator's row) in the same statement (app.queue).
+    caller = authenticate(s.connection(), token, lock=True)
+    study = caller.study
+    opts = gold.study_options(s, study.id) if study is not None else None  # gold and order options
+    if checked or opts is None or opts.gold_pause_below is None:
+        return _lease(s, caller, opts, body, settings)
+    return caller.user, opts
 
 
 def _lease(s, caller, opts, body: NextTaskIn, settings) -> NextTaskOut:
@@ -66,22 +77,26 @@ def _lease(s, caller, opts, body: NextTaskIn, settings) -> NextTaskOut:
 @router.post("/assignments/{assignment_id}/submit", response_model=SubmitOut, status_code=201,
              responses={200: {"model": SubmitOut, "description": "an identical earlier submit (nothing stored)"},
                         **ERRORS})
-def submit(assignment_id: Annotated[int, Path(ge=1, le=2**31 - 1)], body: SubmitIn, token: TokenDep,
-           store: StoreDep, settings: SettingsDep, response: Response) -> SubmitOut:
+async def submit(assignment_id: Annotated[int, Path(ge=1, le=2**31 - 1)], body: SubmitIn, token: TokenDep,
+                 store: StoreDep, settings: SettingsDep, response: Response) -> SubmitOut:
     """Store the label of a leased episode. Repeating the same submit (retry, double click) stores nothing new."""
+    out, created = await store.run_write(_submit_in_transaction, assignment_id, body, token, settings)
+    if not created:
+        response.status_code = 200
+    return out
+
+
+def _submit_in_transaction(s, assignment_id: int, body: SubmitIn, token: str, settings) -> tuple[SubmitOut, bool]:
     target = settings.annotations_per_episode
-    with store.writing() as s:
-        caller = authenticate(s.connection(), token, lock=True)
-        # Gold leases exist only in crowd studies (app.gold): other callers skip the lookup.
-        done = None if caller.study is None else gold.submit_gold(
-            s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing, cant_tell=body.cant_tell,
-            max_chars=settings.max_instruction_chars)
-        ann, created = done if done is not None else queue.submit(
-            s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing, cant_tell=body.cant_tell,
-            target=target, max_chars=settings.max_instruction_chars, locked=True)
-        study = caller.study
-        prog = queue.progress(s, caller.user, target=target,
-                              dataset_id=study.dataset_id if study is not None else None, study=study)
-        if not created:
-            response.status_code = 200
-        return SubmitOut(annotation=annotation_out(ann, duplicate=not created), progress=progress_out(prog))
+    caller = authenticate(s.connection(), token, lock=True)
+    # Gold leases exist only in crowd studies (app.gold): other callers skip the lookup.
+    done = None if caller.study is None else gold.submit_gold(
+        s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing, cant_tell=body.cant_tell,
+        max_chars=settings.max_instruction_chars)
+    ann, created = done if done is not None else queue.submit(
+        s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing, cant_tell=body.cant_tell,
+        target=target, max_chars=settings.max_instruction_chars, locked=True)
+    study = caller.study
+    prog = queue.progress(s, caller.user, target=target,
+                          dataset_id=study.dataset_id if study is not None else None, study=study)
+    return SubmitOut(annotation=annotation_out(ann, duplicate=not created), progress=progress_out(prog)), created

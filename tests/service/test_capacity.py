@@ -29,10 +29,11 @@ class StatementLog:
     """The statements an engine sends (a round trip each) and its commits; BEGIN is left out (SQLite's is a
     statement of app.db's, PostgreSQL's is sent by the driver)."""
 
-    def __init__(self, engine):
-        self.engine, self.sql = engine, []
-        event.listen(engine, "before_cursor_execute", self._stmt)
-        event.listen(engine, "commit", self._commit)
+    def __init__(self, store):
+        self.engines, self.sql = store.engines(), []  # the async engine of the hot routes too (app.db.Store.run_write)
+        for engine in self.engines:
+            event.listen(engine, "before_cursor_execute", self._stmt)
+            event.listen(engine, "commit", self._commit)
 
     def _stmt(self, conn, cursor, statement, *a):
         word = statement.split(None, 1)[0].upper()
@@ -47,8 +48,9 @@ class StatementLog:
         return out
 
     def close(self):
-        event.remove(self.engine, "before_cursor_execute", self._stmt)
-        event.remove(self.engine, "commit", self._commit)
+        for engine in self.engines:
+            event.remove(engine, "before_cursor_execute", self._stmt)
+            event.remove(engine, "commit", self._commit)
 
 
 def test_one_label_costs_a_bounded_number_of_statements(client, store, seeded):
@@ -57,7 +59,7 @@ def test_one_label_costs_a_bounded_number_of_statements(client, store, seeded):
     per call, a ping per connection checkout, the ORM's get / lock / query / flush)."""
     h = bearer(seeded.annotator_tokens[0])
     client.post("/api/tasks/next", headers=h)  # warm: statements compiled, sheets in memory
-    log = StatementLog(store.engine)
+    log = StatementLog(store)
     try:
         r = client.post("/api/tasks/next", headers=h)
         nxt = log.take()
@@ -181,11 +183,13 @@ def test_a_dead_pooled_connection_is_replaced(pg_url, tmp_path, small_episode_di
     try:
         with TestClient(create_app(store.settings, store)) as client:
             assert client.get("/api/me", headers=h).status_code == 200
+            assert client.post("/api/tasks/next", headers=h).status_code == 200  # the hot routes' async pool too
             # Idle connections: pinged at checkout, a dead one swapped for a new one; nobody sees an error.
             monkeypatch.setattr(app.db, "PING_AFTER_IDLE_S", 0.0)
             kill_backends()
             time.sleep(0.2)
             assert [client.get("/api/me", headers=h).status_code for _ in range(5)] == [200] * 5
+            assert [client.post("/api/tasks/next", headers=h).status_code for _ in range(5)] == [200] * 5
             # Without the idle ping (connections busy all along): one 503 at most, then recovered.
             monkeypatch.setattr(app.db, "PING_AFTER_IDLE_S", 3600.0)
             kill_backends()
@@ -369,3 +373,31 @@ def test_available_follows_other_processes_within_the_ttl(client, store, seeded,
     time.sleep(0.35)
     after = client.get("/api/me", headers=h).json()["progress"]["available"]
     assert after == before - 3 == _exact_available(store, seeded.annotator_ids[0])
+
+
+def test_hot_routes_work_on_each_event_loop(store, seeded):
+    """The hot routes' async connections (PostgreSQL) belong to one event loop: a second client of the same store
+    (a new loop after the first one's shutdown closed them) and a client without a lifespan (a loop per request)
+    get working connections of their own, and a label made on one is seen by the next."""
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    h = bearer(seeded.annotator_tokens[0])
+    app = create_app(store.settings, store)
+    with TestClient(app) as first:
+        task = first.post("/api/tasks/next", headers=h).json()["task"]
+        assert first.get(task["episode"]["frames_url"], headers=h).status_code == 200
+    with TestClient(app) as second:
+        again = second.post("/api/tasks/next", headers=h).json()["task"]
+        assert again["resumed"] and again["assignment_id"] == task["assignment_id"]
+        r = second.post(f"/api/assignments/{task['assignment_id']}/submit", headers=h, json={"instruction": "go"})
+        assert r.status_code == 201, r.text
+    bare = TestClient(app)  # no lifespan: each request runs on an event loop of its own
+    for _ in range(2):
+        nxt = bare.post("/api/tasks/next", headers=h)
+        assert nxt.status_code == 200 and nxt.json()["task"]["episode"]["id"] != task["episode"]["id"]
+        assert nxt.json()["progress"]["done"] == 1
+    store.dispose()  # as a CLI or test ends: the pools are dropped without their event loop
+    with TestClient(app) as third:
+        assert third.post("/api/tasks/next", headers=h).json()["task"]["resumed"]
