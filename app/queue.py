@@ -31,7 +31,8 @@ import time
 import unicodedata
 from dataclasses import dataclass
 
-from sqlalchemy import Integer, String, and_, bindparam, cast, event, exists, func, insert, literal, select, update
+from sqlalchemy import (Integer, String, and_, bindparam, cast, event, exists, func, insert, literal, select, true,
+                        update)
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
@@ -84,6 +85,7 @@ class Task:
 # Statements are built once with bind parameters: building SQLAlchemy expressions per call cost more than
 # running them (profiled with benchmarks/load_service.py).
 _ME, _NOW, _TARGET = bindparam("me"), bindparam("now", type_=UTCDateTime()), bindparam("target")
+_UNREAD = object()  # next_task: the live lease was not read yet
 
 # Counts and locks that load no object use table columns (plain Core): the ORM's per-statement work was most of
 # their cost (benchmarks/load_service.py --capacity). Statements that load rows to change keep the ORM.
@@ -148,10 +150,15 @@ def _statements(by_dataset: bool) -> dict:
     # Progress in one round trip: labels done (overall, or in a study) and my labels on episodes that need labels.
     progress = select(_DONE.scalar_subquery(), mine)
     progress_in_study = select(_DONE_IN_STUDY.scalar_subquery(), mine)
+    # next's first two reads in one round trip: progress, and the live lease (if any) joined onto it, on one row
+    # (a lease's columns are NULL when there is none).
+    one, live_sq = select(literal(1).label("one")).subquery("one"), live.subquery("live")
+    with_live = {name: select(*stmt.selected_columns, *live_sq.c).select_from(one.outerjoin(live_sq, true()))
+                 for name, stmt in (("progress_live", progress), ("progress_in_study_live", progress_in_study))}
     from .label_order import prioritised  # the optional "informative" order (app.label_order)
 
     return {"live": live, "candidate": candidate, "candidate_informative": prioritised(candidate),
-            "progress": progress, "progress_in_study": progress_in_study, "need": need}
+            "progress": progress, "progress_in_study": progress_in_study, "need": need, **with_live}
 
 
 _EXPIRES = bindparam("expires", type_=UTCDateTime())
@@ -211,11 +218,13 @@ def _lock_episode(s: Session, episode_id: int) -> Episode | None:
 def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: float,
               dataset_id: int | None = None, study: Study | None = None,
               external_assignment_id: str | None = None, now: dt.datetime | None = None,
-              locked: bool = False, order: str = "default") -> Task | None:
+              locked: bool = False, order: str = "default", live=_UNREAD) -> Task | None:
     """The annotator's live lease if any, else a new lease on an episode that still needs labels; None if none.
 
     ``locked``: the caller has already locked the annotator's row in this transaction (app.deps.authenticate).
-    ``order`` "informative": episodes with the highest app.label_order priority first."""
+    ``order`` "informative": episodes with the highest app.label_order priority first. ``live``: the live lease
+    (a row, or None) as progress_and_live read it in this transaction after the lock, when nothing was leased
+    since."""
     fixed = now
     me = annotator.id
     st = _statements(dataset_id is not None)
@@ -224,7 +233,7 @@ def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: f
         _lock_annotator(s, me)
     now = fixed or utcnow()  # read the clock after each lock wait, so lease checks follow the lock order
     params = {"me": me, "now": now, "target": target, "ds": dataset_id}
-    row = conn.execute(st["live"], params).first()
+    row = conn.execute(st["live"], params).first() if live is _UNREAD else live
     if row is not None:
         return Task(Lease(row.lease_id, row.id, me, row.lease_leased_at, row.lease_expires_at), row, resumed=True)
 
@@ -487,6 +496,23 @@ def progress(s: Session, annotator: Annotator, *, target: int, dataset_id: int |
     params = {"me": annotator.id, "target": target, "ds": dataset_id, "study": study.id if study else None}
     conn = s.connection()
     done, mine = conn.execute(st["progress_in_study" if study is not None else "progress"], params).one()
+    return _progress(s, conn, st, params, done, mine, study)
+
+
+def progress_and_live(s: Session, annotator: Annotator, *, target: int, dataset_id: int | None = None,
+                      study: Study | None = None, now: dt.datetime | None = None) -> tuple[Progress, object]:
+    """progress(), and the annotator's live lease as next_task reads it first (its ``live`` argument), in one
+    statement. Call it after the annotator's lock (app.deps.authenticate): the lease read must follow the lock."""
+    st = _statements(dataset_id is not None)
+    params = {"me": annotator.id, "target": target, "ds": dataset_id, "study": study.id if study else None,
+              "now": now or utcnow()}
+    conn = s.connection()
+    row = conn.execute(st["progress_in_study_live" if study is not None else "progress_live"], params).one()
+    return _progress(s, conn, st, params, row[0], row[1], study), (row if row.lease_id is not None else None)
+
+
+def _progress(s: Session, conn, st: dict, params: dict, done: int, mine: int, study: Study | None) -> Progress:
+    target, dataset_id = params["target"], params["ds"]
     need = NEED.get(conn, st["need"], params, (_store_key(conn), target, dataset_id), mine=s.info)
     goal = study.episodes_per_worker if study is not None else None
     code = study.completion_code if study is not None and done >= goal else None

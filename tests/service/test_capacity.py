@@ -65,8 +65,8 @@ def test_one_label_costs_a_bounded_number_of_statements(client, store, seeded):
         nxt = log.take()
         task = r.json()["task"]
         assert r.status_code == 200 and task["resumed"]
-        # the live lease of the warm-up call: sign-in+lock, progress, the lease with its episode
-        assert nxt == ["SELECT", "SELECT", "SELECT", "COMMIT"], nxt
+        # the live lease of the warm-up call: sign-in+lock, then progress with the lease and its episode
+        assert nxt == ["SELECT", "SELECT", "COMMIT"], nxt
         r = client.get(task["episode"]["frames_url"], headers=h)
         frames = log.take()
         assert r.status_code == 200 and r.headers["content-type"] == "image/png"
@@ -80,8 +80,8 @@ def test_one_label_costs_a_bounded_number_of_statements(client, store, seeded):
         r = client.post("/api/tasks/next", headers=h)
         fresh = log.take()
         assert r.status_code == 200 and not r.json()["task"]["resumed"]
-        # sign-in+lock, progress, live lease (none), candidate, lease if it still has room
-        assert fresh == ["SELECT", "SELECT", "SELECT", "SELECT", "INSERT", "COMMIT"], fresh
+        # sign-in+lock, progress with the live lease (none), candidate, lease if it still has room
+        assert fresh == ["SELECT", "SELECT", "SELECT", "INSERT", "COMMIT"], fresh
     finally:
         log.close()
 
