@@ -43,7 +43,7 @@ POOL_SIZE, POOL_OVERFLOW = 24, 8
 
 
 def make_engine(url: str, *, pool_size: int = POOL_SIZE, max_overflow: int = POOL_OVERFLOW,
-                synchronous: str = "FULL") -> Engine:
+                synchronous: str = "FULL", pool_timeout: float = 30.0) -> Engine:
     if synchronous not in SYNCHRONOUS:
         raise ValueError(f"SQLite synchronous must be one of {', '.join(SYNCHRONOUS)}, not {synchronous!r}")
     u = make_url(url)
@@ -51,7 +51,7 @@ def make_engine(url: str, *, pool_size: int = POOL_SIZE, max_overflow: int = POO
         if u.database and u.database != ":memory:":
             Path(u.database).parent.mkdir(parents=True, exist_ok=True)
         engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 60},
-                               pool_size=pool_size, max_overflow=max_overflow)
+                               pool_size=pool_size, max_overflow=max_overflow, pool_timeout=pool_timeout)
 
         @event.listens_for(engine, "connect")
         def _on_connect(dbapi_conn, _record):
@@ -69,7 +69,7 @@ def make_engine(url: str, *, pool_size: int = POOL_SIZE, max_overflow: int = POO
                                  else "BEGIN")
 
         return engine
-    engine = create_engine(url, pool_size=pool_size, max_overflow=max_overflow)
+    engine = create_engine(url, pool_size=pool_size, max_overflow=max_overflow, pool_timeout=pool_timeout)
     _ping_when_idle(engine)
     return engine
 
@@ -105,11 +105,12 @@ def _ping_when_idle(engine: Engine) -> None:
 class Store:
     """The database of one service: engine plus a read and a write session factory."""
 
-    def __init__(self, settings: Settings, *, pool_size: int = POOL_SIZE, max_overflow: int = POOL_OVERFLOW):
+    def __init__(self, settings: Settings, *, pool_size: int = POOL_SIZE, max_overflow: int = POOL_OVERFLOW,
+                 pool_timeout: float = 30.0):
+        """``pool_timeout``: how long a request waits for a free connection before it is answered 503 (app.main)."""
         self.settings = settings
-        self._pool_size, self._max_overflow = pool_size, max_overflow
-        self.engine = make_engine(settings.database_url, pool_size=pool_size, max_overflow=max_overflow,
-                                  synchronous=settings.sqlite_synchronous)
+        self._pool = dict(pool_size=pool_size, max_overflow=max_overflow, pool_timeout=pool_timeout)
+        self.engine = make_engine(settings.database_url, synchronous=settings.sqlite_synchronous, **self._pool)
         self.is_sqlite = self.engine.dialect.name == "sqlite"
         self.read = sessionmaker(self.engine, expire_on_commit=False)
         self.write = sessionmaker(self.engine.execution_options(lorel_write=True), expire_on_commit=False)
@@ -153,8 +154,12 @@ class Store:
             # has one loop; a second one (a test client started again) gets its own pool, the old one is dropped.
             if self._async is not None:
                 self._async[1].sync_engine.dispose(close=False)
-            engine = create_async_engine(self.settings.database_url, pool_size=self._pool_size,
-                                         max_overflow=self._max_overflow)
+            # As many connections as the sync pool at its peak, all kept: coroutines are not bounded by request
+            # threads, so bursts above a pool's size are the rule, and an overflow connection is closed when it
+            # comes back (opening one is a PostgreSQL fork, several ms of CPU). Beyond them requests wait.
+            engine = create_async_engine(self.settings.database_url, pool_timeout=self._pool["pool_timeout"],
+                                         pool_size=self._pool["pool_size"] + self._pool["max_overflow"],
+                                         max_overflow=0)
             _ping_when_idle(engine.sync_engine)
             engine.sync_engine.pool.lorel_counts_with = self.engine  # app.queue.NeedCount: one store, one count
             self._async = (loop, engine, engine.execution_options(isolation_level="AUTOCOMMIT"))

@@ -15,7 +15,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import OperationalError, TimeoutError as SQLAlchemyTimeoutError
 
 from .db import POOL_SIZE, Store, check_schema, upgrade
 from .queue import QueueError
@@ -120,6 +120,14 @@ def create_app(settings: Settings | None = None, store: Store | None = None) -> 
         log.warning("database unavailable: %s", exc)
         return JSONResponse({"detail": "the database is busy or unavailable; try again"}, status_code=503,
                             headers={"Retry-After": "1"})
+
+    @app.exception_handler(SQLAlchemyTimeoutError)
+    async def _no_connection(_: Request, exc: SQLAlchemyTimeoutError):
+        # Every pooled connection stayed in use for the pool's timeout (the hot routes are not bounded by request
+        # threads, so an overload queues here): an answer the client can retry, not a 500; nothing was written.
+        log.warning("no free database connection: %s", exc)
+        return JSONResponse({"detail": "the service is busy (no free database connection); try again"},
+                            status_code=503, headers={"Retry-After": "1"})
 
     return app
 

@@ -401,3 +401,28 @@ def test_hot_routes_work_on_each_event_loop(store, seeded):
     store.dispose()  # as a CLI or test ends: the pools are dropped without their event loop
     with TestClient(app) as third:
         assert third.post("/api/tasks/next", headers=h).json()["task"]["resumed"]
+
+
+def test_no_free_connection_answers_503(db_url, tmp_path, small_episode_dir):
+    """All of the pool's connections in use for its timeout: 503 with Retry-After, and service as usual after."""
+    from fastapi.testclient import TestClient
+
+    from app.db import Store
+    from app.main import create_app
+
+    from .conftest import make_settings
+
+    store = Store(make_settings(db_url, tmp_path / "data"), pool_size=1, max_overflow=0, pool_timeout=0.3)
+    try:
+        h = bearer(seed(store, small_episode_dir).annotator_tokens[0])
+        with TestClient(create_app(store.settings, store)) as client:
+            held = store.engine.connect()  # the pool's only connection
+            try:
+                r = client.get("/api/me", headers=h)
+                assert r.status_code == 503 and r.headers["retry-after"] == "1", r.text
+                assert "no free database connection" in r.json()["detail"]
+            finally:
+                held.close()
+            assert client.get("/api/me", headers=h).status_code == 200
+    finally:
+        store.dispose()
