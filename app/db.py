@@ -40,6 +40,12 @@ SYNCHRONOUS = ("FULL", "EXTRA", "NORMAL")
 # --capacity). On a small machine more threads only queue on the GIL and the database; a request that finds them
 # all busy waits in the event loop instead.
 POOL_SIZE, POOL_OVERFLOW = 24, 8
+# At most this many hot-route transactions at once in a worker (the others wait their turn, first come first served).
+# Each statement's wait goes back to the event loop, which then runs a step of every other ready request: with
+# hundreds in flight a transaction took that many turns to finish and held its locks and connection as long
+# (results/speed/capacity/README.md has the p99 with and without). Six keep two cores and the database busy while
+# one waits for a round trip.
+HOT_TRANSACTIONS = 6
 
 
 def make_engine(url: str, *, pool_size: int = POOL_SIZE, max_overflow: int = POOL_OVERFLOW,
@@ -117,7 +123,7 @@ class Store:
         # One-statement reads on PostgreSQL skip BEGIN and ROLLBACK (two round trips). Not on SQLite: its driver
         # would be put back to its own implicit transactions afterwards, which app.db's BEGIN IMMEDIATE rules out.
         self._quick = self.engine if self.is_sqlite else self.engine.execution_options(isolation_level="AUTOCOMMIT")
-        # (event loop, AsyncEngine, its AUTOCOMMIT view): PostgreSQL's hot routes (run_write, run_read)
+        # (event loop, AsyncEngine, its AUTOCOMMIT view, HOT_TRANSACTIONS semaphore): PostgreSQL's hot routes
         self._async: tuple | None = None
 
     @contextmanager
@@ -162,7 +168,8 @@ class Store:
                                          max_overflow=0)
             _ping_when_idle(engine.sync_engine)
             engine.sync_engine.pool.lorel_counts_with = self.engine  # app.queue.NeedCount: one store, one count
-            self._async = (loop, engine, engine.execution_options(isolation_level="AUTOCOMMIT"))
+            self._async = (loop, engine, engine.execution_options(isolation_level="AUTOCOMMIT"),
+                           asyncio.Semaphore(HOT_TRANSACTIONS))
         return self._async[1:]
 
     async def run_write(self, fn, *args):
@@ -174,7 +181,8 @@ class Store:
             return await anyio.to_thread.run_sync(self._write_sync, fn, args)
         from sqlalchemy.ext.asyncio import AsyncSession
 
-        async with AsyncSession(self._async_engine()[0], expire_on_commit=False) as s, s.begin():
+        engine, _, running = self._async_engine()
+        async with running, AsyncSession(engine, expire_on_commit=False) as s, s.begin():
             return await s.run_sync(fn, *args)
 
     async def run_read(self, fn, *args):
@@ -183,7 +191,8 @@ class Store:
             import anyio.to_thread
 
             return await anyio.to_thread.run_sync(self._read_sync, fn, args)
-        async with self._async_engine()[1].connect() as conn:
+        _, quick, running = self._async_engine()
+        async with running, quick.connect() as conn:
             return await conn.run_sync(fn, *args)
 
     def _write_sync(self, fn, args):
