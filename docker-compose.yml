@@ -12,9 +12,6 @@ name: lorel
 services:
   db:
     image: postgres:15
-    # Each service worker keeps up to 2 x 32 connections (docs/service.md, "Durability and availability"):
-    # two workers may need more than PostgreSQL's default 100.
-    command: ["postgres", "-c", "max_connections=200"]
     environment:
       POSTGRES_USER: lorel
       POSTGRES_PASSWORD: lorel          # change for anything reachable from outside this host

@@ -160,12 +160,11 @@ class Store:
             # has one loop; a second one (a test client started again) gets its own pool, the old one is dropped.
             if self._async is not None:
                 self._async[1].sync_engine.dispose(close=False)
-            # As many connections as the sync pool at its peak, all kept: coroutines are not bounded by request
-            # threads, so bursts above a pool's size are the rule, and an overflow connection is closed when it
-            # comes back (opening one is a PostgreSQL fork, several ms of CPU). Beyond them requests wait.
+            # One kept connection per hot transaction that may run (HOT_TRANSACTIONS), no overflow: an overflow
+            # connection is closed when it comes back, so bursts would open and close PostgreSQL backends (a
+            # fork, several ms of CPU, each time).
             engine = create_async_engine(self.settings.database_url, pool_timeout=self._pool["pool_timeout"],
-                                         pool_size=self._pool["pool_size"] + self._pool["max_overflow"],
-                                         max_overflow=0)
+                                         pool_size=HOT_TRANSACTIONS, max_overflow=0)
             _ping_when_idle(engine.sync_engine)
             engine.sync_engine.pool.lorel_counts_with = self.engine  # app.queue.NeedCount: one store, one count
             self._async = (loop, engine, engine.execution_options(isolation_level="AUTOCOMMIT"),
