@@ -11,12 +11,13 @@ is on disk before the client hears of it, power loss included; PostgreSQL does t
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import hmac
 import os
 import secrets
 import time
-from contextlib import contextmanager
+from contextlib import asynccontextmanager, contextmanager
 from pathlib import Path
 
 from sqlalchemy import create_engine, event, inspect, select
@@ -150,8 +151,6 @@ class Store:
     # its driver blocks (a BEGIN IMMEDIATE may wait for the write lock), which must not happen on the loop.
 
     def _async_engine(self):
-        import asyncio
-
         from sqlalchemy.ext.asyncio import create_async_engine
 
         loop = asyncio.get_running_loop()
@@ -181,7 +180,7 @@ class Store:
         from sqlalchemy.ext.asyncio import AsyncSession
 
         engine, _, running = self._async_engine()
-        async with running, AsyncSession(engine, expire_on_commit=False) as s, s.begin():
+        async with self._turn(running), AsyncSession(engine, expire_on_commit=False) as s, s.begin():
             return await s.run_sync(fn, *args)
 
     async def run_read(self, fn, *args):
@@ -191,8 +190,25 @@ class Store:
 
             return await anyio.to_thread.run_sync(self._read_sync, fn, args)
         _, quick, running = self._async_engine()
-        async with running, quick.connect() as conn:
+        async with self._turn(running), quick.connect() as conn:
             return await conn.run_sync(fn, *args)
+
+    @asynccontextmanager
+    async def _turn(self, running):
+        """One of the HOT_TRANSACTIONS slots, waited for as long as the pool's timeout: an overload waits here (the
+        pool behind holds one connection per slot), and past the timeout it is answered 503 (app.main)."""
+        from sqlalchemy.exc import TimeoutError as PoolTimeout
+
+        try:
+            async with asyncio.timeout(self._pool["pool_timeout"]):
+                await running.acquire()
+        except TimeoutError:
+            raise PoolTimeout(f"no free hot transaction slot in {self._pool['pool_timeout']:g} s "
+                              f"({HOT_TRANSACTIONS} all busy)") from None
+        try:
+            yield
+        finally:
+            running.release()
 
     def _write_sync(self, fn, args):
         with self.writing() as s:

@@ -123,8 +123,8 @@ def create_app(settings: Settings | None = None, store: Store | None = None) -> 
 
     @app.exception_handler(SQLAlchemyTimeoutError)
     async def _no_connection(_: Request, exc: SQLAlchemyTimeoutError):
-        # Every pooled connection stayed in use for the pool's timeout (the hot routes are not bounded by request
-        # threads, so an overload queues here): an answer the client can retry, not a 500; nothing was written.
+        # Every pooled connection (or, on the hot routes, every one of their transaction slots: app.db) stayed in
+        # use for the pool's timeout: an answer the client can retry, not a 500; nothing was written.
         log.warning("no free database connection: %s", exc)
         return JSONResponse({"detail": "the service is busy (no free database connection); try again"},
                             status_code=503, headers={"Retry-After": "1"})

@@ -426,3 +426,41 @@ def test_no_free_connection_answers_503(db_url, tmp_path, small_episode_dir):
             assert client.get("/api/me", headers=h).status_code == 200
     finally:
         store.dispose()
+
+
+def test_hot_routes_wait_their_turn_then_503(pg_url, tmp_path, small_episode_dir):
+    """PostgreSQL's hot routes run at most HOT_TRANSACTIONS at once; a request that finds every slot busy for the
+    pool's timeout is answered 503 with Retry-After and stores nothing, and one that gets a slot is served."""
+    import asyncio
+
+    import httpx
+
+    from app.db import HOT_TRANSACTIONS, Store
+    from app.main import create_app
+
+    from .conftest import make_settings
+
+    store = Store(make_settings(pg_url, tmp_path / "data"), pool_timeout=0.3)
+    h = bearer(seed(store, small_episode_dir).annotator_tokens[0])
+    app = create_app(store.settings, store)
+
+    async def go():
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://lorel") as c:
+            running = store._async_engine()[2]
+            for _ in range(HOT_TRANSACTIONS):  # every slot taken, as by six long transactions
+                await running.acquire()
+            try:
+                r = await c.post("/api/tasks/next", headers=h)
+                assert r.status_code == 503 and r.headers["retry-after"] == "1", r.text
+                assert "busy" in r.json()["detail"]
+            finally:
+                for _ in range(HOT_TRANSACTIONS):
+                    running.release()
+            r = await c.post("/api/tasks/next", headers=h)
+            assert r.status_code == 200 and not r.json()["task"]["resumed"]  # the refused call leased nothing
+        await store.aclose()
+
+    try:
+        asyncio.run(go())
+    finally:
+        store.dispose()
