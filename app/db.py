@@ -22,6 +22,8 @@ from pathlib import Path
 
 from sqlalchemy import create_engine, event, inspect, select
 from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.exc import TimeoutError as PoolTimeout
+from sqlalchemy.ext.asyncio import AsyncSession, create_async_engine
 from sqlalchemy.orm import sessionmaker
 
 from .settings import REPO_ROOT, Settings
@@ -144,21 +146,18 @@ class Store:
 
     # --- the annotators' hot routes on PostgreSQL: no thread hand-off ----------------------------------------------
     # A sync route runs in a worker thread, and under load those threads and the event loop fight over the GIL:
-    # next, frames and submit cost about 30 % more service CPU that way than the same code run in the event loop
-    # over psycopg's async driver (benchmarks/load_service.py --capacity --baseline). The route's body stays the
+    # next, frames and submit cost about a quarter more CPU a label that way at saturation than the same code run
+    # in the event loop over psycopg's async driver (benchmarks/label_cpu.py; results/speed/capacity/README.md). The route's body stays the
     # sync code it always was: SQLAlchemy runs it in a greenlet on the loop, and each statement's wait goes back to
     # the loop, so a lock wait or a slow database holds no thread and blocks nobody else. SQLite keeps threads:
     # its driver blocks (a BEGIN IMMEDIATE may wait for the write lock), which must not happen on the loop.
 
     def _async_engine(self):
-        from sqlalchemy.ext.asyncio import create_async_engine
-
         loop = asyncio.get_running_loop()
         if self._async is None or self._async[0] is not loop:
             # One engine per event loop: a pooled async connection belongs to the loop that opened it. A service
             # has one loop; a second one (a test client started again) gets its own pool, the old one is dropped.
-            if self._async is not None:
-                self._async[1].sync_engine.dispose(close=False)
+            self._drop_async()
             # One kept connection per hot transaction that may run (HOT_TRANSACTIONS), no overflow: an overflow
             # connection is closed when it comes back, so bursts would open and close PostgreSQL backends (a
             # fork, several ms of CPU, each time).
@@ -177,8 +176,6 @@ class Store:
             import anyio.to_thread
 
             return await anyio.to_thread.run_sync(self._write_sync, fn, args)
-        from sqlalchemy.ext.asyncio import AsyncSession
-
         engine, _, running = self._async_engine()
         async with self._turn(running), AsyncSession(engine, expire_on_commit=False) as s, s.begin():
             return await s.run_sync(fn, *args)
@@ -197,14 +194,15 @@ class Store:
     async def _turn(self, running):
         """One of the HOT_TRANSACTIONS slots, waited for as long as the pool's timeout: an overload waits here (the
         pool behind holds one connection per slot), and past the timeout it is answered 503 (app.main)."""
-        from sqlalchemy.exc import TimeoutError as PoolTimeout
-
-        try:
-            async with asyncio.timeout(self._pool["pool_timeout"]):
-                await running.acquire()
-        except TimeoutError:
-            raise PoolTimeout(f"no free hot transaction slot in {self._pool['pool_timeout']:g} s "
-                              f"({HOT_TRANSACTIONS} all busy)") from None
+        if not running.locked():  # a free slot: taken at once, no timer to set up
+            await running.acquire()
+        else:
+            try:
+                async with asyncio.timeout(self._pool["pool_timeout"]):
+                    await running.acquire()
+            except TimeoutError:
+                raise PoolTimeout(f"no free hot transaction slot in {self._pool['pool_timeout']:g} s "
+                                  f"({HOT_TRANSACTIONS} all busy)") from None
         try:
             yield
         finally:
@@ -230,11 +228,16 @@ class Store:
             self._async = None
             await engine.dispose()
 
-    def dispose(self):
-        self.engine.dispose()
-        if self._async is not None:  # outside its loop: drop the pool, the connections close when collected
+    def _drop_async(self):
+        """Forget the async engine without its event loop: the pool is dropped, its connections close when
+        collected."""
+        if self._async is not None:
             self._async[1].sync_engine.dispose(close=False)
             self._async = None
+
+    def dispose(self):
+        self.engine.dispose()
+        self._drop_async()
 
     def secret(self, name: str) -> bytes:
         """A per-deployment secret kept in the store, made on first use (the same for every worker and host)."""

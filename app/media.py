@@ -114,14 +114,17 @@ SHEETS = SheetMemory()
 
 def sheet_in_memory(cache_dir: Path, content_hash: str, memory: SheetMemory = SHEETS) -> bytes | None:
     """The sheet's PNG bytes if they are in memory (no file is touched), else None."""
-    return memory.get(str(cache_path(cache_dir, content_hash)))
+    return memory.get(_memory_key(cache_dir, content_hash))
+
+
+def _memory_key(cache_dir: Path, content_hash: str) -> str:
+    return str(cache_path(cache_dir, content_hash))  # per cache folder: two services in one process stay apart
 
 
 def sheet_bytes(cache_dir: Path, content_hash: str, mcap_path: str, memory: SheetMemory = SHEETS) -> bytes:
     """The sheet's PNG bytes: from memory, else from the disk cache (made first if need be: ensure_sheet)."""
-    key = str(cache_path(cache_dir, content_hash))  # per cache folder: two services in one process stay apart
-    data = memory.get(key)
+    data = sheet_in_memory(cache_dir, content_hash, memory)
     if data is None:
         data = Path(ensure_sheet(cache_dir, content_hash, mcap_path)).read_bytes()
-        memory.put(key, data)
+        memory.put(_memory_key(cache_dir, content_hash), data)
     return data

@@ -500,12 +500,12 @@ def progress(s: Session, annotator: Annotator, *, target: int, dataset_id: int |
 
 
 def progress_and_live(s: Session, annotator: Annotator, *, target: int, dataset_id: int | None = None,
-                      study: Study | None = None, now: dt.datetime | None = None) -> tuple[Progress, object]:
+                      study: Study | None = None) -> tuple[Progress, object]:
     """progress(), and the annotator's live lease as next_task reads it first (its ``live`` argument), in one
     statement. Call it after the annotator's lock (app.deps.authenticate): the lease read must follow the lock."""
     st = _statements(dataset_id is not None)
     params = {"me": annotator.id, "target": target, "ds": dataset_id, "study": study.id if study else None,
-              "now": now or utcnow()}
+              "now": utcnow()}
     conn = s.connection()
     row = conn.execute(st["progress_in_study_live" if study is not None else "progress_live"], params).one()
     return _progress(s, conn, st, params, row[0], row[1], study), (row if row.lease_id is not None else None)

@@ -30,30 +30,6 @@ from benchmarks import load_service as L  # noqa: E402
 from benchmarks.http_client import Connection  # noqa: E402
 
 
-def new_database(backend: str, work: Path, pg_url: str) -> tuple[str | None, str]:
-    if backend == "sqlite":
-        return None, f"sqlite:///{work}/{uuid.uuid4().hex[:8]}.db"
-    from sqlalchemy import create_engine, text
-
-    name = f"lorel_cpu_{uuid.uuid4().hex[:8]}"
-    engine = create_engine(pg_url, isolation_level="AUTOCOMMIT")
-    with engine.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    engine.dispose()
-    return name, pg_url.rsplit("/", 1)[0] + "/" + name
-
-
-def drop_database(name: str | None, pg_url: str) -> None:
-    if name is None:
-        return
-    from sqlalchemy import create_engine, text
-
-    engine = create_engine(pg_url, isolation_level="AUTOCOMMIT")
-    with engine.connect() as c:
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    engine.dispose()
-
-
 async def label_back_to_back(port: int, tokens: list[str], labels_each: int) -> None:
     conns = [Connection("127.0.0.1", port) for _ in tokens]
 
@@ -77,7 +53,10 @@ async def label_back_to_back(port: int, tokens: list[str], labels_each: int) -> 
 
 
 def one_round(args, source: Path | None, work: Path, episodes: Path) -> dict:
-    database, url = new_database(args.backend, work, args.postgres_url)
+    if args.backend == "sqlite":
+        database, url = None, f"sqlite:///{work}/{uuid.uuid4().hex[:8]}.db"
+    else:
+        database, url = L.create_database(args.postgres_url, prefix="lorel_cpu")
     data = work / uuid.uuid4().hex[:8]
     data.mkdir()
     try:
@@ -95,7 +74,8 @@ def one_round(args, source: Path | None, work: Path, episodes: Path) -> dict:
         finally:
             L.stop_server(proc)
     finally:
-        drop_database(database, args.postgres_url)
+        if database is not None:
+            L.drop_database(args.postgres_url, database)
     n = each * len(tokens)
     used = lambda a, b: sum(b[p] - a[p] for p in b if p in a)  # noqa: E731
     return {"ms_per_label": 1000 * used(all0, all1) / n, "service_ms": 1000 * used(svc0, svc1) / n,

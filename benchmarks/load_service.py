@@ -462,6 +462,33 @@ def stop_server(proc: subprocess.Popen) -> None:
         proc.wait()
 
 
+def create_database(server_url: str, prefix: str = "lorel_bench") -> tuple[str, str]:
+    """A new, empty database on the server of `server_url` (whose user may CREATE DATABASE): (name, its URL)."""
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    base = make_url(server_url)
+    name = f"{prefix}_{secrets.token_hex(3)}"
+    admin = create_engine(base, isolation_level="AUTOCOMMIT")
+    try:
+        with admin.connect() as c:
+            c.execute(text(f'CREATE DATABASE "{name}"'))
+    finally:
+        admin.dispose()
+    return name, base.set(database=name).render_as_string(hide_password=False)
+
+
+def drop_database(server_url: str, name: str) -> None:
+    from sqlalchemy import create_engine, text
+
+    admin = create_engine(server_url, isolation_level="AUTOCOMMIT")
+    try:
+        with admin.connect() as c:
+            c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    finally:
+        admin.dispose()
+
+
 def pct(xs: list[float], q: float) -> float:
     if not xs:
         return float("nan")
@@ -575,27 +602,17 @@ def main() -> int:
             variants.insert(0, (baseline_tree(args.baseline, work), f"@{args.baseline}"))
         for source, tag in variants:
             if args.backend in ("both", "postgresql"):
-                from sqlalchemy import create_engine, text
-                from sqlalchemy.engine import make_url
-
-                base = make_url(args.postgres_url)
-                name = f"lorel_bench_{secrets.token_hex(3)}"
-                admin = create_engine(base, isolation_level="AUTOCOMMIT")
                 try:
-                    with admin.connect() as c:
-                        c.execute(text(f'CREATE DATABASE "{name}"'))
+                    name, pg = create_database(args.postgres_url)
                 except Exception as exc:  # noqa: BLE001
                     print(f"PostgreSQL unavailable ({type(exc).__name__}: {str(exc).splitlines()[0]}); skipping it")
                 else:
                     try:
-                        pg = base.set(database=name).render_as_string(hide_password=False)
                         key = "postgresql" + tag
                         results[key] = (run_capacity(key, pg, args, episodes, work, name, source)
                                         if args.capacity else run_backend(key, pg, args, episodes, work, source))
                     finally:
-                        with admin.connect() as c:
-                            c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-                admin.dispose()
+                        drop_database(args.postgres_url, name)
             if args.backend in ("both", "sqlite"):
                 key = "sqlite" + tag
                 lite = f"sqlite:///{work / f'lorel{tag}.db'}"
