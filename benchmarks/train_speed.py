@@ -14,10 +14,14 @@ reached, the fraction of this machine's fp32 and bf16 matmul rates measured in t
 Paths:
   fp32  what training did before issue 10: fp32 NCHW, kornia's ColorJitter + RandomAffine for the
         reward (the module this project used, kept below as the baseline), every frame of an episode
-        gathered for a dynamics step, the batch fetched in the step itself;
+        gathered for a dynamics step, the batch fetched in the step itself, torch's multi-tensor Adam
+        and oneDNN's own convolution backward (the dynamics model's blended output head is the
+        current one on both paths, so its fp32 row is a little faster than before issue 10);
   fast  the default now: precision "auto" (bf16 autocast here if the CPU has AMX / AVX-512 BF16),
         channels-last, the batched augmentation, only the decoded frames gathered, the next batch
-        fetched in a background thread while this step runs (as lorel.core.loop does);
+        fetched in a background thread while this step runs (as lorel.core.loop does), the convs'
+        fast backward (lorel.core.nets: tiny outputs as matmuls, the transposed convs' bias gradient
+        apart) and the fused Adam step;
   fast+compile  the same with torch.compile, as a run of >= COMPILE_MIN_STEPS steps gets it by
         default (``--compile``); its compile time is printed, its stages are not (hooks do not
         survive compilation), and it is only run where asked because compiling takes minutes here.
@@ -46,6 +50,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from lorel.core.dist import step_seed
 from lorel.core.loop import StepRNG, build_family
+from lorel.core.nets import set_fast_conv_backward
 from lorel.core.precision import cpu_bf16_flags
 
 GOAL_SPEEDUP = 3.0  # reward and dynamics samples/s against the fp32 path
@@ -87,7 +92,8 @@ def matmul_rate(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> float:
 # -- families -------------------------------------------------------------------------------------------------
 def make(family: str, snapshot: str, out: str, fast: bool, threads: int, cache_dir: str | None):
     common = dict(snapshot=snapshot, out=out, threads=threads, device="cpu", progress=False,
-                  precision="auto" if fast else "fp32", channels_last=fast)
+                  precision="auto" if fast else "fp32", channels_last=fast, fast_conv_backward=fast,
+                  fused_optimizer=fast)
     if family == "reward":
         from lorel.reward.train import RewardFamily, TrainConfig
 
@@ -171,11 +177,17 @@ def step_flops(fam) -> float:
     seed = step_seed(0, 10 ** 6)
     rng = StepRNG.of(seed)
     counter = FlopCounterMode(display=False)
-    with counter:
-        if getattr(fam, "fetch", None) is not None:
-            fam.train_step(fam.model, 0, rng, fam.fetch(0, rng))
-        else:
-            fam.train_step(fam.model, 0, rng)
+    # counted with the plain conv backward: the counter cannot see inside the matmul backward's custom op,
+    # and both paths do the same arithmetic
+    set_fast_conv_backward(fam.model, False)
+    try:
+        with counter:
+            if getattr(fam, "fetch", None) is not None:
+                fam.train_step(fam.model, 0, rng, fam.fetch(0, rng))
+            else:
+                fam.train_step(fam.model, 0, rng)
+    finally:
+        set_fast_conv_backward(fam.model, fam.cfg.fast_conv_backward)
     return float(counter.get_total_flops())
 
 

@@ -46,6 +46,7 @@ from .checkpoint import (CheckpointError, find_checkpoint, has_checkpoint, load_
                          read_weights, save_checkpoint)
 from .dist import DistInfo, any_rank, dist_info, init_distributed, pick_device, replica_check, step_seed
 from .metrics import CURVE, METRICS, MetricsLog, plot_learning_curve
+from .nets import set_fast_conv_backward
 from .precision import PRECISIONS, autocast, describe_precision, resolve_precision
 from .split import EpisodeSplit, split_episodes
 
@@ -104,6 +105,8 @@ class RunConfig:
     progress: bool = True
     precision: str = "auto"  # auto (bf16 where the hardware has it), bf16 or fp32 (lorel.core.precision)
     channels_last: bool = True  # conv weights in channels-last memory order (faster convolutions)
+    fast_conv_backward: bool = True  # lorel.core.nets convs: tiny outputs as matmuls, transposed-conv bias apart
+    fused_optimizer: bool = True  # Adam as one fused kernel over all parameters (set_fused_adam)
     prefetch: bool = True  # prepare the next batch in a background thread while this step runs
     compile: str = "auto"  # torch.compile the training model: auto (long runs, see COMPILE_MIN_STEPS), on, off
 
@@ -111,7 +114,8 @@ class RunConfig:
     # settings a resumed run may change; every other one must equal the checkpoint's
     RESUMABLE: ClassVar[tuple[str, ...]] = ("snapshot", "out", "steps", "eval_every", "log_every", "ckpt_every",
                                             "max_minutes", "stop_after", "device", "threads", "resume", "progress",
-                                            "precision", "channels_last", "prefetch", "compile")
+                                            "precision", "channels_last", "fast_conv_backward", "fused_optimizer",
+                                            "prefetch", "compile")
 
     def check(self) -> None:
         if not self.snapshot:
@@ -255,7 +259,31 @@ def build_family(cfg: RunConfig, make_family: Callable[[RunContext], Family], in
     fam = make_family(ctx)
     if cfg.channels_last:
         fam.model.to(memory_format=torch.channels_last)
+    set_fast_conv_backward(fam.model, cfg.fast_conv_backward)
+    set_fused_adam(fam.opt, cfg.fused_optimizer, device)
     return fam, ctx
+
+
+FUSED_DEVICES = ("cpu", "cuda")  # where torch has the fused Adam kernel
+
+
+def set_fused_adam(opt: torch.optim.Optimizer, on: bool, device: torch.device) -> None:
+    """Make an Adam / AdamW take its step as one fused kernel over all parameters (``on``) or as torch's
+    default multi-tensor step. Same update up to rounding; on the reward's 3.6 M parameters at one thread here
+    2.8 ms a step against 16 ms. Applied to the optimiser a family built, and again after a resumed run loads
+    its saved state (which carries the old run's choice); other optimisers are left as they are."""
+    if not isinstance(opt, (torch.optim.Adam, torch.optim.AdamW)):
+        return
+    on = bool(on) and device.type in FUSED_DEVICES and all(
+        p.is_floating_point() and p.device.type == device.type for g in opt.param_groups for p in g["params"])
+    for g in opt.param_groups:
+        g["fused"] = True if on else None
+        if on:
+            g["foreach"] = None  # torch refuses foreach and fused together
+    if on:  # the fused kernel wants each step count as a float32 tensor beside its parameter
+        for p, st in opt.state.items():
+            if torch.is_tensor(st.get("step")):
+                st["step"] = st["step"].to(device=p.device, dtype=torch.float32)
 
 
 class _Runner:
@@ -307,6 +335,7 @@ class _Runner:
         st = load_train_state(folder)
         self.fam.model.load_state_dict(read_weights(folder, prev))
         self.fam.opt.load_state_dict(st["optimizer"])
+        set_fused_adam(self.fam.opt, self.cfg.fused_optimizer, self.device)
         self.fam.load_extra_state(st.get("extra", {}))
         self.step, self.elapsed0 = int(st["step"]), float(st.get("elapsed_s", 0.0))
         self.running = {k: list(v) for k, v in st.get("running", {}).items()}
@@ -465,8 +494,9 @@ class _Runner:
                    "stopped": stopped, "stopped_early": stopped != "steps",
                    "elapsed_s": round(self._elapsed(), 1), "world_size": info.world, "device": self.device.type,
                    "arithmetic": {**describe_precision(self.device, self.precision),
-                                  "channels_last": cfg.channels_last, "compiled": self.compiled,
-                                  "threads": torch.get_num_threads()},
+                                  "channels_last": cfg.channels_last, "fast_conv_backward": cfg.fast_conv_backward,
+                                  "fused_optimizer": bool(getattr(self.fam.opt, "param_groups", [{}])[0].get("fused")),
+                                  "compiled": self.compiled, "threads": torch.get_num_threads()},
                    "val": self.last_val, "best": self.best}
         if info.distributed:
             summary["ddp"] = replica_check(fam.model)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 from dataclasses import dataclass, field
@@ -18,7 +19,9 @@ from lorel.core.checkpoint import (CheckpointError, load_model, load_train_state
 from lorel.core.cli import add_config_args, config_from_args, field_comments
 from lorel.core.images import to_float_images
 from lorel.core.labels import keep_row, usable_rows
-from lorel.core.nets import ConvEncoder
+from lorel.core.loop import set_fused_adam
+from lorel.core.nets import (GEMM_MAX_POSITIONS, Conv2d, ConvEncoder, ConvTranspose2d, TinyConvFunction,
+                             _BiasApartTransposedConv, set_fast_conv_backward)
 from lorel.core.split import SplitError, recorded_split, split_episodes
 from lorel.reward.model import RewardClassifier
 
@@ -250,6 +253,141 @@ def test_conv_encoder_widths_and_views():
     assert enc(x, x).shape == (3, 16)
     with pytest.raises(ValueError, match="too small"):
         ConvEncoder(image_size=8)
+
+
+@pytest.mark.parametrize("groups", [1, 2])
+@pytest.mark.parametrize("channels_last", [False, True])
+@pytest.mark.parametrize("cin,cout,side,stride,pad",
+                         [(8, 6, 5, 1, 0), (4, 8, 4, 2, 1), (3, 5, 3, 1, 1), (2, 3, 6, 2, 0),  # 2 x 2 outputs
+                          (4, 6, 7, 1, 0), (3, 4, 8, 2, 1)])  # 4 x 4: oneDNN's input gradient
+def test_the_matmul_backward_of_a_tiny_conv_equals_the_convolution(groups, channels_last, cin, cout, side, stride, pad):
+    torch.manual_seed(0)
+    x = torch.randn(3, cin * groups, side, side)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    x.requires_grad_(True)
+    w = torch.randn(cout * groups, cin, 4, 4, requires_grad=True)
+    b = torch.randn(cout * groups, requires_grad=True)
+    ref = torch.nn.functional.conv2d(x, w, b, stride, pad, groups=groups)
+    g = torch.randn_like(ref)
+    want = torch.autograd.grad(ref, (x, w, b), g)
+    got_y = TinyConvFunction.apply(x, w, b, (stride, stride), (pad, pad), groups)
+    got = torch.autograd.grad(got_y, (x, w, b), g)
+    torch.testing.assert_close(got_y, ref)
+    for a, e in zip(got, want):
+        assert a.shape == e.shape and a.dtype == e.dtype
+        torch.testing.assert_close(a, e, rtol=1e-5, atol=1e-5)
+
+
+def test_tiny_conv_under_bf16_autocast_gives_fp32_gradients_close_to_the_fp32_ones():
+    torch.manual_seed(1)
+    x = torch.randn(16, 32, 5, 5, requires_grad=True)
+    w = torch.randn(24, 32, 4, 4, requires_grad=True)
+    b = torch.randn(24, requires_grad=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = TinyConvFunction.apply(x, w, b, (1, 1), (0, 0), 1)
+    assert y.dtype == torch.bfloat16
+    grads = torch.autograd.grad(y.float().sum(), (x, w, b))
+    ref = torch.autograd.grad(torch.nn.functional.conv2d(x, w, b).sum(), (x, w, b))
+    for a, e in zip(grads, ref):
+        assert a.dtype == torch.float32
+        assert ((a - e).norm() / e.norm()).item() < 2e-2  # bf16 operands, fp32 accumulation
+
+
+def test_conv2d_takes_the_matmul_path_only_for_tiny_outputs_in_training(monkeypatch):
+    calls = []
+    real = TinyConvFunction.apply
+    monkeypatch.setattr(TinyConvFunction, "apply", lambda *a: calls.append(a[0].shape) or real(*a))
+    conv = Conv2d(8, 8, 4, 1, 0)
+    conv(torch.randn(2, 8, 5, 5))  # 2 x 2 output: matmul backward
+    assert len(calls) == 1 and GEMM_MAX_POSITIONS == 16
+    conv(torch.randn(2, 8, 9, 9))  # 6 x 6: the convolution
+    with torch.no_grad():
+        conv(torch.randn(2, 8, 5, 5))  # no backward: the convolution
+    set_fast_conv_backward(torch.nn.Sequential(conv), False)
+    conv(torch.randn(2, 8, 5, 5))
+    assert len(calls) == 1
+    enc = ConvEncoder(image_size=64, latent=8, fc_width=16, fc_layers=1, conv_width=0.25)
+    state = enc.state_dict()
+    assert all(not k.startswith("conv.") or k.split(".")[-1] in ("weight", "bias") for k in state)
+    assert isinstance(enc.conv[-3], Conv2d)  # the 2 x 2 layer (before its ReLU and Flatten)
+    calls.clear()
+    x = torch.rand(2, 1, 3, 64, 64)
+    enc(x, x).sum().backward()
+    assert len(calls) == 4  # the last two layers have 2 x 2 outputs, the two before them 4 x 4
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+@pytest.mark.parametrize("cin,cout,side,groups", [(6, 4, 5, 1), (8, 6, 4, 2)])
+def test_a_transposed_conv_with_its_bias_gradient_apart_equals_the_plain_one(channels_last, cin, cout, side, groups):
+    torch.manual_seed(0)
+    fast = ConvTranspose2d(cin, cout, 4, 2, 1, groups=groups)
+    plain = torch.nn.ConvTranspose2d(cin, cout, 4, 2, 1, groups=groups)
+    plain.load_state_dict(fast.state_dict())  # the same parameters and state dict
+    x = torch.randn(3, cin, side, side)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    x.requires_grad_(True)
+    calls = []
+    real = _BiasApartTransposedConv.apply
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_BiasApartTransposedConv, "apply", lambda *a: calls.append(1) or real(*a))
+        y = fast(x)
+    ref = plain(x)
+    torch.testing.assert_close(y, ref)
+    g = torch.randn_like(ref)
+    got = torch.autograd.grad(y, (x, fast.weight, fast.bias), g)
+    want = torch.autograd.grad(ref, (x, plain.weight, plain.bias), g)
+    assert calls == [1]
+    for a, e in zip(got, want):
+        assert a.shape == e.shape and a.dtype == e.dtype
+        torch.testing.assert_close(a, e, rtol=1e-5, atol=1e-5)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        yb = fast(x)
+    assert yb.dtype == torch.bfloat16
+    gb = torch.autograd.grad(yb.float().sum(), fast.bias)[0]
+    assert gb.dtype == torch.float32
+    torch.testing.assert_close(gb, torch.autograd.grad(plain(x).sum(), plain.bias)[0], rtol=2e-2, atol=2e-2)
+
+
+def test_a_fused_adam_takes_the_same_steps_and_survives_a_state_round_trip():
+    torch.manual_seed(0)
+
+    def model():
+        torch.manual_seed(0)
+        return torch.nn.Sequential(torch.nn.Linear(6, 5), torch.nn.ReLU(), torch.nn.Linear(5, 1))
+
+    def steps(m, opt, n, seed):
+        g = torch.Generator().manual_seed(seed)
+        for _ in range(n):
+            x = torch.randn(8, 6, generator=g)
+            opt.zero_grad()
+            m(x).pow(2).mean().backward()
+            opt.step()
+
+    plain, fused = model(), model()
+    o1 = torch.optim.Adam(plain.parameters(), lr=1e-2, weight_decay=1e-3)
+    o2 = torch.optim.Adam(fused.parameters(), lr=1e-2, weight_decay=1e-3)
+    set_fused_adam(o2, True, torch.device("cpu"))
+    assert o2.param_groups[0]["fused"] is True and o1.param_groups[0]["fused"] is None
+    steps(plain, o1, 5, 0)
+    steps(fused, o2, 5, 0)
+    for a, b in zip(plain.parameters(), fused.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    # a state saved by the multi-tensor step loads into the fused one (and back), and training goes on alike
+    o2.load_state_dict(copy.deepcopy(o1.state_dict()))  # a copy, as a checkpoint read from disk is
+    assert o2.param_groups[0]["fused"] is None  # the saved group's choice came with it ...
+    set_fused_adam(o2, True, torch.device("cpu"))  # ... so the loop sets the run's own again
+    assert o2.param_groups[0]["fused"] is True
+    steps(plain, o1, 3, 1)
+    steps(fused, o2, 3, 1)
+    for a, b in zip(plain.parameters(), fused.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    set_fused_adam(o2, False, torch.device("cpu"))
+    assert o2.param_groups[0]["fused"] is None
+    sgd = torch.optim.SGD(plain.parameters(), lr=0.1)
+    set_fused_adam(sgd, True, torch.device("cpu"))  # not an Adam: left alone
+    assert "fused" not in sgd.param_groups[0] or not sgd.param_groups[0]["fused"]
 
 
 # ---- generated CLIs ---------------------------------------------------------------------------------------------
