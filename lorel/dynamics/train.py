@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ..core.images import to_float_images
 from ..core.loop import RunConfig, RunContext, StepRNG, TrainingError, run_training
@@ -113,7 +114,7 @@ class DynamicsFamily:
         for grp in self.opt.param_groups:
             grp["lr"] = lr
         with self.amp():
-            loss = (net(ctx, actions, decode).float() - tgt).pow(2).mean()
+            loss = F.mse_loss(net(ctx, actions, decode).float(), tgt)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
