@@ -44,7 +44,9 @@ def main() -> None:
     for run, (s, _, _) in zip(args.runs, loaded):
         a = s.get("arithmetic", {})
         how = a.get("precision", "fp32") + (" compiled" if a.get("compiled") else "") + \
-            (" channels-last" if a.get("channels_last") else "")
+            (" channels-last" if a.get("channels_last") else "") + \
+            (" fast-conv-backward" if a.get("fast_conv_backward") else "") + \
+            (" fused-adam" if a.get("fused_optimizer") else "")
         t = s.get("test", {})
         lines.append(f"| {run.name} | {how} | {s['step']} | {s['elapsed_s']:.0f} | {s.get('test_step')} | "
                      + " | ".join(f"{t.get(k, float('nan')) * m:.3f}" for k, m, _ in figs) + " |")
