@@ -19,7 +19,8 @@ Paths:
         current one on both paths, so its fp32 row is a little faster than before issue 10);
   fast  the default now: precision "auto" (bf16 autocast here if the CPU has AMX / AVX-512 BF16),
         channels-last, the batched augmentation, only the decoded frames gathered, the next batch
-        fetched in a background thread while this step runs (as lorel.core.loop does), the convs'
+        fetched in a background thread while this step runs where torch's threads leave a core for it
+        (lorel.core.loop.prefetch_pays, as the training loop decides), the convs'
         fast backward (lorel.core.nets: tiny outputs as matmuls, the transposed convs' bias gradient
         apart) and the fused Adam step;
   fast+compile  the same with torch.compile, as a run of >= COMPILE_MIN_STEPS steps gets it by
@@ -49,7 +50,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from lorel.core.dist import step_seed
-from lorel.core.loop import StepRNG, build_family
+from lorel.core.loop import StepRNG, build_family, prefetch_pays
 from lorel.core.nets import set_fast_conv_backward
 from lorel.core.precision import cpu_bf16_flags
 
@@ -247,8 +248,8 @@ def bench_family(name, args, threads, rates, tmp) -> dict:
     rows = {p: [] for p in built}
     k = 2
     for _ in range(args.rounds):
-        for p, (fam, _) in built.items():
-            rows[p] += run_block(fam, clocks[p], k, args.steps, prefetch=p == "fast")
+        for p, (fam, ctx) in built.items():  # the fast path prefetches where the training loop would
+            rows[p] += run_block(fam, clocks[p], k, args.steps, prefetch=p == "fast" and prefetch_pays(ctx.device))
         k += args.steps
     out = {"family": name, "threads": threads}
     for p, (fam, ctx) in built.items():

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -107,7 +108,7 @@ class RunConfig:
     channels_last: bool = True  # conv weights in channels-last memory order (faster convolutions)
     fast_conv_backward: bool = True  # lorel.core.nets convs: tiny outputs as matmuls, transposed-conv bias apart
     fused_optimizer: bool = True  # Adam as one fused kernel over all parameters (set_fused_adam)
-    prefetch: bool = True  # prepare the next batch in a background thread while this step runs
+    prefetch: bool = True  # prepare the next batch in a background thread while this step runs (prefetch_pays)
     compile: str = "auto"  # torch.compile the training model: auto (long runs, see COMPILE_MIN_STEPS), on, off
 
     CHOICES: ClassVar[dict] = {"precision": PRECISIONS, "compile": ("auto", "on", "off")}
@@ -264,6 +265,26 @@ def build_family(cfg: RunConfig, make_family: Callable[[RunContext], Family], in
     return fam, ctx
 
 
+def usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def prefetch_pays(device: torch.device, threads: int | None = None) -> bool:
+    """Whether preparing the next batch in a background thread gains: on a GPU (the CPU is free while it
+    computes), and on the CPU when torch's threads leave a core for it. With every core in torch's pool the
+    thread's work slows each parallel op: the fast reward step on this 2-core machine took 98.5 ms with it
+    against 78.1 ms without at two threads, and 121.6 against 124.6 ms at one (benchmarks/train_speed.py's
+    families; the run's ``prefetch`` setting can only turn it off). Two trainings side by side at one thread
+    each, as scripts/reproduce.sh runs them, still prefetch: another process's use of the spare core is not
+    seen here."""
+    if device.type != "cpu":
+        return True
+    return (threads or torch.get_num_threads()) < usable_cpus()
+
+
 FUSED_DEVICES = ("cpu", "cuda")  # where torch has the fused Adam kernel
 
 
@@ -295,6 +316,7 @@ class _Runner:
         self.log = MetricsLog(self.out / METRICS, ["step", "examples", "elapsed_s", *self.fam.train_fields,
                                                    *(f"val_{k}" for k in self.fam.val_fields)])
         self.step, self.elapsed0 = 0, 0.0
+        self.prefetching = False  # set by run(): whether the next batch is prepared in a background thread
         self.running: dict[str, list[float]] = {}
         self.best: dict = {"step": None, "value": None, "metric": f"val_{self.fam.select}"}
         self.last_val: dict = {}
@@ -433,7 +455,8 @@ class _Runner:
         stopped = "steps"
         fam.model.train()
         fetch = getattr(fam, "fetch", None)
-        pool = ThreadPoolExecutor(1, thread_name_prefix="prefetch") if fetch and cfg.prefetch else None
+        self.prefetching = bool(fetch and cfg.prefetch and prefetch_pays(self.device))
+        pool = ThreadPoolExecutor(1, thread_name_prefix="prefetch") if self.prefetching else None
         ahead: dict[int, Any] = {}  # step -> (rng, future) of the batch being prepared
 
         def prepare(k: int):
@@ -496,7 +519,8 @@ class _Runner:
                    "arithmetic": {**describe_precision(self.device, self.precision),
                                   "channels_last": cfg.channels_last, "fast_conv_backward": cfg.fast_conv_backward,
                                   "fused_optimizer": bool(getattr(self.fam.opt, "param_groups", [{}])[0].get("fused")),
-                                  "compiled": self.compiled, "threads": torch.get_num_threads()},
+                                  "prefetch": self.prefetching, "compiled": self.compiled,
+                                  "threads": torch.get_num_threads()},
                    "val": self.last_val, "best": self.best}
         if info.distributed:
             summary["ddp"] = replica_check(fam.model)

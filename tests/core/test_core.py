@@ -19,7 +19,7 @@ from lorel.core.checkpoint import (CheckpointError, load_model, load_train_state
 from lorel.core.cli import add_config_args, config_from_args, field_comments
 from lorel.core.images import to_float_images
 from lorel.core.labels import keep_row, usable_rows
-from lorel.core.loop import set_fused_adam
+from lorel.core.loop import prefetch_pays, set_fused_adam, usable_cpus
 from lorel.core.nets import (GEMM_MAX_POSITIONS, Conv2d, ConvEncoder, ConvTranspose2d, TinyConvFunction,
                              _BiasApartTransposedConv, set_fast_conv_backward)
 from lorel.core.split import SplitError, recorded_split, split_episodes
@@ -348,6 +348,18 @@ def test_a_transposed_conv_with_its_bias_gradient_apart_equals_the_plain_one(cha
     gb = torch.autograd.grad(yb.float().sum(), fast.bias)[0]
     assert gb.dtype == torch.float32
     torch.testing.assert_close(gb, torch.autograd.grad(plain(x).sum(), plain.bias)[0], rtol=2e-2, atol=2e-2)
+
+
+def test_the_next_batch_is_prefetched_only_where_a_core_is_left_for_it(monkeypatch):
+    import lorel.core.loop as loop
+
+    monkeypatch.setattr(loop, "usable_cpus", lambda: 4)
+    cpu = torch.device("cpu")
+    assert prefetch_pays(cpu, 1) and prefetch_pays(cpu, 3)
+    assert not prefetch_pays(cpu, 4) and not prefetch_pays(cpu, 8)
+    assert prefetch_pays(torch.device("cuda"), 64)  # a GPU computes: the CPU is free for the next batch
+    monkeypatch.undo()
+    assert usable_cpus() >= 1 and prefetch_pays(cpu, usable_cpus()) is False
 
 
 def test_a_fused_adam_takes_the_same_steps_and_survives_a_state_round_trip():

@@ -191,6 +191,11 @@ def test_prefetching_the_next_batch_changes_nothing(sim_snapshot_path, text_cach
         runs[prefetch] = tmp_path / f"prefetch-{prefetch}"
         train(tiny_config(sim_snapshot_path, runs[prefetch], text_cache_dir, steps=5, eval_every=5,
                           prefetch=prefetch, precision="fp32"))
+    arithmetic = {p: json.loads((runs[p] / "summary.json").read_text())["arithmetic"] for p in runs}
+    from lorel.core.loop import usable_cpus
+
+    # threads=1: the thread runs wherever a second core is left for it
+    assert arithmetic[True]["prefetch"] is (usable_cpus() > 1) and arithmetic[False]["prefetch"] is False
     a, b = _weights(runs[True]), _weights(runs[False])
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert _rows(runs[True])[-1]["batch_loss"] == _rows(runs[False])[-1]["batch_loss"]
