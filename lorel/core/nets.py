@@ -109,8 +109,9 @@ def _(grad_out, x, w, stride, padding, groups, need_x):
 
 class Conv2d(nn.Conv2d):
     """``nn.Conv2d`` (the same parameters and state dict) whose backward pass, on the CPU where the output has
-    at most GEMM_MAX_POSITIONS positions, runs as matrix multiplies (``TinyConvFunction``). Inference, larger
-    outputs and other devices use the plain convolution. ``fast_backward = False`` (lorel.core.loop's
+    at most GEMM_MAX_POSITIONS positions, takes the weight gradient (and up to GEMM_INPUT_MAX_POSITIONS the
+    input gradient) as matrix multiplies (``TinyConvFunction``). Inference, larger outputs and other devices
+    use the plain convolution. ``fast_backward = False`` (lorel.core.loop's
     ``fast_conv_backward`` setting) keeps the plain convolution everywhere."""
 
     fast_backward = True
