@@ -147,10 +147,11 @@ class Store:
     # --- the annotators' hot routes on PostgreSQL: no thread hand-off ----------------------------------------------
     # A sync route runs in a worker thread, and under load those threads and the event loop fight over the GIL:
     # next, frames and submit cost about a quarter more CPU a label that way at saturation than the same code run
-    # in the event loop over psycopg's async driver (benchmarks/label_cpu.py; results/speed/capacity/README.md). The route's body stays the
-    # sync code it always was: SQLAlchemy runs it in a greenlet on the loop, and each statement's wait goes back to
-    # the loop, so a lock wait or a slow database holds no thread and blocks nobody else. SQLite keeps threads:
-    # its driver blocks (a BEGIN IMMEDIATE may wait for the write lock), which must not happen on the loop.
+    # in the event loop over psycopg's async driver (benchmarks/label_cpu.py; results/speed/capacity/README.md).
+    # The route's body stays the sync code it always was: SQLAlchemy runs it in a greenlet on the loop, and each
+    # statement's wait goes back to the loop, so a lock wait or a slow database holds no thread and blocks nobody
+    # else. SQLite keeps threads: its driver blocks (a BEGIN IMMEDIATE may wait for the write lock), which must
+    # not happen on the loop.
 
     def _async_engine(self):
         loop = asyncio.get_running_loop()

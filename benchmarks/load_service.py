@@ -462,31 +462,29 @@ def stop_server(proc: subprocess.Popen) -> None:
         proc.wait()
 
 
-def create_database(server_url: str, prefix: str = "lorel_bench") -> tuple[str, str]:
-    """A new, empty database on the server of `server_url` (whose user may CREATE DATABASE): (name, its URL)."""
-    from sqlalchemy import create_engine, text
-    from sqlalchemy.engine import make_url
-
-    base = make_url(server_url)
-    name = f"{prefix}_{secrets.token_hex(3)}"
-    admin = create_engine(base, isolation_level="AUTOCOMMIT")
-    try:
-        with admin.connect() as c:
-            c.execute(text(f'CREATE DATABASE "{name}"'))
-    finally:
-        admin.dispose()
-    return name, base.set(database=name).render_as_string(hide_password=False)
-
-
-def drop_database(server_url: str, name: str) -> None:
+def _as_server_admin(server_url: str, sql: str) -> None:
+    """Run one statement outside a transaction (CREATE / DROP DATABASE) on the server of ``server_url``."""
     from sqlalchemy import create_engine, text
 
     admin = create_engine(server_url, isolation_level="AUTOCOMMIT")
     try:
         with admin.connect() as c:
-            c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+            c.execute(text(sql))
     finally:
         admin.dispose()
+
+
+def create_database(server_url: str, prefix: str = "lorel_bench") -> tuple[str, str]:
+    """A new, empty database on the server of `server_url` (whose user may CREATE DATABASE): (name, its URL)."""
+    from sqlalchemy.engine import make_url
+
+    name = f"{prefix}_{secrets.token_hex(3)}"
+    _as_server_admin(server_url, f'CREATE DATABASE "{name}"')
+    return name, make_url(server_url).set(database=name).render_as_string(hide_password=False)
+
+
+def drop_database(server_url: str, name: str) -> None:
+    _as_server_admin(server_url, f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
 def pct(xs: list[float], q: float) -> float:

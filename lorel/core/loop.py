@@ -518,7 +518,7 @@ class _Runner:
                    "elapsed_s": round(self._elapsed(), 1), "world_size": info.world, "device": self.device.type,
                    "arithmetic": {**describe_precision(self.device, self.precision),
                                   "channels_last": cfg.channels_last, "fast_conv_backward": cfg.fast_conv_backward,
-                                  "fused_optimizer": bool(getattr(self.fam.opt, "param_groups", [{}])[0].get("fused")),
+                                  "fused_optimizer": bool(fam.opt.param_groups[0].get("fused")),
                                   "prefetch": self.prefetching, "compiled": self.compiled,
                                   "threads": torch.get_num_threads()},
                    "val": self.last_val, "best": self.best}

@@ -25,6 +25,15 @@ GEMM_MAX_POSITIONS = 16
 GEMM_INPUT_MAX_POSITIONS = 4
 
 
+def _cast_as_autocast(ctx, x, weight, bias):
+    """x, weight, bias in the dtype autocast would run a conv in (x's own outside autocast); the originals'
+    dtypes kept on ``ctx`` (``ctx.dtypes``) for the gradients."""
+    dev = x.device.type
+    dt = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else x.dtype
+    ctx.dtypes = (x.dtype, weight.dtype, None if bias is None else bias.dtype)
+    return x.to(dt), weight.to(dt), None if bias is None else bias.to(dt)
+
+
 class TinyConvFunction(torch.autograd.Function):
     """``F.conv2d(x, weight, bias, stride, padding, 1, groups)`` whose backward pass is matrix multiplies over
     the few output positions, for outputs of a handful of positions on the CPU.
@@ -37,12 +46,8 @@ class TinyConvFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, weight, bias, stride, padding, groups):
-        dev = x.device.type
-        dt = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else x.dtype
-        ctx.dtypes = (x.dtype, weight.dtype, None if bias is None else bias.dtype)
-        xc, wc = x.to(dt), weight.to(dt)
-        bc = None if bias is None else bias.to(dt)
-        with torch.autocast(dev, enabled=False):
+        xc, wc, bc = _cast_as_autocast(ctx, x, weight, bias)
+        with torch.autocast(x.device.type, enabled=False):
             y = F.conv2d(xc, wc, bc, stride, padding, 1, groups)
         ctx.save_for_backward(xc, wc)
         ctx.conf = (tuple(stride), tuple(padding), groups, y.shape[2], y.shape[3], bias is not None)
@@ -135,11 +140,8 @@ class _BiasApartTransposedConv(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, weight, bias, stride, padding, output_padding, groups):
-        dev = x.device.type
-        dt = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else x.dtype
-        ctx.dtypes = (x.dtype, weight.dtype, bias.dtype)
-        xc, wc, bc = x.to(dt), weight.to(dt), bias.to(dt)
-        with torch.autocast(dev, enabled=False):
+        xc, wc, bc = _cast_as_autocast(ctx, x, weight, bias)
+        with torch.autocast(x.device.type, enabled=False):
             y = F.conv_transpose2d(xc, wc, bc, stride, padding, output_padding, groups)
         ctx.save_for_backward(xc, wc)
         ctx.conf = (list(stride), list(padding), list(output_padding), groups)
