@@ -136,6 +136,7 @@ class Cancellable:
     def __init__(self, inner, is_cancelled):
         self.inner, self.is_cancelled = inner, is_cancelled
         self.name, self.needs_frames, self.needs_states = inner.name, inner.needs_frames, inner.needs_states
+        self.thread_safe = getattr(inner, "thread_safe", False)
 
     @property
     def version(self) -> str:

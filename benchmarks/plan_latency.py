@@ -4,7 +4,9 @@ LOReL reward (issue 10, planning half).
 
 In one run, on the same models and the same CEM draws:
   fp32      lorel.plan.Planner with precision "fp32" (the arithmetic before the precision switch)
-  fast      the default: precision "auto" (bf16 autocast where the CPU has bf16 matrix units)
+  fast      the default: precision "auto" (bf16 autocast where the CPU has bf16 matrix units), the candidates
+            split over as many worker threads as torch has threads, one torch thread each
+  one-batch the fast path with the candidates in one batch on torch's own threads (before the split)
   compiled  the fast path with the dynamics model and the reward through torch.compile (inductor, frozen
             weights; --no-compile skips it); its compile time is printed
   naive     one candidate at a time through the dynamics model and the reward, in the fast path's
@@ -285,7 +287,10 @@ def main(argv=None) -> int:
     base = CEMConfig(samples=args.samples, horizon=args.horizon, iterations=args.iterations)
     fast_precision = resolve_precision(base.precision, "cpu")
     planner = Planner(dyn, cost, base)
-    paths = {"fp32": (planner, base.with_options(precision="fp32")), "fast": (planner, base)}
+    # the fast path as it ran before the candidates were split over worker threads: one batch on torch's threads
+    one_batch = Planner(dyn, cost, base, candidate_threads=1)
+    paths = {"fp32": (planner, base.with_options(precision="fp32")), "fast": (planner, base),
+             "one-batch": (one_batch, base)}
     if not args.no_compile:
         creward = load_reward_for_planning(args.reward or rew_path, compile=True)
         paths["compiled"] = (Planner(LearnedDynamics.from_checkpoint(args.dynamics or dyn_path, compile=True),
@@ -298,7 +303,7 @@ def main(argv=None) -> int:
            "cpu_bf16": list(cpu_bf16_flags()), "fast_precision": fast_precision, "threads": {},
            # with 2 threads on a busy machine, OpenMP's spinning waits cost more than the plan (PASSIVE helps)
            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(default)")}
-    flops = plan_flops(planner, obs, paths["fp32"][1])
+    flops = plan_flops(one_batch, obs, paths["fp32"][1])  # the counter is per thread: count on this one
     res["gflop_per_plan"] = flops / 1e9
     if "compiled" in paths:
         t = time.perf_counter()
@@ -328,6 +333,8 @@ def main(argv=None) -> int:
                       "gflops": flops / p50 / 1e9}
             row[k]["fraction_of_bf16_matmul"] = row[k]["gflops"] / rates["bf16"]
         row["fast_over_fp32_p50"] = row["fp32"]["p50_s"] / row["fast"]["p50_s"]
+        row["fast_over_one_batch_p50"] = row["one-batch"]["p50_s"] / row["fast"]["p50_s"]
+        row["candidate_threads"] = planner.threads_for(args.samples)
         res["threads"][threads] = row
 
     goal_threads = 2 if 2 in args.threads else args.threads[-1]
@@ -376,7 +383,9 @@ def main(argv=None) -> int:
             print(f"  {k:8}{r['p50_s']:8.3f}{r['p90_s']:8.3f}{r['n']:4d}{r['gflops']:9.0f}"
                   f"{r['fraction_of_bf16_matmul']:9.0%}   {r['dynamics_share']:.0%} / {r['reward_share']:.0%} / "
                   f"{r['cem_other_share']:.0%}")
-        print(f"  fast / fp32 (p50): {row['fast_over_fp32_p50']:.2f}x")
+        print(f"  fast / fp32 (p50): {row['fast_over_fp32_p50']:.2f}x; fast / one-batch: "
+              f"{row['fast_over_one_batch_p50']:.2f}x ({row['candidate_threads']} candidate thread(s) at "
+              f"{threads} torch thread(s))")
     n = res["naive"]
     print(f"\nnaive (one candidate at a time, {fast_precision}, {goal_threads} threads): "
           f"{n['per_candidate_s'] * 1000:.1f} ms a candidate over {n['candidates_timed']}, "

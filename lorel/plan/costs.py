@@ -18,6 +18,9 @@ class Cost:
     name = "cost"
     needs_frames = True
     needs_states = False
+    # whether a bound score may be called from several threads at once on parts of the candidates
+    # (Planner splits a batch only when the model and the cost both say so)
+    thread_safe = False
 
     @property
     def version(self) -> str:
@@ -48,6 +51,11 @@ class LorelRewardCost(Cost):
     @property
     def device(self) -> torch.device:
         return self.scorer.device
+
+    @property
+    def thread_safe(self) -> bool:
+        # the eager classifier only reads its weights; a torch.compile'd one stays on one thread
+        return not hasattr(self.scorer.model, "_orig_mod")
 
     def bind(self, s0: Observation):
         x0 = images_to_tensor(s0.images, self.scorer.device)

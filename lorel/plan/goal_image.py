@@ -26,6 +26,7 @@ LPIPS_CHANNELS = (64, 192, 384, 256, 256)
 
 class PixelGoalCost(Cost):
     name = "pixel"
+    thread_safe = True
 
     def __init__(self, goal_images: np.ndarray):
         self.goal = images_to_tensor(goal_images)  # (1, V, 3, H, W)
@@ -103,6 +104,7 @@ def load_lpips(folder: str | os.PathLike | None = None) -> LPIPS:
 
 class LpipsGoalCost(Cost):
     name = "lpips"
+    thread_safe = True  # the network is eval-mode, read only
 
     def __init__(self, goal_images: np.ndarray, lpips: LPIPS):
         self.goal = images_to_tensor(goal_images)

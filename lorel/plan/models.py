@@ -81,6 +81,12 @@ class LearnedDynamics:
         self._predict = torch.compile(self.model.predict_final, options={"freezing": True}) if compile \
             else self.model.predict_final
 
+    @property
+    def thread_safe(self) -> bool:
+        """Rollouts may run from several threads at once (Planner splits candidates): the eager model
+        only reads its weights and the bound context; a compiled one is left to one thread."""
+        return not self.compiled
+
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, device="cpu", compile: bool = False) -> "LearnedDynamics":
         from ..dynamics import load_dynamics
@@ -117,6 +123,7 @@ class SimulatorModel:
     with rendering off, and only its final frame is rendered."""
 
     name = "simulator"
+    thread_safe = False  # one MuJoCo state, stepped candidate by candidate
 
     def __init__(self, image_size: int = 64, cameras=("lorel_front",)):
         from ..envs import LorelTabletopEnv

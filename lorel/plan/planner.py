@@ -7,7 +7,9 @@ The evaluation (lorel/eval) and the plan service use the same two pieces: the se
 
 from __future__ import annotations
 
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,6 +19,44 @@ from ..core.precision import autocast, resolve_precision
 from .cem import CEMConfig, cem
 from .costs import Cost
 from .models import Observation, RolloutModel
+
+# fewer candidates than this per worker thread and a split batch costs more than it saves
+MIN_CANDIDATES_PER_THREAD = 16
+
+_pools: dict[int, ThreadPoolExecutor] = {}
+_pools_lock = threading.Lock()
+
+
+def candidate_pool(n: int) -> ThreadPoolExecutor:
+    """``n`` worker threads with one torch thread each, started once per process and shared by all planners.
+
+    Why threads with one torch thread each: a plan is many small operations (the recurrent cell's 20 steps,
+    the elementwise work around the convolutions), and with two torch threads each of them pays OpenMP's
+    fork and join; with passive waits (the plan service sets OMP_WAIT_POLICY=PASSIVE so that spinning
+    threads do not take the annotators' CPU) that doubled a 200 x 20 x 3 plan's time. Two halves of the
+    candidates on two threads of one torch thread each need no such synchronisation (docs/protocol.md,
+    "Planner")."""
+    with _pools_lock:
+        pool = _pools.get(n)
+        if pool is not None:
+            return pool
+        outer = torch.get_num_threads()
+
+        def one_torch_thread():
+            torch.get_num_threads()  # torch sets a new thread's count lazily from the process-wide one: now,
+            torch.set_num_threads(1)  # then one; this also sets the process-wide count, put back below
+
+        pool = ThreadPoolExecutor(n, thread_name_prefix="lorel-plan", initializer=one_torch_thread)
+        started = threading.Barrier(n + 1)  # every submit while all threads are busy starts one more
+        waits = [pool.submit(started.wait, 60) for _ in range(n)]
+        try:
+            started.wait(60)
+            for w in waits:
+                w.result()
+        finally:
+            torch.set_num_threads(outer)  # this thread's count, and the one threads started later inherit
+        _pools[n] = pool
+        return pool
 
 
 @dataclass
@@ -32,7 +72,14 @@ class PlanResult:
 
 class Planner:
     def __init__(self, model: RolloutModel, cost: Cost, config: CEMConfig | None = None,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", candidate_threads: int | None = None):
+        """``candidate_threads``: on the CPU, score the candidates in that many parallel chunks, each on a
+        worker thread with one torch thread (None: as many as torch's thread count; 1: one batch on torch's
+        own threads). Only a model and a cost that are both ``thread_safe`` are split (the simulator is
+        not, nor anything compiled), and never below MIN_CANDIDATES_PER_THREAD candidates a thread."""
+        if candidate_threads is not None and candidate_threads < 1:
+            raise ValueError(f"candidate_threads must be >= 1, got {candidate_threads}")
+        self.candidate_threads = candidate_threads
         self.model = model
         self.cost = cost
         self.config = (config or CEMConfig()).validate()
@@ -43,6 +90,15 @@ class Planner:
         self.compute_device = torch.device(nets[0]) if nets else self.device
         if self.config.action_dim != getattr(model, "action_dim", self.config.action_dim):
             raise ValueError(f"planner action_dim {self.config.action_dim} != model's {model.action_dim}")
+
+    def threads_for(self, candidates: int) -> int:
+        """How many worker threads score a batch of ``candidates`` (1: the calling thread alone)."""
+        if self.compute_device.type != "cpu" or self.device.type != "cpu":
+            return 1
+        if not (getattr(self.model, "thread_safe", False) and getattr(self.cost, "thread_safe", False)):
+            return 1
+        n = self.candidate_threads or torch.get_num_threads()
+        return max(1, min(n, candidates // MIN_CANDIDATES_PER_THREAD))
 
     def plan(self, current: Observation, s0: Observation | None = None, seed: int = 0,
              config: CEMConfig | None = None, with_frame: bool = True,
@@ -61,14 +117,29 @@ class Planner:
             roll = self.model.bind(current, need_frames=self.cost.needs_frames, need_states=self.cost.needs_states)
             score_of = self.cost.bind(s0 if s0 is not None else current)
 
-            def score(actions):
-                t = time.perf_counter()
+            def timed(actions):
+                t0 = time.perf_counter()
                 r = roll(actions)
-                spent["model"] += time.perf_counter() - t
-                t = time.perf_counter()
+                t1 = time.perf_counter()
                 s = score_of(r).float()
-                spent["cost"] += time.perf_counter() - t
-                return s
+                return s, t1 - t0, time.perf_counter() - t1
+
+            def in_worker(actions):  # inference mode and autocast are per thread: enter them again
+                with torch.inference_mode(), autocast(self.compute_device, precision):
+                    return timed(actions)
+
+            def score(actions):
+                n = self.threads_for(actions.shape[0])
+                if n == 1:
+                    s, tm, tc = timed(actions)
+                    spent["model"] += tm
+                    spent["cost"] += tc
+                    return s
+                parts = list(candidate_pool(n).map(in_worker, actions.tensor_split(n)))
+                # the chunks run side by side: the slowest one's share is the wall time spent
+                spent["model"] += max(p[1] for p in parts)
+                spent["cost"] += max(p[2] for p in parts)
+                return torch.cat([p[0] for p in parts])
 
             g = generator if generator is not None else torch.Generator().manual_seed(int(seed))
             res = cem(score, cfg, generator=g, device=self.device)

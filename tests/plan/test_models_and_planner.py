@@ -160,3 +160,58 @@ def test_the_evaluation_plans_through_the_mpc_loop_with_its_old_random_stream(si
         want.append(plan[t - t0])
         env.step(want[-1])
     assert np.array_equal(np.stack(acts), np.stack(want))
+
+
+def test_candidates_split_over_worker_threads_plan_as_one_batch(plan_dynamics_ckpt, plan_scorer, start_view):
+    """Two worker threads of one torch thread each score halves of the candidates: the same plan as one batch
+    in the caller's thread, in fp32 and in the default precision; the caller's thread count is left alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from lorel.plan import planner as planner_mod
+
+    img = start_view[0]
+    dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
+    cost = LorelRewardCost(plan_scorer, "open drawer", "tiny")
+    before = torch.get_num_threads()
+    for precision in ("fp32", "auto"):
+        cfg = CEMConfig(samples=48, iterations=2, precision=precision)
+        one = Planner(dyn, cost, cfg, candidate_threads=1).plan(Observation(img), seed=4)
+        split = Planner(dyn, cost, cfg, candidate_threads=2)
+        assert split.threads_for(48) == 2
+        two = split.plan(Observation(img), seed=4)
+        np.testing.assert_allclose(two.actions, one.actions, atol=1e-5)
+        np.testing.assert_allclose(two.iteration_best, one.iteration_best, atol=1e-4 if precision == "fp32" else 2e-2)
+    assert torch.get_num_threads() == before
+    with ThreadPoolExecutor(1) as fresh:  # a thread started later inherits the caller's count, not the workers'
+        assert fresh.submit(torch.get_num_threads).result() == before
+    pool = planner_mod.candidate_pool(2)
+    assert sorted(pool.map(lambda _: torch.get_num_threads(), range(2))) == [1, 1]
+
+
+def test_only_thread_safe_models_and_costs_are_split(plan_dynamics_ckpt, plan_scorer, sim):
+    from app.plan_service import Cancellable
+    from lorel.plan.planner import MIN_CANDIDATES_PER_THREAD
+
+    dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
+    cost = LorelRewardCost(plan_scorer, "open drawer", "tiny")
+    assert Planner(dyn, cost, candidate_threads=3).threads_for(200) == 3
+    # never fewer than MIN_CANDIDATES_PER_THREAD candidates a thread
+    assert Planner(dyn, cost, candidate_threads=3).threads_for(2 * MIN_CANDIDATES_PER_THREAD) == 2
+    assert Planner(dyn, cost, candidate_threads=3).threads_for(MIN_CANDIDATES_PER_THREAD + 1) == 1
+    # the default is torch's thread count (one here: tests/plan/conftest.py)
+    assert Planner(dyn, cost).threads_for(200) == torch.get_num_threads()
+    # the simulator steps one MuJoCo state; a callable cost promises nothing; the service's wrapper passes it on
+    assert Planner(sim, cost, candidate_threads=2).threads_for(200) == 1
+    assert Planner(dyn, CallableCost(lambda s0, f: f.mean((1, 2, 3, 4))), candidate_threads=2).threads_for(200) == 1
+    assert Planner(dyn, Cancellable(cost, lambda: False), candidate_threads=2).threads_for(200) == 2
+    with pytest.raises(ValueError, match="candidate_threads must be >= 1"):
+        Planner(dyn, cost, candidate_threads=0)
+
+
+def test_an_error_in_a_worker_thread_reaches_the_caller(plan_dynamics_ckpt, plan_scorer, start_view):
+    from app.plan_service import Cancellable, PlanCancelled
+
+    dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
+    cost = Cancellable(LorelRewardCost(plan_scorer, "open drawer", "tiny"), lambda: True)
+    with pytest.raises(PlanCancelled):
+        Planner(dyn, cost, CEMConfig(samples=48, iterations=2), candidate_threads=2).plan(Observation(start_view[0]))
