@@ -112,6 +112,11 @@ def _(grad_out, x, w, stride, padding, groups, need_x):
     return gx, torch.empty_like(w, memory_format=torch.channels_last), w.new_empty(w.shape[0])
 
 
+def fused_conv_relu_available() -> bool:
+    """oneDNN's convolution with the ReLU as a post-op (the kernel torch.compile's CPU backend calls)."""
+    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+
+
 class Conv2d(nn.Conv2d):
     """``nn.Conv2d`` (the same parameters and state dict) whose backward pass, on the CPU where the output has
     at most GEMM_MAX_POSITIONS positions, takes the weight gradient (and up to GEMM_INPUT_MAX_POSITIONS the
@@ -129,6 +134,17 @@ class Conv2d(nn.Conv2d):
             if 0 < positions <= GEMM_MAX_POSITIONS:
                 return TinyConvFunction.apply(x, self.weight, self.bias, self.stride, self.padding, self.groups)
         return super().forward(x)
+
+    def relu_inference(self, x: torch.Tensor) -> torch.Tensor:
+        """``relu(self(x))`` without gradients on the CPU, the ReLU fused into oneDNN's convolution: one pass
+        over the output instead of two (a bf16 ReLU alone runs at about half the fp32 ReLU's speed here). x
+        must already be in the dtype the convolution runs in; the weights are cast to it at every call, as
+        autocast casts them (a cache keyed on the weights' version would go stale: the fused Adam's step does
+        not bump it)."""
+        w = self.weight.detach().to(x.dtype)
+        b = None if self.bias is None else self.bias.detach().to(x.dtype)
+        return torch.ops.mkldnn._convolution_pointwise(x, w, b, list(self.padding), list(self.stride),
+                                                       list(self.dilation), self.groups, "relu", [None], None)
 
 
 class _BiasApartTransposedConv(torch.autograd.Function):
@@ -239,8 +255,38 @@ class ConvEncoder(nn.Module):
 
     def forward(self, s0: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         b, v, _, h, w = s.shape
+        dev = s.device.type
+        # (torch.compile does its own fusing, from the plain ops)
+        if (not torch.is_grad_enabled() and dev == "cpu" and fused_conv_relu_available()
+                and not torch.compiler.is_compiling()):
+            dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else s.dtype
+            if dtype in (torch.float32, torch.bfloat16):
+                return self.fc(self._conv_inference(s0, s, dtype).flatten(1))
         x = torch.cat([s0, s], dim=2).reshape(b, v * 6, h, w) - 0.5
         return self.fc(self.conv(x))
+
+    def _conv_inference(self, s0: torch.Tensor, s: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """The conv stack without gradients on the CPU (planning, scoring, evaluation): the input written in the
+        convolutions' dtype, then made channels-last in one pass (a concatenation, a subtraction and two
+        copies of 200 x 6 x 64 x 64 floats took twice as long; writing channels-last directly, an interleaved
+        write, longer still), and each ReLU fused into its convolution. Same values as ``self.conv`` (tested)."""
+        b, v, _, h, w = s.shape
+        x = torch.empty((b, v, 6, h, w), dtype=dtype, device=s.device)
+        torch.sub(s0.expand(b, -1, -1, -1, -1), 0.5, out=x[:, :, :3])
+        torch.sub(s, 0.5, out=x[:, :, 3:])
+        x = x.view(b, v * 6, h, w).contiguous(memory_format=torch.channels_last)
+        layers = list(self.conv)
+        i = 0
+        while i < len(layers):
+            m = layers[i]
+            if isinstance(m, Conv2d) and i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU):
+                x = m.relu_inference(x)
+                i += 2
+                continue
+            if not isinstance(m, nn.Flatten):
+                x = m(x)
+            i += 1
+        return x
 
 
 def mlp(width_in: int, width: int, layers: int, dropout: float = 0.0) -> tuple[nn.Sequential, int]:

@@ -21,7 +21,7 @@ from lorel.core.images import to_float_images
 from lorel.core.labels import keep_row, usable_rows
 from lorel.core.loop import prefetch_pays, set_fused_adam, usable_cpus
 from lorel.core.nets import (GEMM_MAX_POSITIONS, Conv2d, ConvEncoder, ConvTranspose2d, TinyConvFunction,
-                             _BiasApartTransposedConv, set_fast_conv_backward)
+                             _BiasApartTransposedConv, fused_conv_relu_available, set_fast_conv_backward)
 from lorel.core.split import SplitError, recorded_split, split_episodes
 from lorel.reward.model import RewardClassifier
 
@@ -253,6 +253,57 @@ def test_conv_encoder_widths_and_views():
     assert enc(x, x).shape == (3, 16)
     with pytest.raises(ValueError, match="too small"):
         ConvEncoder(image_size=8)
+
+
+def _plain_conv_stack(enc, s0, s):
+    b, v, _, h, w = s.shape
+    return enc.fc(enc.conv(torch.cat([s0.expand_as(s), s], dim=2).reshape(b, v * 6, h, w) - 0.5))
+
+
+@pytest.mark.skipif(not fused_conv_relu_available(), reason="this torch has no oneDNN fused convolution")
+@pytest.mark.parametrize("views", [1, 2])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_the_encoders_inference_path_equals_the_plain_stack(views, channels_last, monkeypatch):
+    """Without gradients on the CPU the encoder writes its input once and fuses each ReLU into its convolution
+    (the planner's and the scorer's path): the same outputs as the plain modules, in fp32 and under bf16
+    autocast, with a batch-1 s0 broadcast over the candidates as the planner passes it."""
+    torch.manual_seed(0)
+    enc = ConvEncoder(views=views, image_size=64, latent=16, fc_width=32, fc_layers=2, conv_width=0.5).eval()
+    if channels_last:
+        enc.to(memory_format=torch.channels_last)
+    s0, s = torch.rand(1, views, 3, 64, 64), torch.rand(5, views, 3, 64, 64)
+    fused, calls = Conv2d.relu_inference, []
+    monkeypatch.setattr(Conv2d, "relu_inference", lambda self, x: calls.append(x.dtype) or fused(self, x))
+    with torch.no_grad():
+        torch.testing.assert_close(enc(s0.expand_as(s), s), _plain_conv_stack(enc, s0, s), rtol=1e-5, atol=1e-6)
+    assert calls == [torch.float32] * 8  # every conv of the stack, fused
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        fast, plain = enc(s0, s).float(), _plain_conv_stack(enc, s0, s).float()
+    torch.testing.assert_close(fast, plain, rtol=2e-2, atol=2e-2)
+    assert (fast - plain).abs().max() < 0.05 * plain.abs().max()
+    # gradients enabled: the plain path, and the gradients reach the first convolution
+    enc(s0.expand_as(s), s).sum().backward()
+    assert enc.conv[0].weight.grad is not None and enc.conv[0].weight.grad.abs().sum() > 0
+
+
+@pytest.mark.skipif(not fused_conv_relu_available(), reason="this torch has no oneDNN fused convolution")
+def test_the_inference_path_follows_an_optimiser_step():
+    """After a training step the inference path computes with the new weights (the fused Adam's step, which does
+    not bump the weights' version counter, included)."""
+    torch.manual_seed(1)
+    enc = ConvEncoder(latent=8, fc_width=16, fc_layers=1, conv_width=0.25)
+    s0, s = torch.rand(1, 1, 3, 64, 64), torch.rand(4, 1, 3, 64, 64)
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        before = enc(s0, s).float()
+    opt = torch.optim.Adam(enc.parameters(), lr=0.05, fused=True)
+    _plain_conv_stack(enc, s0, s).pow(2).sum().backward()
+    opt.step()
+    with torch.no_grad():  # first called under inference mode, now under no_grad
+        torch.testing.assert_close(enc(s0.expand_as(s), s), _plain_conv_stack(enc, s0, s), rtol=1e-5, atol=1e-6)
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        after, plain = enc(s0, s).float(), _plain_conv_stack(enc, s0, s).float()
+    assert not torch.allclose(after, before)
+    torch.testing.assert_close(after, plain, rtol=2e-2, atol=2e-2)
 
 
 @pytest.mark.parametrize("groups", [1, 2])

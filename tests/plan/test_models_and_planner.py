@@ -162,25 +162,52 @@ def test_the_evaluation_plans_through_the_mpc_loop_with_its_old_random_stream(si
     assert np.array_equal(np.stack(acts), np.stack(want))
 
 
-def test_candidates_split_over_worker_threads_plan_as_one_batch(plan_dynamics_ckpt, plan_scorer, start_view):
-    """Two worker threads of one torch thread each score halves of the candidates: the same plan as one batch
-    in the caller's thread, in fp32 and in the default precision; the caller's thread count is left alone."""
+def test_candidates_split_over_worker_threads_score_as_one_batch(plan_dynamics_ckpt, plan_scorer, start_view,
+                                                                 monkeypatch):
+    """Two worker threads of one torch thread each score halves of the candidates: the same scores as one batch
+    in the caller's thread, in fp32 and in the default precision; the caller's thread count is left alone.
+    (Scores, not plans: the tiny reward scores nearly every candidate alike, so its plans follow rounding.)"""
+    import threading
     from concurrent.futures import ThreadPoolExecutor
 
     from lorel.plan import planner as planner_mod
+    from lorel.plan.costs import Cost
 
+    class Named(Cost):  # a thread-safe wrapper that notes which threads scored
+        thread_safe = True
+
+        def __init__(self, inner, names):
+            self.inner, self.names = inner, names
+
+        def bind(self, s0):
+            score = self.inner.bind(s0)
+            return lambda r: self.names.append(threading.current_thread().name) or score(r)
+
+    fixed = torch.rand(48, 20, 5, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    seen, real_cem = [], planner_mod.cem
+
+    def spy(score, cfg, generator, device):
+        seen.append(score(fixed))
+        return real_cem(score, cfg, generator=generator, device=device)
+
+    monkeypatch.setattr(planner_mod, "cem", spy)
     img = start_view[0]
     dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
-    cost = LorelRewardCost(plan_scorer, "open drawer", "tiny")
     before = torch.get_num_threads()
     for precision in ("fp32", "auto"):
         cfg = CEMConfig(samples=48, iterations=2, precision=precision)
-        one = Planner(dyn, cost, cfg, candidate_threads=1).plan(Observation(img), seed=4)
+        names: list[str] = []
+        cost = Named(LorelRewardCost(plan_scorer, "open drawer", "tiny"), names)
+        Planner(dyn, cost, cfg, candidate_threads=1).plan(Observation(img), seed=4)
+        assert set(names) == {threading.current_thread().name}
+        names.clear()
         split = Planner(dyn, cost, cfg, candidate_threads=2)
         assert split.threads_for(48) == 2
-        two = split.plan(Observation(img), seed=4)
-        np.testing.assert_allclose(two.actions, one.actions, atol=1e-5)
-        np.testing.assert_allclose(two.iteration_best, one.iteration_best, atol=1e-4 if precision == "fp32" else 2e-2)
+        split.plan(Observation(img), seed=4)
+        assert names and all(n.startswith("lorel-plan") for n in names), names  # the workers, not the caller
+        one, two = seen[-2:]
+        assert one.shape == two.shape == (48,) and one.std() > 0
+        torch.testing.assert_close(two, one, rtol=0, atol=1e-6 if precision == "fp32" else 1e-2)
     assert torch.get_num_threads() == before
     with ThreadPoolExecutor(1) as fresh:  # a thread started later inherits the caller's count, not the workers'
         assert fresh.submit(torch.get_num_threads).result() == before
