@@ -126,11 +126,18 @@ def matmul_rate(dtype: torch.dtype, n: int = 2048, seconds: float = 1.0) -> floa
 
 def plan_flops(planner, obs, cfg) -> float:
     """FLOPs of one plan (matmuls and convolutions, as torch's counter counts them). Counted in fp32: the
-    counter's decompositions trip over autocast's mixed dtypes, and the count is the same in either."""
+    counter's decompositions trip over autocast's mixed dtypes, and the count is the same in either; on the
+    caller's thread (the counter is per thread) and with the encoder's plain modules."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    with FlopCounterMode(display=False) as fc:
-        planner.plan(obs, seed=0, config=cfg, with_frame=True)
+    from lorel.core.nets import ConvEncoder
+
+    ConvEncoder.fused_inference = False  # the counter does not see inside oneDNN's fused conv + ReLU
+    try:
+        with FlopCounterMode(display=False) as fc:
+            planner.plan(obs, seed=0, config=cfg, with_frame=True)
+    finally:
+        ConvEncoder.fused_inference = True
     return float(fc.get_total_flops())
 
 

@@ -253,11 +253,16 @@ class ConvEncoder(nn.Module):
         if init:
             he_init(self.modules())
 
+    # without gradients on the CPU: the input written once and the ReLUs fused into the convolutions
+    # (_conv_inference); False keeps the plain modules (benchmarks/plan_latency.py counts FLOPs that way, as
+    # torch's FLOP counter does not see inside the fused kernel)
+    fused_inference = True
+
     def forward(self, s0: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         b, v, _, h, w = s.shape
         dev = s.device.type
         # (torch.compile does its own fusing, from the plain ops)
-        if (not torch.is_grad_enabled() and dev == "cpu" and fused_conv_relu_available()
+        if (self.fused_inference and not torch.is_grad_enabled() and dev == "cpu" and fused_conv_relu_available()
                 and not torch.compiler.is_compiling()):
             dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else s.dtype
             if dtype in (torch.float32, torch.bfloat16):

@@ -277,6 +277,11 @@ def test_the_encoders_inference_path_equals_the_plain_stack(views, channels_last
     with torch.no_grad():
         torch.testing.assert_close(enc(s0.expand_as(s), s), _plain_conv_stack(enc, s0, s), rtol=1e-5, atol=1e-6)
     assert calls == [torch.float32] * 8  # every conv of the stack, fused
+    enc.fused_inference = False  # the switch: the plain modules
+    with torch.no_grad():
+        torch.testing.assert_close(enc(s0.expand_as(s), s), _plain_conv_stack(enc, s0, s), rtol=0, atol=0)
+    assert len(calls) == 8
+    del enc.fused_inference
     with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
         fast, plain = enc(s0, s).float(), _plain_conv_stack(enc, s0, s).float()
     torch.testing.assert_close(fast, plain, rtol=2e-2, atol=2e-2)
