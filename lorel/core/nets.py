@@ -277,8 +277,10 @@ class ConvEncoder(nn.Module):
         write, longer still), and each ReLU fused into its convolution. Same values as ``self.conv`` (tested)."""
         b, v, _, h, w = s.shape
         x = torch.empty((b, v, 6, h, w), dtype=dtype, device=s.device)
-        torch.sub(s0.expand(b, -1, -1, -1, -1), 0.5, out=x[:, :, :3])
-        torch.sub(s, 0.5, out=x[:, :, 3:])
+        if s0.shape[0] == 1 or s0.stride(0) == 0:  # one start frame for every candidate: subtract once
+            s0 = s0[:1]
+        x[:, :, :3] = (s0 - 0.5).to(dtype)  # (a subtraction into the slice directly took half as long again)
+        x[:, :, 3:] = s - 0.5
         x = x.view(b, v * 6, h, w).contiguous(memory_format=torch.channels_last)
         layers = list(self.conv)
         i = 0
