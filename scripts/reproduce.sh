@@ -2,12 +2,15 @@
 # The whole chain, collection to tables: scripts/reproduce.sh --scale small|paper [--out DIR]
 #
 #   small  fits about 2 hours of a 2-core CPU:
-#          2,000 episodes; five rewards of 3,000 steps each: LOReL at training seeds 0 and 1, -PM, without
+#          2,000 episodes; five rewards of 3,800 steps each: LOReL at training seeds 0 and 1, -PM, without
 #          different-instruction negatives and without flipped negatives (this one at lr 3e-4); dynamics
-#          3,000 steps; LCBC/LCRL 2,000 steps each (the bf16/torch.compile training path of
-#          benchmarks/train_speed.py, about 0.35-0.45 s a step at one thread here; two trainings at a time,
-#          one thread each; every training also stops at a wall-time cap and says so in its log, and the
-#          last stage prints the steps each model got);
+#          3,800 steps; LCBC/LCRL 2,400 steps each (the bf16/torch.compile training path of
+#          benchmarks/train_speed.py; two trainings at a time, one thread each; every training also stops
+#          at a wall-time cap and says so in its log, and the last stage prints the steps each model got).
+#          The step counts are those of results/small (3,000 / 3,000 / 2,000, commit 96964a5) scaled by the
+#          training path's measured gain since (results/speed/README.md: fast over fp32 at one thread, reward
+#          compiled 2.62x -> 3.36x, dynamics 1.55x -> 1.94x, LCBC 2.09x -> 2.50x, LCRL 1.78x -> 2.06x), so
+#          the same wall time;
 #          evaluation: 50 trials per task per seed, 2 seeds (600 a method; seed s plans with reward
 #          training seed s), true-simulator planners 15 per task per seed (180 a method), rephrasings
 #          6 per task, category and seed, ablations 25 per task per seed.
@@ -42,15 +45,15 @@ THREADS=${THREADS:-$(( $(nproc) > 1 ? $(nproc) / 2 : 1 ))}
 case "$SCALE" in
   small)
     EPISODES=2000
-    REWARD_ARGS="--steps 3000 --eval-every 200 --lr 1e-3 --max-minutes 30"
+    REWARD_ARGS="--steps 3800 --eval-every 200 --lr 1e-3 --max-minutes 30"
     ABL_ARGS=$REWARD_ARGS
     # Without flipped negatives neither the images nor the text alone tell positives from negatives; at
     # lr 1e-3 the image latent then collapses and the head's units die, and the run sits at the class
     # prior (1,200 steps in the first small run). lr 3e-4 keeps the image path and leaves the prior
     # (docs/protocol.md, "Training"); the summary's left_prior says whether it did.
-    NOFLIP_ARGS="--steps 3000 --eval-every 200 --lr 3e-4 --max-minutes 30"
-    DYN_ARGS="--steps 3000 --eval-every 150 --ckpt-every 150 --max-minutes 30"
-    BL_ARGS="--steps 2000 --lr 1e-4 --eval-every 200 --ckpt-every 200 --max-minutes 10"
+    NOFLIP_ARGS="--steps 3800 --eval-every 200 --lr 3e-4 --max-minutes 30"
+    DYN_ARGS="--steps 3800 --eval-every 200 --ckpt-every 200 --max-minutes 30"
+    BL_ARGS="--steps 2400 --lr 1e-4 --eval-every 200 --ckpt-every 200 --max-minutes 10"
     EVAL_ARGS="--trials 50 --seeds 2 --sim-trials-factor 0.3 --gen-trials 6 --ablation-trials 25"
     ;;
   paper)
