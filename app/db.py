@@ -147,7 +147,8 @@ class Store:
     # --- the annotators' hot routes on PostgreSQL: no thread hand-off ----------------------------------------------
     # A sync route runs in a worker thread, and under load those threads and the event loop fight over the GIL:
     # next, frames and submit cost about a quarter more CPU a label that way at saturation than the same code run
-    # in the event loop over psycopg's async driver (benchmarks/label_cpu.py; results/speed/capacity/README.md).
+    # in the event loop over an async driver (benchmarks/label_cpu.py; results/speed/capacity/README.md): asyncpg
+    # where installed, psycopg's otherwise (async_url).
     # The route's body stays the sync code it always was: SQLAlchemy runs it in a greenlet on the loop, and each
     # statement's wait goes back to the loop, so a lock wait or a slow database holds no thread and blocks nobody
     # else. SQLite keeps threads: its driver blocks (a BEGIN IMMEDIATE may wait for the write lock), which must
@@ -162,7 +163,8 @@ class Store:
             # One kept connection per hot transaction that may run (HOT_TRANSACTIONS), no overflow: an overflow
             # connection is closed when it comes back, so bursts would open and close PostgreSQL backends (a
             # fork, several ms of CPU, each time).
-            engine = create_async_engine(self.settings.database_url, pool_timeout=self._pool["pool_timeout"],
+            engine = create_async_engine(async_url(self.settings.database_url, self.settings.async_driver),
+                                         pool_timeout=self._pool["pool_timeout"],
                                          pool_size=HOT_TRANSACTIONS, max_overflow=0)
             _ping_when_idle(engine.sync_engine)
             engine.sync_engine.pool.lorel_counts_with = self.engine  # app.queue.NeedCount: one store, one count
@@ -252,6 +254,26 @@ class Store:
             with self.reading() as s:  # whoever inserted first decided it
                 value = s.scalar(select(ServiceSecret.value).where(ServiceSecret.name == name))
         return bytes.fromhex(value)
+
+
+def async_url(url: str, driver: str = "auto") -> str:
+    """The URL of the hot routes' async engine (Store.run_write / run_read) for a PostgreSQL ``url``: the same
+    database through asyncpg ("auto" where it is installed) or psycopg's async driver. asyncpg parses results in
+    C and keeps each connection's prepared statements: at saturation about a fifth less server CPU a label
+    (service plus database) than psycopg's async driver (benchmarks/label_cpu.py). Other URLs are returned as
+    they are."""
+    from sqlalchemy.engine import make_url
+
+    u = make_url(url)
+    if u.get_backend_name() != "postgresql":
+        return url
+    if driver == "auto":
+        import importlib.util
+
+        driver = "asyncpg" if importlib.util.find_spec("asyncpg") is not None else "psycopg"
+    if driver not in ("asyncpg", "psycopg"):
+        raise ValueError(f"async_driver must be auto, asyncpg or psycopg, got {driver!r}")
+    return u.set(drivername=f"postgresql+{driver}").render_as_string(hide_password=False)
 
 
 def insert_ignore(session, model, rows: list[dict]) -> None:

@@ -15,7 +15,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
-from sqlalchemy.exc import OperationalError, TimeoutError as SQLAlchemyTimeoutError
+from sqlalchemy.exc import DBAPIError, OperationalError, TimeoutError as SQLAlchemyTimeoutError
 
 from .db import POOL_SIZE, Store, check_schema, upgrade
 from .queue import QueueError
@@ -118,6 +118,16 @@ def create_app(settings: Settings | None = None, store: Store | None = None) -> 
     async def _busy(_: Request, exc: OperationalError):
         # SQLite lock wait ran out, or the database went away: the client may retry; nothing was written.
         log.warning("database unavailable: %s", exc)
+        return JSONResponse({"detail": "the database is busy or unavailable; try again"}, status_code=503,
+                            headers={"Retry-After": "1"})
+
+    @app.exception_handler(DBAPIError)
+    async def _lost(_: Request, exc: DBAPIError):
+        # The connection died in use (asyncpg reports it as an InterfaceError, not an OperationalError): the
+        # transaction was rolled back with it, so the client may retry. Any other database error is a bug: a 500.
+        if not exc.connection_invalidated:
+            raise exc
+        log.warning("database connection lost: %s", exc)
         return JSONResponse({"detail": "the database is busy or unavailable; try again"}, status_code=503,
                             headers={"Retry-After": "1"})
 

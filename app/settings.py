@@ -25,6 +25,10 @@ class Settings(BaseSettings):
 
     data_dir: Path = Path("data")
     database_url: str = Field("", description="SQLAlchemy URL; empty means a SQLite file data_dir/lorel.db")
+    async_driver: Literal["auto", "asyncpg", "psycopg"] = Field(
+        "auto", description="PostgreSQL driver of the annotators' hot routes (next, frames, submit; the rest use "
+                            "the URL's own): auto is asyncpg where it is installed, about a fifth less server CPU a "
+                            "label than psycopg's async driver (benchmarks/label_cpu.py), else psycopg")
     episodes_root: Path | None = Field(None, description="ingested folders must lie under it; default "
                                                          "data_dir/episodes")
     sqlite_synchronous: Literal["FULL", "EXTRA", "NORMAL"] = Field(
@@ -48,8 +52,9 @@ class Settings(BaseSettings):
         "auto", description="arithmetic of the planner's networks: auto (bf16 where the hardware has it), bf16, fp32")
     plan_compile: bool = Field(
         False, description="torch.compile the planner's networks when the planner process starts, and plan once "
-                           "before the first request (tens of seconds at start; then a 200x20x3 plan took 0.29-0.30 s "
-                           "against 0.44 s eager bf16 on the project's 2-core CPU, results/speed)")
+                           "before the first request (tens of seconds at start). A compiled plan runs on torch's "
+                           "threads, not split over worker threads: on the project's 2-core CPU a 200x20x3 plan took "
+                           "0.29 s compiled against 0.25 s eager bf16 at the planner's passive waits, results/speed)")
     plan_nice: int = Field(19, ge=0, le=19, description="niceness of the planner process (annotators go first)")
     queue_order: Literal["default", "informative"] = Field(
         "default", description="informative: serve first the episodes with the highest priority from "

@@ -403,6 +403,47 @@ def test_hot_routes_work_on_each_event_loop(store, seeded):
         assert third.post("/api/tasks/next", headers=h).json()["task"]["resumed"]
 
 
+def test_the_hot_routes_driver_follows_the_setting():
+    from app.db import async_url
+
+    pg = "postgresql+psycopg://lorel:s%40cret@db:5432/lorel?connect_timeout=5"
+    assert async_url(pg) == async_url(pg, "asyncpg") == "postgresql+asyncpg://lorel:s%40cret@db:5432/lorel?connect_timeout=5"
+    assert async_url(pg, "psycopg") == pg
+    assert async_url("postgresql://u@h/d", "psycopg") == "postgresql+psycopg://u@h/d"
+    assert async_url("sqlite:////tmp/x.db") == "sqlite:////tmp/x.db"
+    with pytest.raises(ValueError, match="async_driver must be"):
+        async_url(pg, "pg8000")
+
+
+@pytest.mark.parametrize("driver", ["auto", "psycopg"])
+def test_hot_routes_label_over_either_async_driver(driver, pg_url, tmp_path, small_episode_dir):
+    """asyncpg by default (installed with the postgres and dev extras), psycopg's async driver when asked: next,
+    frames and submit label over either, and the label is in the store."""
+    from fastapi.testclient import TestClient
+
+    from app.db import Store
+    from app.main import create_app
+    from app.models import Annotation
+
+    from .conftest import make_settings
+
+    store = Store(make_settings(pg_url, tmp_path / "data", async_driver=driver))
+    sd = seed(store, small_episode_dir)
+    h = bearer(sd.annotator_tokens[0])
+    try:
+        with TestClient(create_app(store.settings, store)) as client:
+            task = client.post("/api/tasks/next", headers=h).json()["task"]
+            assert client.get(task["episode"]["frames_url"], headers=h).status_code == 200
+            r = client.post(f"/api/assignments/{task['assignment_id']}/submit", headers=h, json={"instruction": "go"})
+            assert r.status_code == 201, r.text
+            hot = store.engines()[1]
+            assert hot.dialect.driver == ("asyncpg" if driver == "auto" else "psycopg") and hot.dialect.is_async, hot.dialect.driver
+        with store.reading() as s:
+            assert [a.text for a in s.query(Annotation).all()] == ["go"]
+    finally:
+        store.dispose()
+
+
 def test_no_free_connection_answers_503(db_url, tmp_path, small_episode_dir):
     """All of the pool's connections in use for its timeout: 503 with Retry-After, and service as usual after."""
     from fastapi.testclient import TestClient
