@@ -7,6 +7,7 @@ The evaluation (lorel/eval) and the plan service use the same two pieces: the se
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -23,7 +24,7 @@ from .models import Observation, RolloutModel
 # fewer candidates than this per worker thread and a split batch costs more than it saves
 MIN_CANDIDATES_PER_THREAD = 16
 
-_pools: dict[int, ThreadPoolExecutor] = {}
+_pools: dict[tuple[int, int], ThreadPoolExecutor] = {}  # by (process id, threads): a forked child starts its own
 _pools_lock = threading.Lock()
 
 
@@ -36,8 +37,9 @@ def candidate_pool(n: int) -> ThreadPoolExecutor:
     threads do not take the annotators' CPU) that doubled a 200 x 20 x 3 plan's time. Two halves of the
     candidates on two threads of one torch thread each need no such synchronisation (docs/protocol.md,
     "Planner")."""
+    key = (os.getpid(), n)
     with _pools_lock:
-        pool = _pools.get(n)
+        pool = _pools.get(key)
         if pool is not None:
             return pool
         outer = torch.get_num_threads()
@@ -55,7 +57,7 @@ def candidate_pool(n: int) -> ThreadPoolExecutor:
                 w.result()
         finally:
             torch.set_num_threads(outer)  # this thread's count, and the one threads started later inherit
-        _pools[n] = pool
+        _pools[key] = pool
         return pool
 
 

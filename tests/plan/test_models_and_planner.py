@@ -242,3 +242,30 @@ def test_an_error_in_a_worker_thread_reaches_the_caller(plan_dynamics_ckpt, plan
     cost = Cancellable(LorelRewardCost(plan_scorer, "open drawer", "tiny"), lambda: True)
     with pytest.raises(PlanCancelled):
         Planner(dyn, cost, CEMConfig(samples=48, iterations=2), candidate_threads=2).plan(Observation(start_view[0]))
+
+
+def _plan_in_child(dyn_ckpt, scorer, img, out):
+    dyn = LearnedDynamics.from_checkpoint(dyn_ckpt)
+    cost = LorelRewardCost(scorer, "open drawer", "tiny")
+    res = Planner(dyn, cost, CEMConfig(samples=32, iterations=1), candidate_threads=2).plan(Observation(img), seed=1)
+    out.put(res.actions.shape)
+
+
+def test_a_forked_child_plans_on_its_own_worker_threads(plan_dynamics_ckpt, plan_scorer, start_view):
+    """The worker pool belongs to the process that started it: a child forked after the parent planned (its copy of
+    the pool has no threads) starts its own instead of waiting forever on the parent's."""
+    import multiprocessing as mp
+
+    img = start_view[0]
+    dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
+    Planner(dyn, LorelRewardCost(plan_scorer, "open drawer", "tiny"), CEMConfig(samples=32, iterations=1),
+            candidate_threads=2).plan(Observation(img), seed=0)
+    ctx = mp.get_context("fork")
+    out = ctx.Queue()
+    child = ctx.Process(target=_plan_in_child, args=(plan_dynamics_ckpt, plan_scorer, img, out))
+    child.start()
+    child.join(120)
+    if child.is_alive():
+        child.kill()
+    assert child.exitcode == 0, "the forked child's plan did not finish"
+    assert out.get(timeout=5) == (20, 5)
