@@ -34,9 +34,9 @@ def candidate_pool(n: int) -> ThreadPoolExecutor:
     Why threads with one torch thread each: a plan is many small operations (the recurrent cell's 20 steps,
     the elementwise work around the convolutions), and with two torch threads each of them pays OpenMP's
     fork and join; with passive waits (the plan service sets OMP_WAIT_POLICY=PASSIVE so that spinning
-    threads do not take the annotators' CPU) that doubled a 200 x 20 x 3 plan's time. Two halves of the
-    candidates on two threads of one torch thread each need no such synchronisation (docs/protocol.md,
-    "Planner")."""
+    threads do not take the annotators' CPU) a 200 x 20 x 3 plan at two threads took 1.6x as long as split
+    into two halves on two threads of one torch thread each, which need no such synchronisation
+    (docs/protocol.md, "Planner"; benchmarks/plan_latency.py)."""
     key = (os.getpid(), n)
     with _pools_lock:
         pool = _pools.get(key)
