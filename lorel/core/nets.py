@@ -113,8 +113,10 @@ def _(grad_out, x, w, stride, padding, groups, need_x):
 
 
 def fused_conv_relu_available() -> bool:
-    """oneDNN's convolution with the ReLU as a post-op (the kernel torch.compile's CPU backend calls)."""
-    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+    """oneDNN's convolution with the ReLU as a post-op (the kernel torch.compile's CPU backend calls), unless
+    oneDNN was switched off (``torch.backends.mkldnn.enabled = False``)."""
+    return (torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled
+            and hasattr(torch.ops.mkldnn, "_convolution_pointwise"))
 
 
 class Conv2d(nn.Conv2d):

@@ -289,6 +289,11 @@ def test_the_encoders_inference_path_equals_the_plain_stack(views, channels_last
     # gradients enabled: the plain path, and the gradients reach the first convolution
     enc(s0.expand_as(s), s).sum().backward()
     assert enc.conv[0].weight.grad is not None and enc.conv[0].weight.grad.abs().sum() > 0
+    before = len(calls)
+    monkeypatch.setattr(torch.backends.mkldnn, "enabled", False)  # oneDNN switched off: not called
+    with torch.no_grad():
+        enc(s0.expand_as(s), s)
+    assert len(calls) == before
 
 
 @pytest.mark.skipif(not fused_conv_relu_available(), reason="this torch has no oneDNN fused convolution")
