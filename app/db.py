@@ -259,7 +259,7 @@ class Store:
 def async_url(url: str, driver: str = "auto") -> str:
     """The URL of the hot routes' async engine (Store.run_write / run_read) for a PostgreSQL ``url``: the same
     database through asyncpg ("auto" where it is installed) or psycopg's async driver. asyncpg parses results in
-    C and keeps each connection's prepared statements: at saturation about a fifth less server CPU a label
+    C and keeps each connection's prepared statements: at saturation 16-19 % less server CPU a label
     (service plus database) than psycopg's async driver (benchmarks/label_cpu.py). Other URLs are returned as
     they are."""
     from sqlalchemy.engine import make_url

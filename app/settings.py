@@ -27,7 +27,7 @@ class Settings(BaseSettings):
     database_url: str = Field("", description="SQLAlchemy URL; empty means a SQLite file data_dir/lorel.db")
     async_driver: Literal["auto", "asyncpg", "psycopg"] = Field(
         "auto", description="PostgreSQL driver of the annotators' hot routes (next, frames, submit; the rest use "
-                            "the URL's own): auto is asyncpg where it is installed, about a fifth less server CPU a "
+                            "the URL's own): auto is asyncpg where it is installed, 16-19 % less server CPU a "
                             "label than psycopg's async driver (benchmarks/label_cpu.py), else psycopg")
     episodes_root: Path | None = Field(None, description="ingested folders must lie under it; default "
                                                          "data_dir/episodes")
