@@ -50,13 +50,13 @@ class TinyConvFunction(torch.autograd.Function):
         with torch.autocast(x.device.type, enabled=False):
             y = F.conv2d(xc, wc, bc, stride, padding, 1, groups)
         ctx.save_for_backward(xc, wc)
-        ctx.conf = (tuple(stride), tuple(padding), groups, y.shape[2], y.shape[3], bias is not None)
+        ctx.conf = (tuple(stride), tuple(padding), groups, bias is not None)
         return y
 
     @staticmethod
     def backward(ctx, grad_out):
         x, w = ctx.saved_tensors
-        stride, padding, groups, _, _, has_bias = ctx.conf
+        stride, padding, groups, has_bias = ctx.conf
         need_x = ctx.needs_input_grad[0]
         gx, gw, gb = conv_backward_gemm(grad_out.to(x.dtype), x, w, list(stride), list(padding), groups, need_x)
         return (gx.to(ctx.dtypes[0]) if need_x else None, gw.to(ctx.dtypes[1]),
@@ -284,17 +284,11 @@ class ConvEncoder(nn.Module):
         x[:, :, :3] = (s0 - 0.5).to(dtype)  # (a subtraction into the slice directly took half as long again)
         x[:, :, 3:] = s - 0.5
         x = x.view(b, v * 6, h, w).contiguous(memory_format=torch.channels_last)
-        layers = list(self.conv)
-        i = 0
-        while i < len(layers):
-            m = layers[i]
-            if isinstance(m, Conv2d) and i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU):
-                x = m.relu_inference(x)
-                i += 2
-                continue
-            if not isinstance(m, nn.Flatten):
-                x = m(x)
-            i += 1
+        for m in self.conv:
+            if isinstance(m, Conv2d):
+                x = m.relu_inference(x)  # with the ReLU that follows every conv of the stack (__init__)
+            elif not isinstance(m, (nn.ReLU, nn.Flatten)):
+                x = m(x)  # the stride-1 layers' "same" padding
         return x
 
 
