@@ -163,9 +163,9 @@ class Store:
             # One kept connection per hot transaction that may run (HOT_TRANSACTIONS), no overflow: an overflow
             # connection is closed when it comes back, so bursts would open and close PostgreSQL backends (a
             # fork, several ms of CPU, each time).
-            engine = create_async_engine(async_url(self.settings.database_url, self.settings.async_driver),
-                                         pool_timeout=self._pool["pool_timeout"],
-                                         pool_size=HOT_TRANSACTIONS, max_overflow=0)
+            url = async_url(self.settings.database_url, self.settings.async_driver)
+            engine = create_async_engine(url, pool_timeout=self._pool["pool_timeout"], pool_size=HOT_TRANSACTIONS,
+                                         max_overflow=0, connect_args=_generic_plans(url))
             _ping_when_idle(engine.sync_engine)
             engine.sync_engine.pool.lorel_counts_with = self.engine  # app.queue.NeedCount: one store, one count
             self._async = (loop, engine, engine.execution_options(isolation_level="AUTOCOMMIT"),
@@ -254,6 +254,20 @@ class Store:
             with self.reading() as s:  # whoever inserted first decided it
                 value = s.scalar(select(ServiceSecret.value).where(ServiceSecret.name == name))
         return bytes.fromhex(value)
+
+
+def _generic_plans(url: str) -> dict:
+    """Connection arguments that make PostgreSQL reuse one plan per prepared statement (plan_cache_mode
+    force_generic_plan) on the hot routes' connections. Left to itself (auto) it planned the candidate search
+    afresh at every call, 0.3 ms of the database's CPU a label, for a plan no better than the generic one (the
+    same index read backwards; results/speed/capacity/README.md). The hot statements' other plans were generic
+    already."""
+    from sqlalchemy.engine import make_url
+
+    setting = {"plan_cache_mode": "force_generic_plan"}
+    if make_url(url).get_driver_name() == "asyncpg":
+        return {"server_settings": setting}
+    return {"options": " ".join(f"-c {k}={v}" for k, v in setting.items())}
 
 
 def async_url(url: str, driver: str = "auto") -> str:

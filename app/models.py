@@ -92,6 +92,12 @@ class Episode(Base):
     # Human annotations holding a slot (submitted, minus exclusions that freed theirs); only changed while
     # the episode row is locked (see app.queue).
     human_labels: Mapped[int] = mapped_column(Integer, default=0)
+    # The episode's assignment rows in state "leased" (expired ones too) and the earliest expiry among them,
+    # kept by the database itself (triggers on assignments, migration 0006), whoever writes the rows. The
+    # queue's candidate search reads them instead of counting each episode's live leases (app.queue): while
+    # open_leases_end lies ahead every counted lease is live.
+    open_leases: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    open_leases_end: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
 
     dataset: Mapped[Dataset] = relationship()

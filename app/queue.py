@@ -31,8 +31,8 @@ import time
 import unicodedata
 from dataclasses import dataclass
 
-from sqlalchemy import (Integer, String, and_, bindparam, cast, event, exists, func, insert, literal, select, true,
-                        update)
+from sqlalchemy import (Integer, String, and_, bindparam, case, cast, event, exists, func, insert, literal, select,
+                        true, update)
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
@@ -111,6 +111,13 @@ def _live_leases_of_others(episode_id):
 
 
 _LABELLED_BY_ME = exists().where(_An.episode_id == _Ep.id, _An.annotator_id == _ME)
+# The live leases of others on an episode as the candidate search needs them, from the counts the database keeps
+# on the episode row (app.models.Episode.open_leases, migration 0006): none when it has no leased row; all of them
+# while the earliest expiry lies ahead (none is the caller's: a caller with a live lease in the search's scope
+# resumes it instead); otherwise (some lease expired) counted row by row as before. A count that is off can only
+# offer an episode without room, which the lease refuses (its own count, under the episode's lock).
+_LEASES_FOR_SEARCH = case((_Ep.open_leases == 0, 0), (_Ep.open_leases_end > _NOW, _Ep.open_leases),
+                          else_=_live_leases_of_others(_Ep.id))
 _LIVE_OTHERS = select(_live_leases_of_others(bindparam("ep")))
 _LIVE_ALL = select(func.count(_As.id)).where(_As.episode_id == bindparam("ep"), _As.state == "leased",
                                              _As.lease_expires_at > _NOW)
@@ -135,7 +142,7 @@ def _statements(by_dataset: bool) -> dict:
     # That order is an index read backwards (app.models), so the search stops at the first episode that fits
     # rather than testing and sorting every one (21 ms a call at 4,800 episodes on PostgreSQL, 2 ms now).
     candidate = (select(*EPISODE_COLUMNS).select_from(_Ep_t.join(Dataset.__table__, _Ds.id == _Ep.dataset_id))
-                 .where(*_NEEDS_LABELS, _Ep.human_labels + _live_leases_of_others(_Ep.id) < _TARGET,
+                 .where(*_NEEDS_LABELS, _Ep.human_labels + _LEASES_FOR_SEARCH < _TARGET,
                         _Ep.id.not_in(bindparam("tried", expanding=True)), *in_ds)
                  .order_by(_Ep.human_labels.desc(), _Ep.id.desc()).limit(1)
                  .with_for_update(of=_Ep_t, skip_locked=True))
@@ -187,7 +194,7 @@ def _lease_if_room(dialect: str):
 
 # Submit reads the assignment (only the caller's), locks its episode and finds the caller's label of it, if any,
 # in one statement; then three writes. (The ORM's get, lock, query and flush took twice as many round trips.)
-_SUBMIT_ROW = (select(_As.state, _As.episode_id, _As.leased_at, _As.lease_expires_at, _Ep.human_labels,
+_SUBMIT_ROW = (select(_As.state, _As.episode_id, _As.leased_at, _As.lease_expires_at, _As.study_id, _Ep.human_labels,
                       _Ep.dataset_id, _Ds.open_for_labelling, _An.id.label("ann_id"), _An.text, _An.did_nothing,
                       _An.cant_tell, _An.source, _An.created_at)
                .select_from(_As_t.join(_Ep_t, _Ep.id == _As.episode_id)
@@ -205,6 +212,17 @@ _SUBMITTED = update(_As_t).where(_As.id == bindparam("aid")).values(state="submi
 _ONE_MORE_LABEL = update(_Ep_t).where(_Ep.id == bindparam("ep")).values(human_labels=_Ep.human_labels + 1)
 # PostgreSQL does the three writes in one statement (data-modifying WITH); SQLite, in process, needs no such saving.
 _STORE_LABEL_PG = _INSERT_ANNOTATION.add_cte(_SUBMITTED.cte("submitted")).add_cte(_ONE_MORE_LABEL.cte("counted"))
+
+
+@functools.cache
+def _submit_row_with_progress(by_dataset: bool, in_study: bool):
+    """_SUBMIT_ROW with the caller's progress as it stands before the label (the two counts of progress()), so
+    that submit needs no progress statement after its writes: the label's own change to them is known
+    (submit_with_progress)."""
+    st = _statements(by_dataset)
+    counts = st["progress_in_study" if in_study else "progress"].selected_columns
+    # correlate(None): the counts read annotations and episodes on their own, not the assignment's joined rows
+    return _SUBMIT_ROW.add_columns(*(c.correlate(None).label(f"progress_{i}") for i, c in enumerate(counts)))
 
 
 def _lock_annotator(s: Session, annotator_id: int) -> None:
@@ -277,12 +295,37 @@ def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, d
 
     ``locked``: the caller has already locked the annotator's row in this transaction (app.deps.authenticate).
     The annotation comes back detached (in no session)."""
+    ann, created, _ = _submit(s, annotator, assignment_id, text, did_nothing, cant_tell, target, max_chars, now,
+                              locked, None)
+    return ann, created
+
+
+def submit_with_progress(s: Session, annotator: Annotator, assignment_id: int, text: str, *,
+                         did_nothing: bool = False, cant_tell: bool = False, target: int, max_chars: int,
+                         dataset_id: int | None = None, study: Study | None = None, now: dt.datetime | None = None,
+                         locked: bool = False) -> tuple[Annotation, bool, Progress]:
+    """submit(), and the caller's progress() after it, with one statement fewer: the assignment's statement also
+    reads the progress counts as they were before the label, and the label's own change to them is added."""
+    return _submit(s, annotator, assignment_id, text, did_nothing, cant_tell, target, max_chars, now, locked,
+                   (dataset_id, study))
+
+
+def _submit(s: Session, annotator: Annotator, assignment_id: int, text: str, did_nothing: bool, cant_tell: bool,
+            target: int, max_chars: int, now: dt.datetime | None, locked: bool,
+            scope: tuple[int | None, Study | None] | None) -> tuple[Annotation, bool, Progress | None]:
+    """submit's body; ``scope`` (dataset id, study): also the progress in that scope after the label."""
     text = validate_label(text, did_nothing, cant_tell, max_chars)
     me = annotator.id
     conn = s.connection()
     if not locked:
         _lock_annotator(s, me)
-    row = conn.execute(_SUBMIT_ROW, {"aid": assignment_id, "me": me}).first()
+    if scope is None:
+        row = conn.execute(_SUBMIT_ROW, {"aid": assignment_id, "me": me}).first()
+    else:
+        dataset_id, study = scope
+        pparams = {"me": me, "target": target, "ds": dataset_id, "study": study.id if study else None}
+        row = conn.execute(_submit_row_with_progress(dataset_id is not None, study is not None),
+                           {"aid": assignment_id, **pparams}).first()
     if row is None:  # someone else's looks like a missing one: ids reveal nothing
         raise NotFound(f"no assignment {assignment_id} for you")
     ep = row.episode_id
@@ -291,9 +334,10 @@ def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, d
     now = now or utcnow()
     if row.ann_id is not None:
         if (row.text, row.did_nothing, row.cant_tell) == (text, did_nothing, cant_tell):
-            return Annotation(id=row.ann_id, episode_id=ep, annotator_id=me, text=row.text,
+            same = Annotation(id=row.ann_id, episode_id=ep, annotator_id=me, text=row.text,
                               did_nothing=row.did_nothing, cant_tell=row.cant_tell, source=row.source,
-                              created_at=row.created_at), False
+                              created_at=row.created_at)
+            return same, False, _progress_after(s, conn, me, row, target, scope, labelled=False)
         raise Conflict(f"episode {ep} was already labelled by you; a label cannot be changed")
     if row.state != "leased":
         raise Conflict(f"assignment {assignment_id} is {row.state}; take the next episode")
@@ -315,9 +359,26 @@ def submit(s: Session, annotator: Annotator, assignment_id: int, text: str, *, d
         ann_id = conn.execute(_INSERT_ANNOTATION, params).scalar_one()
         conn.execute(_SUBMITTED, params)
         conn.execute(_ONE_MORE_LABEL, params)
-    return Annotation(id=ann_id, episode_id=ep, annotator_id=me, assignment_id=assignment_id, text=text,
-                      did_nothing=did_nothing, cant_tell=cant_tell, source="human", time_spent_ms=ms,
-                      created_at=now), True
+    ann = Annotation(id=ann_id, episode_id=ep, annotator_id=me, assignment_id=assignment_id, text=text,
+                     did_nothing=did_nothing, cant_tell=cant_tell, source="human", time_spent_ms=ms, created_at=now)
+    return ann, True, _progress_after(s, conn, me, row, target, scope, labelled=True)
+
+
+def _progress_after(s: Session, conn, me: int, row, target: int, scope, *, labelled: bool) -> Progress | None:
+    """The progress in ``scope`` from the counts _submit_row_with_progress read before this submit's writes, plus
+    the new label when ``labelled``: one more label done (in the study: when its lease was the study's), and one
+    more of mine on an episode that needs labels when the episode still needs them with it (open, under the
+    target, in the dataset)."""
+    if scope is None:
+        return None
+    dataset_id, study = scope
+    done, mine = row.progress_0, row.progress_1
+    if labelled:
+        done += study is None or row.study_id == study.id
+        mine += bool(row.open_for_labelling and row.human_labels + 1 < target
+                     and dataset_id in (None, row.dataset_id))
+    params = {"me": me, "target": target, "ds": dataset_id}
+    return _progress(s, conn, _statements(dataset_id is not None), params, done, mine, study)
 
 
 @dataclass

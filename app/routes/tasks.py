@@ -97,10 +97,13 @@ def _submit_in_transaction(s, assignment_id: int, body: SubmitIn, token: str, se
     done = None if caller.study is None else gold.submit_gold(
         s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing, cant_tell=body.cant_tell,
         max_chars=settings.max_instruction_chars)
-    ann, created = done if done is not None else queue.submit(
-        s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing, cant_tell=body.cant_tell,
-        target=target, max_chars=settings.max_instruction_chars, locked=True)
     study = caller.study
-    prog = queue.progress(s, caller.user, target=target,
-                          dataset_id=study.dataset_id if study is not None else None, study=study)
+    dataset_id = study.dataset_id if study is not None else None
+    if done is not None:
+        ann, created = done
+        prog = queue.progress(s, caller.user, target=target, dataset_id=dataset_id, study=study)
+    else:  # the progress comes with the submit's own statements (app.queue)
+        ann, created, prog = queue.submit_with_progress(
+            s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing, cant_tell=body.cant_tell,
+            target=target, max_chars=settings.max_instruction_chars, dataset_id=dataset_id, study=study, locked=True)
     return SubmitOut(annotation=annotation_out(ann, duplicate=not created), progress=progress_out(prog)), created

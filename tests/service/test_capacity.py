@@ -74,9 +74,9 @@ def test_one_label_costs_a_bounded_number_of_statements(client, store, seeded):
         r = client.post(f"/api/assignments/{task['assignment_id']}/submit", headers=h, json={"instruction": "open it"})
         sub = log.take()
         assert r.status_code == 201, r.text
-        # sign-in+lock, assignment+episode lock+own label, the writes (PostgreSQL: one WITH statement), progress
+        # sign-in+lock, assignment+episode lock+own label+progress, the writes (PostgreSQL: one WITH statement)
         writes = ["WITH"] if store.engine.dialect.name == "postgresql" else ["INSERT", "UPDATE", "UPDATE"]
-        assert sub == ["SELECT", "SELECT", *writes, "SELECT", "COMMIT"], sub
+        assert sub == ["SELECT", "SELECT", *writes, "COMMIT"], sub
         r = client.post("/api/tasks/next", headers=h)
         fresh = log.take()
         assert r.status_code == 200 and not r.json()["task"]["resumed"]

@@ -1,0 +1,160 @@
+"""What the queue keeps or derives to save statements, checked against what it stands for, on both stores.
+
+episodes.open_leases / open_leases_end (migration 0006, kept by triggers) against the assignment rows they count,
+after every kind of write; the candidate search that reads them, when they are right and when they are wrong;
+and submit_with_progress's progress against progress() read afresh (issue 12, capacity).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+
+from sqlalchemy import delete, func, select, text, update
+
+from app import queue
+from app.models import Annotation, Annotator, Assignment, Dataset, Episode
+from app.users import add_study, add_user
+
+T0 = dt.datetime(2030, 1, 1, tzinfo=dt.timezone.utc)
+
+
+def _user(store, name):
+    with store.read() as s:
+        return s.scalar(select(Annotator).where(Annotator.name == name))
+
+
+def _counts_right(store) -> list[tuple]:
+    """(episode, kept count, kept end, true count, true end) for every episode whose kept counts are wrong."""
+    with store.read() as s:
+        truth = {e: (n, end) for e, n, end in s.execute(
+            select(Assignment.episode_id, func.count(), func.min(Assignment.lease_expires_at))
+            .where(Assignment.state == "leased").group_by(Assignment.episode_id))}
+        kept = s.execute(select(Episode.id, Episode.open_leases, Episode.open_leases_end)).all()
+    return [(e, n, end, *truth.get(e, (0, None))) for e, n, end in kept if (n, end) != truth.get(e, (0, None))]
+
+
+def test_open_lease_counts_follow_every_writer(seeded):
+    store = seeded.store
+    a, b, c = (_user(store, f"annotator{i}") for i in range(3))
+    assert _counts_right(store) == []
+    with store.writing() as s:  # a lease (INSERT)
+        ta = queue.next_task(s, a, target=2, lease_seconds=60, now=T0)
+    with store.writing() as s:  # a second lease on the same episode (it has room for two)
+        tb = queue.next_task(s, b, target=2, lease_seconds=30, now=T0 + dt.timedelta(seconds=1))
+    assert tb.episode.id == ta.episode.id
+    with store.read() as s:
+        ep = s.get(Episode, ta.episode.id)
+        assert ep.open_leases == 2 and ep.open_leases_end == T0 + dt.timedelta(seconds=31)
+    assert _counts_right(store) == []
+    with store.writing() as s:  # a submit ends b's lease (UPDATE of state)
+        queue.submit(s, b, tb.assignment.id, "open the drawer", target=2, max_chars=100,
+                     now=T0 + dt.timedelta(seconds=2))
+    with store.read() as s:
+        ep = s.get(Episode, ta.episode.id)
+        assert ep.open_leases == 1 and ep.open_leases_end == T0 + dt.timedelta(seconds=60)
+    later = T0 + dt.timedelta(seconds=120)  # a's lease expired; its row stays "leased" and is counted
+    with store.writing() as s:
+        tc = queue.next_task(s, c, target=2, lease_seconds=60, now=later)
+    assert tc.episode.id == ta.episode.id  # the expired lease does not hold the slot
+    assert _counts_right(store) == []
+    with store.writing() as s:  # a takes its old row again (INSERT ... ON CONFLICT DO UPDATE)
+        ta2 = queue.next_task(s, a, target=3, lease_seconds=60, now=later)
+    assert _counts_right(store) == []
+    with store.writing() as s:  # the ORM, as gold leases write them; then a raw UPDATE and a DELETE
+        s.add(Assignment(episode_id=ta2.episode.id, annotator_id=seeded.admin_id, state="leased",
+                         leased_at=later, lease_expires_at=later - dt.timedelta(seconds=5)))
+    assert _counts_right(store) == []
+    with store.writing() as s:  # moved to another episode: both are counted again
+        elsewhere = s.scalar(select(func.min(Episode.id)).where(Episode.id != ta.episode.id))
+        s.execute(update(Assignment).where(Assignment.annotator_id == seeded.admin_id)
+                  .values(episode_id=elsewhere, lease_expires_at=later + dt.timedelta(seconds=9)))
+    assert _counts_right(store) == []
+    with store.writing() as s:
+        s.execute(delete(Assignment).where(Assignment.annotator_id == c.id))
+    assert _counts_right(store) == []
+    with store.writing() as s:  # deleting an episode deletes its assignments with it
+        s.execute(delete(Episode).where(Episode.id == ta.episode.id))
+    assert _counts_right(store) == []
+
+
+def test_candidate_search_reads_the_counts_and_a_wrong_count_never_overfills(seeded):
+    store = seeded.store
+    users = [_user(store, f"annotator{i}") for i in range(3)]
+    with store.writing() as s:
+        extra = [add_user(s, f"extra{i}")[0] for i in range(6)]
+    with store.writing() as s:  # target 1: each lease fills its episode while it lives
+        first = [queue.next_task(s, u, target=1, lease_seconds=60, now=T0) for u in users]
+    assert len({t.episode.id for t in first}) == 3
+    # Counts that say "no lease" on the leased episodes: the search offers them, the lease refuses, the search
+    # goes on; nobody gets a full episode.
+    with store.writing() as s:
+        s.execute(text("UPDATE episodes SET open_leases = 0, open_leases_end = NULL"))
+    with store.writing() as s:
+        got = [queue.next_task(s, u, target=1, lease_seconds=60, now=T0 + dt.timedelta(seconds=1)) for u in extra]
+    taken = [t.episode.id for t in first] + [t.episode.id for t in got if t is not None]
+    assert len(taken) == len(set(taken)) == 8  # every episode once, 8 episodes
+    with store.read() as s:
+        live = s.execute(select(Assignment.episode_id, func.count()).where(Assignment.state == "leased")
+                         .group_by(Assignment.episode_id)).all()
+    assert all(n == 1 for _, n in live)
+    # Right counts again (the triggers recount on the next write of an episode's rows): once the first leases
+    # expire their episodes come back, through the row-by-row count the search falls back to.
+    with store.writing() as s:
+        s.execute(text("UPDATE assignments SET lease_expires_at = lease_expires_at"))
+    assert _counts_right(store) == []
+    with store.writing() as s:
+        late = queue.next_task(s, users[0], target=2, lease_seconds=60, now=T0 + dt.timedelta(seconds=61))
+    assert late is not None and late.episode.id in {t.episode.id for t in first}
+
+
+def _progress_both_ways(store, user, assignment_id, text, *, target, dataset_id=None, study=None, now=None):
+    with store.writing() as s:
+        ann, created, prog = queue.submit_with_progress(s, user, assignment_id, text, target=target, max_chars=100,
+                                                        dataset_id=dataset_id, study=study, now=now)
+        fresh = queue.progress(s, user, target=target, dataset_id=dataset_id, study=study)
+    return created, prog, fresh
+
+
+def test_submit_with_progress_equals_progress_read_afresh(seeded):
+    store = seeded.store
+    a, b = _user(store, "annotator0"), _user(store, "annotator1")
+    seen = []
+    for target in (2, 1):  # target 1: the label completes its episode
+        for who in (a, b):
+            with store.writing() as s:
+                t = queue.next_task(s, who, target=target, lease_seconds=60)
+            created, prog, fresh = _progress_both_ways(store, who, t.assignment.id, f"label {target}", target=target)
+            assert created and prog == fresh, (target, who.name, prog, fresh)
+            # a repeated submit stores nothing and shows the same progress
+            created, prog2, fresh2 = _progress_both_ways(store, who, t.assignment.id, f"label {target}",
+                                                         target=target)
+            assert not created and prog2 == fresh2 == fresh
+            seen.append(prog)
+    assert {p.available for p in seen} != {seen[0].available}  # the cases differ
+    # In a dataset, and in a study whose lease was made in that study.
+    with store.writing() as s:
+        other = Dataset(name="other", description="")
+        s.add(other)
+        s.flush()
+        s.execute(update(Episode).where(Episode.id.in_(select(Episode.id).order_by(Episode.id).limit(2)))
+                  .values(dataset_id=other.id))
+        study, _ = add_study(s, "s1", "prolific", dataset_id=seeded.dataset_id, episodes_per_worker=3)
+        s.expunge(study)
+    with store.writing() as s:
+        t = queue.next_task(s, a, target=2, lease_seconds=60, dataset_id=seeded.dataset_id, study=study)
+    created, prog, fresh = _progress_both_ways(store, a, t.assignment.id, "in the study", target=2,
+                                               dataset_id=seeded.dataset_id, study=study)
+    assert created and prog == fresh and prog.done == 1 and prog.goal == 3
+    with store.writing() as s:  # a lease made outside the study, submitted in the study's scope
+        t = queue.next_task(s, b, target=2, lease_seconds=60, dataset_id=seeded.dataset_id)
+    created, prog, fresh = _progress_both_ways(store, b, t.assignment.id, "outside", target=2,
+                                               dataset_id=seeded.dataset_id, study=study)
+    assert created and prog == fresh and prog.done == 0
+    with store.writing() as s:  # a closed dataset: its episodes need nothing
+        s.execute(update(Dataset).where(Dataset.id == seeded.dataset_id).values(open_for_labelling=False))
+        t = queue.next_task(s, b, target=3, lease_seconds=60)
+    assert t is not None and t.episode.dataset_id == other.id
+    created, prog, fresh = _progress_both_ways(store, b, t.assignment.id, "other dataset", target=3)
+    assert created and prog == fresh
+    with store.read() as s:
+        assert s.scalar(select(func.count(Annotation.id))) == 7
