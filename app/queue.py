@@ -11,7 +11,10 @@ episode, so two transactions cannot deadlock. On SQLite the write transaction is
 
 Slots: an episode's taken slots are its submitted human labels plus live (unexpired) leases of other
 annotators. Expired leases simply stop counting, so their episodes go back to the pool without a
-sweeper; a late submit on an expired lease is still accepted if the episode has room.
+sweeper; a late submit on an expired lease is still accepted if the episode has room. To find an episode with
+room quickly the candidate search reads counts that the database keeps on each episode row (its leased rows and
+their earliest expiry: Episode.open_leases, kept by triggers); the lease itself counts the live leases again,
+under the episode's lock, so a count that is off can only cost a retry, never an episode over its target.
 Procedural labels (simulation) do not take slots: they are not the crowd's work. An admin's exclusion
 gives the label's slot back unless the admin keeps it (``review``): ``episodes.human_labels`` counts the
 human labels that hold a slot.
@@ -26,6 +29,7 @@ from __future__ import annotations
 import datetime as dt
 import functools
 import itertools
+from collections import namedtuple
 import threading
 import time
 import unicodedata
@@ -164,8 +168,20 @@ def _statements(by_dataset: bool) -> dict:
                  for name, stmt in (("progress_live", progress), ("progress_in_study_live", progress_in_study))}
     from .label_order import prioritised  # the optional "informative" order (app.label_order)
 
-    return {"live": live, "candidate": candidate, "candidate_informative": prioritised(candidate),
-            "progress": progress, "progress_in_study": progress_in_study, "need": need, **with_live}
+    candidates = {"candidate": candidate, "candidate_informative": prioritised(candidate)}
+    # next's first two reads and its candidate search in one round trip (progress_live_candidate): the search
+    # runs, and locks an episode, only when there is no live lease (correlate(None): that test reads its own
+    # tables, not the search's episode).
+    no_live = ~(live.with_only_columns(_As.id).correlate(None).exists())
+    with_candidate = {}
+    for name, stmt in (("progress_live", progress), ("progress_in_study_live", progress_in_study)):
+        for order, cand in candidates.items():
+            cand_sq = cand.where(no_live).subquery("cand")
+            with_candidate[(name, order)] = (
+                select(*stmt.selected_columns, *live_sq.c, *(c.label(f"cand_{c.name}") for c in cand_sq.c))
+                .select_from(one.outerjoin(live_sq, true()).outerjoin(cand_sq, true())))
+    return {"live": live, **candidates, "progress": progress, "progress_in_study": progress_in_study, "need": need,
+            **with_live, "with_candidate": with_candidate}
 
 
 _EXPIRES = bindparam("expires", type_=UTCDateTime())
@@ -236,13 +252,13 @@ def _lock_episode(s: Session, episode_id: int) -> Episode | None:
 def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: float,
               dataset_id: int | None = None, study: Study | None = None,
               external_assignment_id: str | None = None, now: dt.datetime | None = None,
-              locked: bool = False, order: str = "default", live=_UNREAD) -> Task | None:
+              locked: bool = False, order: str = "default", live=_UNREAD, candidate=_UNREAD) -> Task | None:
     """The annotator's live lease if any, else a new lease on an episode that still needs labels; None if none.
 
     ``locked``: the caller has already locked the annotator's row in this transaction (app.deps.authenticate).
     ``order`` "informative": episodes with the highest app.label_order priority first. ``live``: the live lease
     (a row, or None) as progress_and_live read it in this transaction after the lock, when nothing was leased
-    since."""
+    since; ``candidate``: the first candidate progress_and_live searched with it (in this ``order``)."""
     fixed = now
     me = annotator.id
     st = _statements(dataset_id is not None)
@@ -259,7 +275,10 @@ def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: f
     tried: list[int] = []
     while True:
         which = "candidate_informative" if order == "informative" else "candidate"
-        ep = conn.execute(st[which], {**params, "tried": tried}).first()
+        if candidate is not _UNREAD:  # the first search came with progress_and_live
+            ep, candidate = candidate, _UNREAD
+        else:
+            ep = conn.execute(st[which], {**params, "tried": tried}).first()
         if ep is None:
             return None
         now = fixed or utcnow()
@@ -561,15 +580,31 @@ def progress(s: Session, annotator: Annotator, *, target: int, dataset_id: int |
 
 
 def progress_and_live(s: Session, annotator: Annotator, *, target: int, dataset_id: int | None = None,
-                      study: Study | None = None) -> tuple[Progress, object]:
-    """progress(), and the annotator's live lease as next_task reads it first (its ``live`` argument), in one
-    statement. Call it after the annotator's lock (app.deps.authenticate): the lease read must follow the lock."""
+                      study: Study | None = None, order: str | None = None) -> tuple:
+    """(progress(), the annotator's live lease as next_task reads it first (its ``live`` argument)), in one
+    statement. Call it after the annotator's lock (app.deps.authenticate): the lease read must follow the lock.
+
+    ``order`` ("default" or "informative"): a third item, next_task's first candidate in that order (its
+    ``candidate`` argument: a row, or None when none fits), searched by the same statement when there is no
+    live lease and then locked (SKIP LOCKED) as next_task's own search would."""
     st = _statements(dataset_id is not None)
     params = {"me": annotator.id, "target": target, "ds": dataset_id, "study": study.id if study else None,
               "now": utcnow()}
     conn = s.connection()
-    row = conn.execute(st["progress_in_study_live" if study is not None else "progress_live"], params).one()
-    return _progress(s, conn, st, params, row[0], row[1], study), (row if row.lease_id is not None else None)
+    name = "progress_in_study_live" if study is not None else "progress_live"
+    if order is None:
+        row = conn.execute(st[name], params).one()
+    else:
+        which = "candidate_informative" if order == "informative" else "candidate"
+        row = conn.execute(st["with_candidate"][(name, which)], {**params, "tried": []}).one()
+    out = (_progress(s, conn, st, params, row[0], row[1], study), row if row.lease_id is not None else None)
+    if order is None:
+        return out
+    cand = None if row.cand_id is None else _Candidate(*(getattr(row, f"cand_{c.name}") for c in EPISODE_COLUMNS))
+    return (*out, cand)
+
+
+_Candidate = namedtuple("_Candidate", [c.name for c in EPISODE_COLUMNS])  # an episode row, as the search gives it
 
 
 def _progress(s: Session, conn, st: dict, params: dict, done: int, mine: int, study: Study | None) -> Progress:

@@ -51,8 +51,11 @@ def _lease(s, caller, opts, body: NextTaskIn, settings) -> NextTaskOut:
     target, lease, study = settings.annotations_per_episode, settings.lease_seconds, caller.study
     # A crowd session works on its study's dataset (all open ones when it names none), whatever it asks.
     dataset_id = study.dataset_id if study is not None else body.dataset_id
-    # Progress and the live lease in one statement: the queue need not read the lease again (see below).
-    prog, live = queue.progress_and_live(s, caller.user, target=target, dataset_id=dataset_id, study=study)
+    order = label_order.order_for(settings.queue_order, opts)
+    # Progress and the live lease in one statement, and without study options (no gold) the first candidate
+    # too: the queue need not read them again (see below).
+    prog, live, *first = queue.progress_and_live(s, caller.user, target=target, dataset_id=dataset_id, study=study,
+                                                 order=order if opts is None else None)
     if prog.goal is not None and prog.done >= prog.goal:
         return NextTaskOut(task=None, progress=progress_out(prog),
                            message="You have labelled all the episodes this study asks for.")
@@ -64,10 +67,10 @@ def _lease(s, caller, opts, body: NextTaskIn, settings) -> NextTaskOut:
     if task is None:
         # The live lease read above serves unless gold was asked: it read the clock again, and a lease that
         # expired in between must not be resumed, so the queue reads it again then.
-        reuse = {"live": live} if opts is None else {}
+        reuse = {"live": live, "candidate": first[0]} if opts is None else {}
         task = queue.next_task(s, caller.user, target=target, lease_seconds=lease, dataset_id=dataset_id,
                                study=study, external_assignment_id=body.external_assignment_id, locked=True,
-                               order=label_order.order_for(settings.queue_order, opts), **reuse)
+                               order=order, **reuse)
     if task is None:
         return NextTaskOut(task=None, progress=progress_out(prog),
                            message="No episodes need labels right now. Thank you!")

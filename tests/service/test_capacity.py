@@ -80,8 +80,8 @@ def test_one_label_costs_a_bounded_number_of_statements(client, store, seeded):
         r = client.post("/api/tasks/next", headers=h)
         fresh = log.take()
         assert r.status_code == 200 and not r.json()["task"]["resumed"]
-        # sign-in+lock, progress with the live lease (none), candidate, lease if it still has room
-        assert fresh == ["SELECT", "SELECT", "SELECT", "INSERT", "COMMIT"], fresh
+        # sign-in+lock, progress with the live lease (none) and the first candidate, lease if it still has room
+        assert fresh == ["SELECT", "SELECT", "INSERT", "COMMIT"], fresh
     finally:
         log.close()
 

@@ -158,3 +158,38 @@ def test_submit_with_progress_equals_progress_read_afresh(seeded):
     assert created and prog == fresh
     with store.read() as s:
         assert s.scalar(select(func.count(Annotation.id))) == 7
+
+
+def test_first_candidate_read_with_progress_is_the_search_of_next_task(seeded):
+    """progress_and_live(order=...) searches as next_task would, in either order and scope; with a live lease it
+    finds nothing and locks nothing (PostgreSQL: every episode row can be locked from elsewhere meanwhile)."""
+    store = seeded.store
+    a, b = _user(store, "annotator0"), _user(store, "annotator1")
+    with store.writing() as s:  # some history: a label and a lease by b
+        t = queue.next_task(s, b, target=2, lease_seconds=60)
+        queue.submit(s, b, t.assignment.id, "open", target=2, max_chars=100)
+        queue.next_task(s, b, target=2, lease_seconds=60)
+    st = queue._statements(True)
+    for order in ("default", "informative"):
+        for ds in (None, seeded.dataset_id):
+            with store.writing() as s:
+                prog, live, cand = queue.progress_and_live(s, a, target=2, dataset_id=ds, order=order)
+                which = "candidate_informative" if order == "informative" else "candidate"
+                own = s.connection().execute(queue._statements(ds is not None)[which],
+                                             {"me": a.id, "now": queue.utcnow(), "target": 2, "ds": ds,
+                                              "tried": []}).first()
+                assert live is None and cand is not None and tuple(cand) == tuple(own), (order, ds)
+                assert prog == queue.progress(s, a, target=2, dataset_id=ds)
+    with store.writing() as s:
+        task = queue.next_task(s, a, target=2, lease_seconds=60)
+    assert task is not None and not task.resumed
+    with store.writing() as s:
+        prog, live, cand = queue.progress_and_live(s, a, target=2, order="default")
+        assert live is not None and live.lease_id == task.assignment.id and cand is None
+        if store.engine.dialect.name == "postgresql":
+            with store.engine.connect() as other:  # nothing is locked by the search that did not run
+                n = len(other.execute(text("SELECT id FROM episodes FOR UPDATE NOWAIT")).all())
+                other.rollback()
+            assert n == 8
+    assert st["with_candidate"]  # the statements exist for both orders and both progress kinds
+    assert len(st["with_candidate"]) == 4
