@@ -414,6 +414,23 @@ def baseline_tree(ref: str, work: Path) -> Path:
     return out
 
 
+def prepare_with(source: Path, url: str, data_dir: Path, episodes: Path, datasets: int, annotators: int) -> list[str]:
+    """prepare() with the baseline's own code (its models and migrations, which may lack this tree's columns), in
+    a process of its own."""
+    import json
+
+    code = (f"import importlib.util, json, sys\n"
+            f"spec = importlib.util.spec_from_file_location('load_service', {str(Path(__file__).resolve())!r})\n"
+            f"m = importlib.util.module_from_spec(spec); spec.loader.exec_module(m)\n"
+            f"sys.path.insert(0, {str(source)!r})  # after the module's own path entry: the baseline's app wins\n"
+            f"print(json.dumps(m.prepare({url!r}, m.Path({str(data_dir)!r}), m.Path({str(episodes)!r}), {datasets}, "
+            f"{annotators}, m.source_head(m.Path({str(source)!r})))))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(source))
+    if out.returncode != 0:
+        raise RuntimeError(f"preparing the baseline's store failed: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def source_head(source: Path) -> str:
     """The schema revision the code in `source` needs (the baseline's server refuses any other)."""
     from alembic.config import Config
@@ -503,8 +520,10 @@ def setup_backend(name: str, url: str, args, episodes: Path, work: Path, annotat
     cache.mkdir(exist_ok=True)
     (data_dir / "cache").symlink_to(cache)
     t0 = time.perf_counter()
-    tokens = prepare(url, data_dir, episodes, args.datasets, annotators,
-                     "head" if source is None else source_head(source))
+    if source is None:
+        tokens = prepare(url, data_dir, episodes, args.datasets, annotators)
+    else:
+        tokens = prepare_with(source, url, data_dir, episodes, args.datasets, annotators)
     print(f"[{name}] prepared {args.datasets} datasets x {len(list(episodes.glob('*.mcap')))} episodes, "
           f"{len(tokens)} annotators in {time.perf_counter() - t0:.1f}s", flush=True)
     return data_dir, tokens
