@@ -29,10 +29,10 @@ from __future__ import annotations
 import datetime as dt
 import functools
 import itertools
-from collections import namedtuple
 import threading
 import time
 import unicodedata
+from collections import namedtuple
 from dataclasses import dataclass
 
 from sqlalchemy import (Integer, String, and_, bindparam, case, cast, event, exists, func, insert, literal, select,
@@ -169,7 +169,7 @@ def _statements(by_dataset: bool) -> dict:
     from .label_order import prioritised  # the optional "informative" order (app.label_order)
 
     candidates = {"candidate": candidate, "candidate_informative": prioritised(candidate)}
-    # next's first two reads and its candidate search in one round trip (progress_live_candidate): the search
+    # next's first two reads and its candidate search in one round trip (progress_and_live(order=...)): the search
     # runs, and locks an episode, only when there is no live lease (correlate(None): that test reads its own
     # tables, not the search's episode).
     no_live = ~(live.with_only_columns(_As.id).correlate(None).exists())
