@@ -7,7 +7,10 @@ candidate search uses ``SKIP LOCKED`` so annotators never queue behind each othe
 annotator's own operations are serialised on their annotator row. Lock order is always annotator, then
 episode, so two transactions cannot deadlock. On SQLite the write transaction is ``BEGIN IMMEDIATE``
 (app.db), which serialises all of this; the same code runs on both. Unique constraints on
-(episode, annotator) in assignments and annotations back the invariant up.
+(episode, annotator) in assignments and annotations back the invariant up. One exception to "the same code": on
+PostgreSQL the submit route of a caller without a study calls lorel_submit (migration 0007), which takes the same
+locks in the same order and applies submit's rules in one statement (submit_in_one_call); a change to those rules
+is made in both.
 
 Slots: an episode's taken slots are its submitted human labels plus live (unexpired) leases of other
 annotators. Expired leases simply stop counting, so their episodes go back to the pool without a
@@ -37,6 +40,7 @@ from dataclasses import dataclass
 
 from sqlalchemy import (Integer, String, and_, bindparam, case, cast, event, exists, func, insert, literal, select,
                         true, update)
+from sqlalchemy import text as sql_text
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
@@ -383,6 +387,52 @@ def _submit(s: Session, annotator: Annotator, assignment_id: int, text: str, did
     return ann, True, _progress_after(s, conn, me, row, target, scope, labelled=True)
 
 
+# PostgreSQL: submit in one statement (migration 0007's lorel_submit), its own transaction. Statuses other than
+# the three below become the QueueErrors app.queue.submit raises, with its messages.
+_SUBMIT_CALL = sql_text("SELECT * FROM lorel_submit(:h, :aid, :text, :norm, :did_nothing, :cant_tell, :target, :now)")
+SIGN_IN_FAILED, NEEDS_TRANSACTION = "unauthorized", "study"
+
+
+def submit_in_one_call(conn, token_hash: str, assignment_id: int, text: str, *, did_nothing: bool = False,
+                       cant_tell: bool = False, target: int, max_chars: int, now: dt.datetime | None = None):
+    """submit_with_progress for a caller without a study, on PostgreSQL, in one statement on an autocommit
+    connection: sign-in with the annotator's lock, the assignment with its episode's lock, the checks and the
+    writes, in that order inside the function (app.queue.submit's rules; the clock read after both locks).
+
+    Returns (Annotation, created, Progress); or SIGN_IN_FAILED (the token does not sign in: nothing was done),
+    or NEEDS_TRANSACTION (a crowd session: run submit_with_progress in a transaction instead); raises the same
+    QueueErrors as submit. The label is committed when this returns."""
+    text_ = validate_label(text, did_nothing, cant_tell, max_chars)
+    started = time.monotonic()
+    row = conn.execute(_SUBMIT_CALL, {"h": token_hash, "aid": assignment_id, "text": text_,
+                                      "norm": normalise_text(text_), "did_nothing": did_nothing,
+                                      "cant_tell": cant_tell, "target": target, "now": now}).one()
+    status, ep = row.status, row.episode_id
+    if status in (SIGN_IN_FAILED, NEEDS_TRANSACTION):
+        return status
+    if status == "not_found":
+        raise NotFound(f"no assignment {assignment_id} for you")
+    if status == "changed":
+        raise Conflict(f"episode {ep} was already labelled by you; a label cannot be changed")
+    if status == "not_leased":
+        raise Conflict(f"assignment {assignment_id} is {row.state}; take the next episode")
+    if status == "expired_taken":
+        raise Conflict(f"your lease on episode {ep} expired and others took its place; please take the next episode")
+    if status == "full":
+        raise Conflict(f"episode {ep} already has its {target} labels")
+    if status not in ("stored", "duplicate"):
+        raise RuntimeError(f"lorel_submit answered an unknown status {status!r}")
+    created = status == "stored"
+    if row.closed:  # committed: the kept counts of episodes needing labels move by one (NeedCount)
+        NEED.committed(_store_key(conn), started, {(target, row.ep_dataset_id): -1})
+    ann = Annotation(id=row.ann_id, episode_id=ep, annotator_id=row.annotator_id, text=row.ann_text,
+                     did_nothing=row.ann_did_nothing, cant_tell=row.ann_cant_tell, source=row.ann_source,
+                     created_at=row.ann_created_at, time_spent_ms=row.time_spent_ms,
+                     assignment_id=assignment_id if created else None)
+    params = {"me": row.annotator_id, "target": target, "ds": None}
+    return ann, created, _progress({}, conn, _statements(False), params, row.done, row.mine, None)
+
+
 def _progress_after(s: Session, conn, me: int, row, target: int, scope, *, labelled: bool) -> Progress | None:
     """The progress in ``scope`` from the counts _submit_row_with_progress read before this submit's writes, plus
     the new label when ``labelled``: one more label done (in the study: when its lease was the study's), and one
@@ -397,7 +447,7 @@ def _progress_after(s: Session, conn, me: int, row, target: int, scope, *, label
         mine += bool(row.open_for_labelling and row.human_labels + 1 < target
                      and dataset_id in (None, row.dataset_id))
     params = {"me": me, "target": target, "ds": dataset_id}
-    return _progress(s, conn, _statements(dataset_id is not None), params, done, mine, study)
+    return _progress(s.info, conn, _statements(dataset_id is not None), params, done, mine, study)
 
 
 @dataclass
@@ -576,7 +626,7 @@ def progress(s: Session, annotator: Annotator, *, target: int, dataset_id: int |
     params = {"me": annotator.id, "target": target, "ds": dataset_id, "study": study.id if study else None}
     conn = s.connection()
     done, mine = conn.execute(st["progress_in_study" if study is not None else "progress"], params).one()
-    return _progress(s, conn, st, params, done, mine, study)
+    return _progress(s.info, conn, st, params, done, mine, study)
 
 
 def progress_and_live(s: Session, annotator: Annotator, *, target: int, dataset_id: int | None = None,
@@ -597,7 +647,7 @@ def progress_and_live(s: Session, annotator: Annotator, *, target: int, dataset_
     else:
         which = "candidate_informative" if order == "informative" else "candidate"
         row = conn.execute(st["with_candidate"][(name, which)], {**params, "tried": []}).one()
-    out = (_progress(s, conn, st, params, row[0], row[1], study), row if row.lease_id is not None else None)
+    out = (_progress(s.info, conn, st, params, row[0], row[1], study), row if row.lease_id is not None else None)
     if order is None:
         return out
     cand = None if row.cand_id is None else _Candidate(*(getattr(row, f"cand_{c.name}") for c in EPISODE_COLUMNS))
@@ -607,9 +657,10 @@ def progress_and_live(s: Session, annotator: Annotator, *, target: int, dataset_
 _Candidate = namedtuple("_Candidate", [c.name for c in EPISODE_COLUMNS])  # an episode row, as the search gives it
 
 
-def _progress(s: Session, conn, st: dict, params: dict, done: int, mine: int, study: Study | None) -> Progress:
+def _progress(info: dict, conn, st: dict, params: dict, done: int, mine: int, study: Study | None) -> Progress:
+    """``info``: the transaction's Session.info (what it changed so far: NeedCount), {} after a commit."""
     target, dataset_id = params["target"], params["ds"]
-    need = NEED.get(conn, st["need"], params, (_store_key(conn), target, dataset_id), mine=s.info)
+    need = NEED.get(conn, st["need"], params, (_store_key(conn), target, dataset_id), mine=info)
     goal = study.episodes_per_worker if study is not None else None
     code = study.completion_code if study is not None and done >= goal else None
     return Progress(done=done, goal=goal, available=max(0, need - mine), completion_code=code)

@@ -8,7 +8,8 @@ import anyio.to_thread
 from fastapi import APIRouter, Body, Path, Response
 
 from .. import gold, label_order, queue
-from ..deps import SettingsDep, StoreDep, TokenDep, authenticate
+from ..deps import SettingsDep, StoreDep, TokenDep, authenticate, unauthorized
+from ..users import hash_token, token_ok
 from ..schemas import Message, NextTaskIn, NextTaskOut, SubmitIn, SubmitOut, TaskOut
 from .common import annotation_out, episode_out, progress_out
 
@@ -87,10 +88,32 @@ def _lease(s, caller, opts, body: NextTaskIn, settings) -> NextTaskOut:
 async def submit(assignment_id: Annotated[int, Path(ge=1, le=2**31 - 1)], body: SubmitIn, token: TokenDep,
                  store: StoreDep, settings: SettingsDep, response: Response) -> SubmitOut:
     """Store the label of a leased episode. Repeating the same submit (retry, double click) stores nothing new."""
-    out, created = await store.run_write(_submit_in_transaction, assignment_id, body, token, settings)
+    done = None if store.is_sqlite else await store.run_read(_submit_in_one_call, assignment_id, body, token, settings)
+    out, created = done or await store.run_write(_submit_in_transaction, assignment_id, body, token, settings)
     if not created:
         response.status_code = 200
     return out
+
+
+def _submit_in_one_call(conn, assignment_id: int, body: SubmitIn, token: str, settings):
+    """PostgreSQL, a caller without a study: the whole submit in one statement (app.queue.submit_in_one_call),
+    or None to run the usual transaction (a crowd session; a label the checks refuse, so that a token that does
+    not sign in is still answered 401 first)."""
+    if not token_ok(token):
+        raise unauthorized()
+    try:
+        done = queue.submit_in_one_call(conn, hash_token(token), assignment_id, body.instruction,
+                                        did_nothing=body.did_nothing, cant_tell=body.cant_tell,
+                                        target=settings.annotations_per_episode,
+                                        max_chars=settings.max_instruction_chars)
+    except queue.Invalid:
+        return None
+    if done == queue.SIGN_IN_FAILED:
+        raise unauthorized()
+    if done == queue.NEEDS_TRANSACTION:
+        return None
+    ann, created, prog = done
+    return SubmitOut(annotation=annotation_out(ann, duplicate=not created), progress=progress_out(prog)), created
 
 
 def _submit_in_transaction(s, assignment_id: int, body: SubmitIn, token: str, settings) -> tuple[SubmitOut, bool]:

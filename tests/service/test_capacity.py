@@ -74,9 +74,10 @@ def test_one_label_costs_a_bounded_number_of_statements(client, store, seeded):
         r = client.post(f"/api/assignments/{task['assignment_id']}/submit", headers=h, json={"instruction": "open it"})
         sub = log.take()
         assert r.status_code == 201, r.text
-        # sign-in+lock, assignment+episode lock+own label+progress, the writes (PostgreSQL: one WITH statement)
-        writes = ["WITH"] if store.engine.dialect.name == "postgresql" else ["INSERT", "UPDATE", "UPDATE"]
-        assert sub == ["SELECT", "SELECT", *writes, "COMMIT"], sub
+        if store.engine.dialect.name == "postgresql":  # all of it in one call, its own transaction (migration 0007)
+            assert sub == ["SELECT"], sub
+        else:  # sign-in+lock, assignment+episode lock+own label+progress, the writes
+            assert sub == ["SELECT", "SELECT", "INSERT", "UPDATE", "UPDATE", "COMMIT"], sub
         r = client.post("/api/tasks/next", headers=h)
         fresh = log.take()
         assert r.status_code == 200 and not r.json()["task"]["resumed"]
@@ -505,3 +506,45 @@ def test_hot_routes_wait_their_turn_then_503(pg_url, tmp_path, small_episode_dir
         asyncio.run(go())
     finally:
         store.dispose()
+
+
+def test_submit_refusals_and_late_labels_over_the_route(client, store, seeded):
+    """submit's answers through the route on both stores (PostgreSQL: the one-call function of migration 0007,
+    SQLite: app.queue.submit): a late label still welcome, a late label whose slot was taken, a full episode,
+    an assignment that is no longer leased, an expired token; and each refusal stores nothing."""
+    from app.models import Annotation, Assignment, Episode, Token
+
+    h = [bearer(t) for t in seeded.annotator_tokens]
+    t0 = client.post("/api/tasks/next", headers=h[0]).json()["task"]
+    ep, aid0 = t0["episode"]["id"], t0["assignment_id"]
+    past = dt.datetime.now(dt.timezone.utc) - dt.timedelta(seconds=5)
+    with store.writing() as s:  # annotator 0's lease ran out; nobody took the slot
+        s.get(Assignment, aid0).lease_expires_at = past
+    r = client.post(f"/api/assignments/{aid0}/submit", headers=h[0], json={"instruction": "late but welcome"})
+    assert r.status_code == 201 and r.json()["progress"]["done"] == 1, r.text
+    assert r.json()["annotation"]["duplicate"] is False
+    t1 = client.post("/api/tasks/next", headers=h[1]).json()["task"]
+    assert t1["episode"]["id"] == ep  # the episode with one label comes first
+    with store.writing() as s:  # 1's lease runs out and 2 takes the last slot
+        s.get(Assignment, t1["assignment_id"]).lease_expires_at = past
+    t2 = client.post("/api/tasks/next", headers=h[2]).json()["task"]
+    assert t2["episode"]["id"] == ep
+    r = client.post(f"/api/assignments/{t1['assignment_id']}/submit", headers=h[1], json={"instruction": "too late"})
+    assert r.status_code == 409 and "others took its place" in r.json()["detail"], r.text
+    with store.writing() as s:  # the episode filled up another way (an admin's change): 2's live lease is refused
+        s.get(Episode, ep).human_labels = 2
+    r = client.post(f"/api/assignments/{t2['assignment_id']}/submit", headers=h[2], json={"instruction": "full"})
+    assert r.status_code == 409 and "already has its 2 labels" in r.json()["detail"], r.text
+    with store.writing() as s:
+        s.get(Episode, ep).human_labels = 1
+        s.get(Assignment, t2["assignment_id"]).state = "submitted"  # its label deleted by hand: never again
+    r = client.post(f"/api/assignments/{t2['assignment_id']}/submit", headers=h[2], json={"instruction": "again"})
+    assert r.status_code == 409 and "is submitted" in r.json()["detail"], r.text
+    with store.writing() as s:
+        for t in s.scalars(select(Token).where(Token.annotator_id == seeded.annotator_ids[1])):
+            t.expires_at = past
+    r = client.post(f"/api/assignments/{t1['assignment_id']}/submit", headers=h[1], json={"instruction": "x"})
+    assert r.status_code == 401, r.text
+    with store.reading() as s:
+        assert s.scalars(select(Annotation.text)).all() == ["late but welcome"]
+        assert s.get(Episode, ep).human_labels == 1

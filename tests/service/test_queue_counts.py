@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime as dt
 
+import pytest
 from sqlalchemy import delete, func, select, text, update
 
 from app import queue
@@ -193,3 +194,38 @@ def test_first_candidate_read_with_progress_is_the_search_of_next_task(seeded):
             assert n == 8
     assert st["with_candidate"]  # the statements exist for both orders and both progress kinds
     assert len(st["with_candidate"]) == 4
+
+
+@pytest.mark.postgres
+def test_submit_in_one_call_keeps_the_need_counts(pg_url, tmp_path, small_episode_dir):
+    """PostgreSQL's one-call submit moves the process's kept counts of episodes that need labels as a submit in a
+    transaction does, for the count over all datasets and for the episode's own dataset."""
+    from app.db import Store
+
+    from .conftest import make_settings, seed
+
+    store = Store(make_settings(pg_url, tmp_path))
+    try:
+        seeded = seed(store, small_episode_dir)
+        a = _user(store, "annotator0")
+        with store.writing() as s:  # keep both counts in this process
+            for ds in (None, seeded.dataset_id):
+                queue.progress(s, a, target=1, dataset_id=ds)
+        with store.writing() as s:
+            t = queue.next_task(s, a, target=1, lease_seconds=60)
+        with store.quick_read() as conn:
+            ann, created, prog = queue.submit_in_one_call(conn, _token_hash(seeded.annotator_tokens[0]),
+                                                          t.assignment.id, "open", target=1, max_chars=100)
+        assert created and ann.text == "open" and prog.done == 1 and prog.available == 7
+        with store.reading() as s:  # kept counts, adjusted by the commit, against a fresh count
+            kept = [queue.progress(s, a, target=1, dataset_id=ds).available for ds in (None, seeded.dataset_id)]
+            fresh = s.scalar(select(func.count(Episode.id)).where(Episode.human_labels < 1))
+        assert kept == [fresh, fresh] == [7, 7]
+    finally:
+        store.dispose()
+
+
+def _token_hash(token: str) -> str:
+    from app.users import hash_token
+
+    return hash_token(token)
