@@ -350,7 +350,7 @@ def _submit(s: Session, annotator: Annotator, assignment_id: int, text: str, did
         row = conn.execute(_submit_row_with_progress(dataset_id is not None, study is not None),
                            {"aid": assignment_id, **pparams}).first()
     if row is None:  # someone else's looks like a missing one: ids reveal nothing
-        raise NotFound(f"no assignment {assignment_id} for you")
+        raise _refusal("not_found", assignment_id)
     ep = row.episode_id
     # The clock is read once both locks are held: whoever held the episode before us has committed, so
     # "my lease is still live" and "others took my slot" cannot both be true.
@@ -361,16 +361,15 @@ def _submit(s: Session, annotator: Annotator, assignment_id: int, text: str, did
                               did_nothing=row.did_nothing, cant_tell=row.cant_tell, source=row.source,
                               created_at=row.created_at)
             return same, False, _progress_after(s, conn, me, row, target, scope, labelled=False)
-        raise Conflict(f"episode {ep} was already labelled by you; a label cannot be changed")
+        raise _refusal("changed", assignment_id, ep)
     if row.state != "leased":
-        raise Conflict(f"assignment {assignment_id} is {row.state}; take the next episode")
+        raise _refusal("not_leased", assignment_id, ep, row.state)
     if row.lease_expires_at <= now:
         others = conn.execute(_LIVE_OTHERS, {"ep": ep, "me": me, "now": now}).scalar_one()
         if row.human_labels + others >= target:
-            raise Conflict(f"your lease on episode {ep} expired and others took its place; "
-                           f"please take the next episode")
+            raise _refusal("expired_taken", assignment_id, ep)
     if row.human_labels >= target:
-        raise Conflict(f"episode {ep} already has its {target} labels")
+        raise _refusal("full", assignment_id, ep, target=target)
     if row.open_for_labelling and row.human_labels + 1 >= target:  # the episode stops needing labels
         _counts_change(s, target, row.dataset_id, -1)
     ms = max(0, int((now - row.leased_at).total_seconds() * 1000))
@@ -385,6 +384,24 @@ def _submit(s: Session, annotator: Annotator, assignment_id: int, text: str, did
     ann = Annotation(id=ann_id, episode_id=ep, annotator_id=me, assignment_id=assignment_id, text=text,
                      did_nothing=did_nothing, cant_tell=cant_tell, source="human", time_spent_ms=ms, created_at=now)
     return ann, True, _progress_after(s, conn, me, row, target, scope, labelled=True)
+
+
+# Why a submit is refused, as the two submit paths name it (lorel_submit answers these statuses), and the error the
+# annotator gets: one wording for both.
+_REFUSALS = {
+    "not_found": (NotFound, "no assignment {aid} for you"),
+    "changed": (Conflict, "episode {ep} was already labelled by you; a label cannot be changed"),
+    "not_leased": (Conflict, "assignment {aid} is {state}; take the next episode"),
+    "expired_taken": (Conflict, "your lease on episode {ep} expired and others took its place; please take the next "
+                                "episode"),
+    "full": (Conflict, "episode {ep} already has its {target} labels"),
+}
+
+
+def _refusal(why: str, aid: int, ep: int | None = None, state: str | None = None, *,
+             target: int | None = None) -> QueueError:
+    cls, message = _REFUSALS[why]
+    return cls(message.format(aid=aid, ep=ep, state=state, target=target))
 
 
 # PostgreSQL: submit in one statement (migration 0007's lorel_submit), its own transaction. Statuses other than
@@ -410,16 +427,8 @@ def submit_in_one_call(conn, token_hash: str, assignment_id: int, text: str, *, 
     status, ep = row.status, row.episode_id
     if status in (SIGN_IN_FAILED, NEEDS_TRANSACTION):
         return status
-    if status == "not_found":
-        raise NotFound(f"no assignment {assignment_id} for you")
-    if status == "changed":
-        raise Conflict(f"episode {ep} was already labelled by you; a label cannot be changed")
-    if status == "not_leased":
-        raise Conflict(f"assignment {assignment_id} is {row.state}; take the next episode")
-    if status == "expired_taken":
-        raise Conflict(f"your lease on episode {ep} expired and others took its place; please take the next episode")
-    if status == "full":
-        raise Conflict(f"episode {ep} already has its {target} labels")
+    if status in _REFUSALS:
+        raise _refusal(status, assignment_id, ep, row.state, target=target)
     if status not in ("stored", "duplicate"):
         raise RuntimeError(f"lorel_submit answered an unknown status {status!r}")
     created = status == "stored"
