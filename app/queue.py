@@ -404,8 +404,8 @@ def _refusal(why: str, aid: int, ep: int | None = None, state: str | None = None
     return cls(message.format(aid=aid, ep=ep, state=state, target=target))
 
 
-# PostgreSQL: submit in one statement (migration 0007's lorel_submit), its own transaction. Statuses other than
-# the three below become the QueueErrors app.queue.submit raises, with its messages.
+# PostgreSQL: submit in one statement (migration 0007's lorel_submit), its own transaction. It answers "stored",
+# "duplicate", one of _REFUSALS, or one of the two below, which the route handles (401; the usual transaction).
 _SUBMIT_CALL = sql_text("SELECT * FROM lorel_submit(:h, :aid, :text, :norm, :did_nothing, :cant_tell, :target, :now)")
 SIGN_IN_FAILED, NEEDS_TRANSACTION = "unauthorized", "study"
 
