@@ -7,10 +7,12 @@ candidate search uses ``SKIP LOCKED`` so annotators never queue behind each othe
 annotator's own operations are serialised on their annotator row. Lock order is always annotator, then
 episode, so two transactions cannot deadlock. On SQLite the write transaction is ``BEGIN IMMEDIATE``
 (app.db), which serialises all of this; the same code runs on both. Unique constraints on
-(episode, annotator) in assignments and annotations back the invariant up. One exception to "the same code": on
+(episode, annotator) in assignments and annotations back the invariant up. Two exceptions to "the same code": on
 PostgreSQL the submit route of a caller without a study calls lorel_submit (migration 0007), which takes the same
-locks in the same order and applies submit's rules in one statement (submit_in_one_call); a change to those rules
-is made in both.
+locks in the same order and applies submit's rules in one statement (submit_in_one_call), and its next route (in
+the default order) calls lorel_next (migration 0008), next_task's sign-in, progress, live lease, candidate search
+and lease in one statement (next_in_one_call); a change to those rules or to the candidate search is made in
+both.
 
 Slots: an episode's taken slots are its submitted human labels plus live (unexpired) leases of other
 annotators. Expired leases simply stop counting, so their episodes go back to the pool without a
@@ -440,6 +442,36 @@ def submit_in_one_call(conn, token_hash: str, assignment_id: int, text: str, *, 
                      assignment_id=assignment_id if created else None)
     params = {"me": row.annotator_id, "target": target, "ds": None}
     return ann, created, _progress({}, conn, _statements(False), params, row.done, row.mine, None)
+
+
+# PostgreSQL: next task in one statement (migration 0008's lorel_next), its own transaction. It answers "leased"
+# (a new or a resumed lease), "none" (nothing needs labels), or one of the two above, which the route handles.
+_NEXT_CALL = sql_text("SELECT * FROM lorel_next(:h, :target, :lease_seconds, :ds, :ext, :now)").columns(
+    lease_leased_at=UTCDateTime(), lease_expires_at=UTCDateTime())
+
+
+def next_in_one_call(conn, token_hash: str, *, target: int, lease_seconds: float, dataset_id: int | None = None,
+                     external_assignment_id: str | None = None, now: dt.datetime | None = None):
+    """next_task with progress_and_live for a caller without a study, in the default order, on PostgreSQL, in
+    one statement on an autocommit connection: sign-in with the annotator's lock, progress and the live lease,
+    then the candidate search (SKIP LOCKED) and the lease under the episode's lock, retried past an episode that
+    turned out full, in that order inside the function (the clock read after each lock).
+
+    Returns (Task or None, Progress) with the Progress as progress() read it before the lease; or SIGN_IN_FAILED
+    (nothing was done) or NEEDS_TRANSACTION (a crowd session: run next_task in a transaction instead). The lease
+    is committed when this returns."""
+    row = conn.execute(_NEXT_CALL, {"h": token_hash, "target": target, "lease_seconds": float(lease_seconds),
+                                    "ds": dataset_id, "ext": external_assignment_id, "now": now}).one()
+    if row.status in (SIGN_IN_FAILED, NEEDS_TRANSACTION):
+        return row.status
+    if row.status not in ("leased", "none"):
+        raise RuntimeError(f"lorel_next answered an unknown status {row.status!r}")
+    params = {"me": row.annotator_id, "target": target, "ds": dataset_id}
+    prog = _progress({}, conn, _statements(dataset_id is not None), params, row.done, row.mine, None)
+    if row.status == "none":
+        return None, prog
+    lease = Lease(row.lease_id, row.id, row.annotator_id, row.lease_leased_at, row.lease_expires_at)
+    return Task(lease, _Candidate(*(getattr(row, c.name) for c in EPISODE_COLUMNS)), resumed=row.resumed), prog
 
 
 def _progress_after(s: Session, conn, me: int, row, target: int, scope, *, labelled: bool) -> Progress | None:

@@ -23,6 +23,10 @@ async def next_task(token: TokenDep, store: StoreDep, settings: SettingsDep,
                     body: Annotated[NextTaskIn | None, Body()] = None) -> NextTaskOut:
     """Lease the next episode that still needs labels (or return the live lease this annotator holds)."""
     body = body or NextTaskIn()
+    if not store.is_sqlite and settings.queue_order == "default":
+        done = await store.run_read(_next_in_one_call, token, body, settings)
+        if done is not None:
+            return done
     checked = False  # a crowd worker's gold standing, checked outside the write transaction (app.gold)
     while True:
         done = await store.run_write(_next_in_transaction, token, body, settings, checked)
@@ -33,6 +37,22 @@ async def next_task(token: TokenDep, store: StoreDep, settings: SettingsDep,
         user, opts = done
         await anyio.to_thread.run_sync(gold.check_not_paused, store, user, opts)  # 403 for a paused worker
         checked = True
+
+
+def _next_in_one_call(conn, token: str, body: NextTaskIn, settings) -> NextTaskOut | None:
+    """PostgreSQL, a caller without a study, the default order: the whole of next in one statement
+    (app.queue.next_in_one_call), or None to run the usual transaction (a crowd session)."""
+    if not token_ok(token):
+        raise unauthorized()
+    done = queue.next_in_one_call(conn, hash_token(token), target=settings.annotations_per_episode,
+                                  lease_seconds=settings.lease_seconds, dataset_id=body.dataset_id,
+                                  external_assignment_id=body.external_assignment_id)
+    if done == queue.SIGN_IN_FAILED:
+        raise unauthorized()
+    if done == queue.NEEDS_TRANSACTION:
+        return None
+    task, prog = done
+    return _answer(task, prog, settings)
 
 
 def _next_in_transaction(s, token: str, body: NextTaskIn, settings, checked: bool):
@@ -72,6 +92,11 @@ def _lease(s, caller, opts, body: NextTaskIn, settings) -> NextTaskOut:
         task = queue.next_task(s, caller.user, target=target, lease_seconds=lease, dataset_id=dataset_id,
                                study=study, external_assignment_id=body.external_assignment_id, locked=True,
                                order=order, **reuse)
+    return _answer(task, prog, settings)
+
+
+def _answer(task, prog, settings) -> NextTaskOut:
+    """next's answer: the task (new or resumed) with the progress read before its lease, or none."""
     if task is None:
         return NextTaskOut(task=None, progress=progress_out(prog),
                            message="No episodes need labels right now. Thank you!")

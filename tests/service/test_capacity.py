@@ -65,8 +65,11 @@ def test_one_label_costs_a_bounded_number_of_statements(client, store, seeded):
         nxt = log.take()
         task = r.json()["task"]
         assert r.status_code == 200 and task["resumed"]
-        # the live lease of the warm-up call: sign-in+lock, then progress with the lease and its episode
-        assert nxt == ["SELECT", "SELECT", "COMMIT"], nxt
+        pg = store.engine.dialect.name == "postgresql"
+        if pg:  # all of it in one call, its own transaction (migration 0008)
+            assert nxt == ["SELECT"], nxt
+        else:  # the live lease of the warm-up call: sign-in+lock, then progress with the lease and its episode
+            assert nxt == ["SELECT", "SELECT", "COMMIT"], nxt
         r = client.get(task["episode"]["frames_url"], headers=h)
         frames = log.take()
         assert r.status_code == 200 and r.headers["content-type"] == "image/png"
@@ -74,15 +77,17 @@ def test_one_label_costs_a_bounded_number_of_statements(client, store, seeded):
         r = client.post(f"/api/assignments/{task['assignment_id']}/submit", headers=h, json={"instruction": "open it"})
         sub = log.take()
         assert r.status_code == 201, r.text
-        if store.engine.dialect.name == "postgresql":  # all of it in one call, its own transaction (migration 0007)
+        if pg:  # all of it in one call, its own transaction (migration 0007)
             assert sub == ["SELECT"], sub
         else:  # sign-in+lock, assignment+episode lock+own label+progress, the writes
             assert sub == ["SELECT", "SELECT", "INSERT", "UPDATE", "UPDATE", "COMMIT"], sub
         r = client.post("/api/tasks/next", headers=h)
         fresh = log.take()
         assert r.status_code == 200 and not r.json()["task"]["resumed"]
-        # sign-in+lock, progress with the live lease (none) and the first candidate, lease if it still has room
-        assert fresh == ["SELECT", "SELECT", "INSERT", "COMMIT"], fresh
+        if pg:
+            assert fresh == ["SELECT"], fresh
+        else:  # sign-in+lock, progress with the live lease (none) and the first candidate, lease if it has room
+            assert fresh == ["SELECT", "SELECT", "INSERT", "COMMIT"], fresh
     finally:
         log.close()
 

@@ -38,9 +38,9 @@ def test_cli_store_commands(capsys, tmp_path, small_episode_dir, db_url):
     rc, out, err = run(capsys, "ingest", str(small_episode_dir), *common)
     assert rc == 2 and "lorel db upgrade" in err
     rc, out, _ = run(capsys, "db", "upgrade", *common)
-    assert rc == 0 and "revision 0007" in out
+    assert rc == 0 and "revision 0008" in out
     rc, out, _ = run(capsys, "db", "current", *common)
-    assert "revision 0007" in out
+    assert "revision 0008" in out
 
     bad = tmp_path / "bad"
     shutil.copytree(small_episode_dir, bad)

@@ -229,3 +229,114 @@ def _token_hash(token: str) -> str:
     from app.users import hash_token
 
     return hash_token(token)
+
+
+def _next_both_ways(store, user, token: str, *, target: int, dataset_id=None):
+    """next_task (after progress(), as the route's transaction reads them), rolled back; then PostgreSQL's
+    next_in_one_call, committed. Both answers, as (episode row or None, resumed, lease id, progress)."""
+    from sqlalchemy.orm import Session
+
+    with store.engine.connect() as c, Session(bind=c) as s:
+        prog = queue.progress(s, user, target=target, dataset_id=dataset_id)
+        task = queue.next_task(s, user, target=target, lease_seconds=60, dataset_id=dataset_id)
+        s.rollback()
+    def fields(ep):
+        return tuple(getattr(ep, c.name) for c in queue.EPISODE_COLUMNS)
+
+    py = (None, None, None, prog) if task is None else (fields(task.episode), task.resumed, task.assignment.id, prog)
+    with store.quick_read() as conn:
+        got = queue.next_in_one_call(conn, _token_hash(token), target=target, lease_seconds=60, dataset_id=dataset_id)
+    task, prog = got
+    pg = (None, None, None, prog) if task is None else (fields(task.episode), task.resumed, task.assignment.id, prog)
+    return py, pg, task
+
+
+@pytest.mark.postgres
+def test_next_in_one_call_answers_as_next_task(pg_url, tmp_path, small_episode_dir):
+    """PostgreSQL's one-call next (migration 0008) against next_task run just before it on the same store and rolled
+    back: the same episode, the same resume, the same progress, step by step through new leases, resumes, dataset
+    scope, a label, full episodes, an expired lease of one's own taken again, and wrong kept counts (the retry)."""
+    from app.db import Store
+    from app.users import issue_token, revoke_tokens
+
+    from .conftest import make_settings, seed
+
+    store = Store(make_settings(pg_url, tmp_path))
+    try:
+        seeded = seed(store, small_episode_dir)
+        users = [_user(store, f"annotator{i}") for i in range(3)]
+        tokens = seeded.annotator_tokens
+        ds = seeded.dataset_id
+
+        def same(i, *, target=2, dataset_id=None):
+            py, pg, task = _next_both_ways(store, users[i], tokens[i], target=target, dataset_id=dataset_id)
+            assert py[:2] == pg[:2] and py[3] == pg[3], (i, py, pg)
+            if py[1]:  # a resumed lease is the same row
+                assert py[2] == pg[2]
+            return task
+
+        first = same(0)
+        assert first is not None and not first.resumed
+        assert first.assignment.lease_expires_at - first.assignment.leased_at == dt.timedelta(seconds=60)
+        again = same(0)
+        assert again.resumed and again.assignment.id == first.assignment.id
+        assert same(0, dataset_id=ds).resumed
+        assert same(0, dataset_id=ds + 1000) is None  # a scope with nothing in it: none, the lease elsewhere kept
+        b = same(1, dataset_id=ds)  # the same episode: it has room for two (the search within one dataset)
+        assert b.episode.id == first.episode.id and not b.resumed
+        assert same(2, target=1).episode.id != first.episode.id  # target 1: both leased episodes are full
+        with store.quick_read() as conn:
+            queue.submit_in_one_call(conn, _token_hash(tokens[0]), first.assignment.id, "open it", target=2,
+                                     max_chars=100)
+        after = same(0)
+        assert after.episode.id != first.episode.id and not after.resumed and after.episode.human_labels == 0
+        # an expired lease of one's own, its episode still first in the order: taken again on the same row
+        with store.writing() as s:
+            s.execute(update(Assignment).where(Assignment.id == after.assignment.id)
+                      .values(lease_expires_at=queue.utcnow() - dt.timedelta(seconds=1)))
+        retaken = same(0)
+        assert retaken.episode.id == after.episode.id and retaken.assignment.id == after.assignment.id
+        # kept counts saying "no lease" on every leased episode: the search offers full episodes, the lease
+        # refuses them and the search goes on (the function's retry), never over the target
+        with store.writing() as s:
+            extra = [add_user(s, f"extra{i}") for i in range(4)]
+        with store.writing() as s:
+            s.execute(text("UPDATE episodes SET open_leases = 0, open_leases_end = NULL"))
+        got = []
+        for u, tok in extra:
+            with store.quick_read() as conn:
+                task, _ = queue.next_in_one_call(conn, _token_hash(tok), target=1, lease_seconds=60)
+            got.append(task.episode.id)
+        with store.read() as s:
+            live = dict(s.execute(select(Assignment.episode_id, func.count())
+                                  .where(Assignment.state == "leased", Assignment.lease_expires_at > queue.utcnow())
+                                  .group_by(Assignment.episode_id)).all())
+            labels = dict(s.execute(select(Episode.id, Episode.human_labels)).all())
+        assert len(set(got)) == 4 and all(live.get(e, 0) + labels[e] == 1 for e in got), (got, live, labels)
+        # tokens: a crowd session's is left to the transaction; revoked, expired, inactive do not sign in
+        with store.writing() as s:
+            study, _ = add_study(s, "s", "prolific", dataset_id=None, episodes_per_worker=3)
+            crowd = issue_token(s, s.get(Annotator, users[1].id), study=study)
+            expired = issue_token(s, s.get(Annotator, users[2].id), lifetime=dt.timedelta(seconds=-1))
+        with store.quick_read() as conn:
+            assert queue.next_in_one_call(conn, _token_hash(crowd), target=2, lease_seconds=60) == \
+                queue.NEEDS_TRANSACTION
+            assert queue.next_in_one_call(conn, _token_hash(expired), target=2, lease_seconds=60) == \
+                queue.SIGN_IN_FAILED
+            assert queue.next_in_one_call(conn, _token_hash("lorel_nobody"), target=2, lease_seconds=60) == \
+                queue.SIGN_IN_FAILED
+        with store.writing() as s:
+            revoke_tokens(s, s.get(Annotator, users[1].id))
+            s.get(Annotator, users[2].id).active = False
+        with store.read() as s:
+            before = s.scalar(select(func.count(Assignment.id)))
+        with store.quick_read() as conn:
+            for i in (1, 2):
+                assert queue.next_in_one_call(conn, _token_hash(tokens[i]), target=2, lease_seconds=60) == \
+                    queue.SIGN_IN_FAILED
+        with store.read() as s:  # nothing leased by the refused calls
+            assert s.scalar(select(func.count(Assignment.id))) == before
+        # the function's leases went through the triggers: the episodes it leased are counted right again
+        assert not {e for e, *_ in _counts_right(store)} & set(got)
+    finally:
+        store.dispose()
