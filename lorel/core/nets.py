@@ -154,7 +154,10 @@ class _BiasApartTransposedConv(torch.autograd.Function):
 
     oneDNN's transposed-convolution backward spends most of its time on the bias gradient here: for the
     dynamics decoder's 32 -> 32 layer (bf16, channels-last, batch 192, 16 -> 32 pixels, one thread) 25 ms
-    with the bias against 6 ms for the input and weight gradients without it; the sum takes about 1 ms."""
+    with the bias against 6 ms for the input and weight gradients without it; the sum takes about 1 ms. It sums in
+    the gradient's dtype (bf16 under autocast, accumulated in fp32 by torch, the result rounded to bf16 as the
+    plain path's bias gradient is): asking for an fp32 sum first converted the whole channels-last gradient, 6.0
+    against 0.6 ms for that layer's (192, 32, 32, 32) gradient (one thread)."""
 
     @staticmethod
     def forward(ctx, x, weight, bias, stride, padding, output_padding, groups):
@@ -173,7 +176,7 @@ class _BiasApartTransposedConv(torch.autograd.Function):
         gx, gw, _ = torch.ops.aten.convolution_backward(
             g, x, w, None, stride, padding, [1, 1], True, output_padding, groups,
             [ctx.needs_input_grad[0], ctx.needs_input_grad[1], False])
-        gb = g.sum((0, 2, 3), dtype=torch.float32).to(ctx.dtypes[2]) if ctx.needs_input_grad[2] else None
+        gb = g.sum((0, 2, 3)).to(ctx.dtypes[2]) if ctx.needs_input_grad[2] else None
         gx = gx.to(ctx.dtypes[0]) if gx is not None else None
         gw = gw.to(ctx.dtypes[1]) if gw is not None else None
         return gx, gw, gb, None, None, None, None
