@@ -16,6 +16,7 @@ import hashlib
 import hmac
 import os
 import secrets
+import threading
 import time
 from contextlib import asynccontextmanager, contextmanager
 from pathlib import Path
@@ -126,6 +127,10 @@ class Store:
         # One-statement reads on PostgreSQL skip BEGIN and ROLLBACK (two round trips). Not on SQLite: its driver
         # would be put back to its own implicit transactions afterwards, which app.db's BEGIN IMMEDIATE rules out.
         self._quick = self.engine if self.is_sqlite else self.engine.execution_options(isolation_level="AUTOCOMMIT")
+        # SQLite: this process's hot write transactions (run_write, in request threads) take turns on a lock of
+        # their own, so at most one of them at a time waits in SQLite's busy handler for the write lock (which
+        # polls with sleeps of up to 100 ms); the others are woken as soon as the one before commits.
+        self._hot_writer = threading.Lock()
         # (event loop, AsyncEngine, its AUTOCOMMIT view, HOT_TRANSACTIONS semaphore): PostgreSQL's hot routes
         self._async: tuple | None = None
 
@@ -212,7 +217,7 @@ class Store:
             running.release()
 
     def _write_sync(self, fn, args):
-        with self.writing() as s:
+        with self._hot_writer, self.writing() as s:
             return fn(s, *args)
 
     def _read_sync(self, fn, args):
