@@ -14,6 +14,11 @@ from sqlalchemy.orm import Session
 from .models import PROCEDURAL_ANNOTATOR, ROLES, Annotator, Study, Token, utcnow
 
 TOKEN_PREFIX = "lorel_"
+# A crowd session's token says so: the annotators' hot routes run a crowd session in their transaction and skip
+# PostgreSQL's one-call functions (app.queue), which would only answer that it needs the transaction. ("." never
+# occurs in token_urlsafe's output, so no other token starts with it.) The token's user and study still come from
+# the store; the prefix decides nothing about access.
+CROWD_TOKEN_PREFIX = TOKEN_PREFIX + "crowd."
 SECRET_PREFIX = "crowd_"
 # The defaults of app.settings (user_token_days, crowd_token_hours), for callers without settings.
 USER_TOKEN_LIFETIME = dt.timedelta(days=30)
@@ -37,14 +42,18 @@ def hash_token(token: str) -> str:
     return hashlib.sha256(token.encode("utf-8", "surrogatepass")).hexdigest()
 
 
-def new_token() -> str:
-    return TOKEN_PREFIX + secrets.token_urlsafe(32)
+def new_token(crowd: bool = False) -> str:
+    return (CROWD_TOKEN_PREFIX if crowd else TOKEN_PREFIX) + secrets.token_urlsafe(32)
+
+
+def is_crowd_token(token: str) -> bool:
+    return token.startswith(CROWD_TOKEN_PREFIX)
 
 
 def issue_token(s: Session, annotator: Annotator, note: str = "", study: Study | None = None,
                 lifetime: dt.timedelta | None = None) -> str:
     """A new token; it ends after `lifetime` (default: a crowd session's for a study, a user link's otherwise)."""
-    token = new_token()
+    token = new_token(crowd=study is not None)
     if lifetime is None:
         lifetime = CROWD_TOKEN_LIFETIME if study is not None else USER_TOKEN_LIFETIME
     now = utcnow()

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Body, Path, Response
 
 from .. import gold, label_order, queue
 from ..deps import SettingsDep, StoreDep, TokenDep, authenticate, unauthorized
-from ..users import hash_token, token_ok
+from ..users import hash_token, is_crowd_token, token_ok
 from ..schemas import Message, NextTaskIn, NextTaskOut, SubmitIn, SubmitOut, TaskOut
 from .common import annotation_out, episode_out, progress_out
 
@@ -23,7 +23,7 @@ async def next_task(token: TokenDep, store: StoreDep, settings: SettingsDep,
                     body: Annotated[NextTaskIn | None, Body()] = None) -> NextTaskOut:
     """Lease the next episode that still needs labels (or return the live lease this annotator holds)."""
     body = body or NextTaskIn()
-    if not store.is_sqlite and settings.queue_order == "default":
+    if not store.is_sqlite and settings.queue_order == "default" and not is_crowd_token(token):
         done = await store.run_read(_next_in_one_call, token, body, settings)
         if done is not None:
             return done
@@ -41,7 +41,8 @@ async def next_task(token: TokenDep, store: StoreDep, settings: SettingsDep,
 
 def _next_in_one_call(conn, token: str, body: NextTaskIn, settings) -> NextTaskOut | None:
     """PostgreSQL, a caller without a study, the default order: the whole of next in one statement
-    (app.queue.next_in_one_call), or None to run the usual transaction (a crowd session)."""
+    (app.queue.next_in_one_call), or None to run the usual transaction (a crowd session whose token does not say
+    so: app.users.CROWD_TOKEN_PREFIX)."""
     if not token_ok(token):
         raise unauthorized()
     done = queue.next_in_one_call(conn, hash_token(token), target=settings.annotations_per_episode,
@@ -113,7 +114,8 @@ def _answer(task, prog, settings) -> NextTaskOut:
 async def submit(assignment_id: Annotated[int, Path(ge=1, le=2**31 - 1)], body: SubmitIn, token: TokenDep,
                  store: StoreDep, settings: SettingsDep, response: Response) -> SubmitOut:
     """Store the label of a leased episode. Repeating the same submit (retry, double click) stores nothing new."""
-    done = None if store.is_sqlite else await store.run_read(_submit_in_one_call, assignment_id, body, token, settings)
+    one_call = not store.is_sqlite and not is_crowd_token(token)  # a crowd session needs the transaction
+    done = await store.run_read(_submit_in_one_call, assignment_id, body, token, settings) if one_call else None
     out, created = done or await store.run_write(_submit_in_transaction, assignment_id, body, token, settings)
     if not created:
         response.status_code = 200

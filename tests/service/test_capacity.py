@@ -92,6 +92,51 @@ def test_one_label_costs_a_bounded_number_of_statements(client, store, seeded):
         log.close()
 
 
+class StatementText(StatementLog):
+    """The statements' text, not only their first word."""
+
+    def _stmt(self, conn, cursor, statement, *a):
+        self.sql.append(statement)
+
+
+def test_a_crowd_session_goes_straight_to_its_transaction(client, store, seeded):
+    """A crowd session's token says so (app.users.CROWD_TOKEN_PREFIX), so on PostgreSQL its next and submit run
+    the transaction without first calling the one-call functions, which would only answer that it needs one; an
+    annotator's token still takes the one call. A token with the prefix that the store does not know is refused."""
+    from app.users import CROWD_TOKEN_PREFIX, TOKEN_PREFIX
+
+    admin = bearer(seeded.admin_token)
+    key = client.post("/api/admin/studies", headers=admin, json={"name": "pilot", "platform": "prolific",
+                                                                 "dataset_id": seeded.dataset_id,
+                                                                 "episodes_per_worker": 3}).json()["key"]
+    crowd = client.post("/api/crowd/session", json={"study": key, "worker_id": "W1"}).json()["token"]
+    assert crowd.startswith(CROWD_TOKEN_PREFIX)
+    assert seeded.annotator_tokens[0].startswith(TOKEN_PREFIX) and not seeded.annotator_tokens[0].startswith(
+        CROWD_TOKEN_PREFIX)
+    client.post("/api/tasks/next", headers=bearer(seeded.annotator_tokens[1]))  # the hot routes' engine exists
+    log = StatementText(store)
+    try:
+        pg = store.engine.dialect.name == "postgresql"
+        for token, one_call in ((crowd, False), (seeded.annotator_tokens[0], pg)):
+            h = bearer(token)
+            r = client.post("/api/tasks/next", headers=h)
+            nxt = log.take()
+            assert r.status_code == 200 and r.json()["task"] is not None, r.text
+            r = client.post(f"/api/assignments/{r.json()['task']['assignment_id']}/submit", headers=h,
+                            json={"instruction": "open the drawer"})
+            sub = log.take()
+            assert r.status_code == 201, r.text
+            calls = [q for q in nxt + sub if "lorel_next" in q or "lorel_submit" in q]
+            assert len(calls) == (2 if one_call else 0), (token[:12], calls)
+            if one_call:
+                assert len(nxt) == len(sub) == 1
+        forged = bearer(CROWD_TOKEN_PREFIX + "x" * 43)
+        assert client.post("/api/tasks/next", headers=forged).status_code == 401
+        assert client.post("/api/assignments/1/submit", headers=forged, json={"instruction": "x"}).status_code == 401
+    finally:
+        log.close()
+
+
 def test_sign_in_is_checked_on_every_hot_call(client, store, seeded):
     """Nothing about a token is cached: revoking it or deactivating its user ends the next call, on each route."""
     from app.models import Annotator
