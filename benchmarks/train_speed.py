@@ -214,7 +214,7 @@ def run_block(fam, clock: StageClock, start: int, steps: int, prefetch: bool) ->
 def compiled_rate(name, args, threads, tmp) -> dict:
     """Samples/s of the fast path under torch.compile, and what compiling cost (the first two steps' excess)."""
     fam, _ = make(name, args.snapshot, f"{tmp}/{name}-compiled", True, threads, f"{tmp}/text")
-    net = torch.compile(fam.model)
+    net = getattr(fam, "compile_model", torch.compile)(fam.model)  # what the training loop compiles
 
     def step(k):
         s = step_seed(0, k)

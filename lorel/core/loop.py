@@ -71,8 +71,9 @@ def compiler_found() -> bool:
 
 
 def want_compile(mode: str, steps_left: int, device: torch.device, distributed: bool, pays: bool = True) -> bool:
-    """pays: the family's ``compile_pays`` (measured; the dynamics model's 20-step GRU loop took 400 s to
-    compile here and ran no faster, so it stays eager under auto)."""
+    """pays: the family's ``compile_pays`` (measured: the reward's whole model, the dynamics model's decoder
+    only, lorel.dynamics.model.DecoderCompiled; its 20-step GRU loop took 400 s to compile here and ran no
+    faster)."""
     if mode == "off":
         return False
     if mode == "on":
@@ -329,8 +330,9 @@ class _Runner:
         self.eager = self.net
         self.compiled = want_compile(cfg.compile, cfg.steps - self.step, device, info.distributed,
                                      getattr(self.fam, "compile_pays", False))
-        if self.compiled:
-            self.net = torch.compile(self.net)
+        if self.compiled:  # a family may compile part of its model (compile_model), else torch.compile of it all
+            compile_model = getattr(self.fam, "compile_model", torch.compile)
+            self.net = compile_model(self.net)
 
     # -- run folder and resume ---------------------------------------------------------------------------------
     def _prepare(self) -> None:

@@ -152,12 +152,16 @@ class LatentRecurrentPredictor(nn.Module):
     # -- use -----------------------------------------------------------------
     def forward(self, frame: Tensor, actions: Tensor, steps: Tensor | list[int] | None = None) -> Tensor:
         """Predicted frames after the given steps (1-based; default all): (B, K, V, 3, H, W)."""
+        return self.forward_with(self.decode, frame, actions, steps)
+
+    def forward_with(self, decode, frame: Tensor, actions: Tensor, steps=None) -> Tensor:
+        """``forward`` with ``decode`` as the decoder (DecoderCompiled passes its compiled one)."""
         ctx = self.encode(frame)
         hs = self.transition(ctx.h0, actions)
         if steps is not None:
             idx = torch.as_tensor(steps, dtype=torch.long, device=hs.device) - 1
             hs = hs.index_select(1, idx)
-        return self.decode(ctx, hs)
+        return decode(ctx, hs)
 
     @torch.no_grad()
     def predict_final(self, ctx: Context, actions: Tensor) -> Tensor:
@@ -187,6 +191,22 @@ class LatentRecurrentPredictor(nn.Module):
         mask = y[:, 3 * v:].view(n, v, 1, s, s)
         frame = ctx.frame.float().reshape(cb, v, 3, s, s)
         return torch.lerp(frame, rgb, mask)  # mask * rgb + (1 - mask) * frame
+
+
+class DecoderCompiled(nn.Module):
+    """A LatentRecurrentPredictor with only its decoder under torch.compile: what training compiles for this
+    family. The decoder (transposed convs, the skips' adds, the ReLUs, the output head) becomes one compiled
+    graph forward and backward, so its elementwise passes over the K decoded frames are fused; the encoder and
+    the GRU loop stay eager (compiling the whole model, loop and all, took 400 s here and ran no faster).
+    ``model`` is the trained module itself: same parameters, same checkpoints."""
+
+    def __init__(self, model: LatentRecurrentPredictor):
+        super().__init__()
+        self.model = model
+        self.compiled_decode = torch.compile(model.decode, dynamic=False)
+
+    def forward(self, frame: Tensor, actions: Tensor, steps: Tensor | list[int] | None = None) -> Tensor:
+        return self.model.forward_with(self.compiled_decode, frame, actions, steps)
 
 
 MODEL_CLASSES = {"LatentRecurrentPredictor": LatentRecurrentPredictor}

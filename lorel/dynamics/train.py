@@ -19,7 +19,7 @@ from ..core.images import to_float_images
 from ..core.loop import RunConfig, RunContext, StepRNG, TrainingError, run_training
 from .data import EpisodeTensors
 from .metrics import evaluate_horizons
-from .model import DynamicsConfig, LatentRecurrentPredictor
+from .model import DecoderCompiled, DynamicsConfig, LatentRecurrentPredictor
 
 PRESETS = {
     # what the project trains on CPU
@@ -71,6 +71,9 @@ class DynamicsFamily:
                                                   ["val_psnr", "val_copy_psnr"])]
     log_panels = (0,)
     select, select_mode = "mse", "min"
+    # --compile auto compiles the decoder only (DecoderCompiled): 4-12 s to compile here, about a tenth off a
+    # fast step (benchmarks/train_speed.py --compile)
+    compile_pays = True
 
     def __init__(self, ctx: RunContext):
         cfg: TrainConfig = ctx.cfg
@@ -92,6 +95,12 @@ class DynamicsFamily:
         self.model = LatentRecurrentPredictor(cfg.model_config(views, h, snap.actions.shape[2])).to(ctx.device)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.last_horizons: dict = {}
+
+    @staticmethod
+    def compile_model(net):
+        """What lorel.core.loop compiles for this family: the decoder, not the GRU loop (a model wrapped for
+        several processes, --compile on only, is compiled whole)."""
+        return DecoderCompiled(net) if isinstance(net, LatentRecurrentPredictor) else torch.compile(net)
 
     def fetch(self, step: int, rng: StepRNG):
         """Rows, decoded steps and the batch's tensors on the device (may run in the loop's prefetch thread;

@@ -80,3 +80,35 @@ def test_wrong_action_size_is_refused():
 def test_unknown_config_keys_are_refused():
     with pytest.raises(ValueError, match="unknown dynamics model settings"):
         DynamicsConfig.from_dict({"hidden": 8, "bogus": 1})
+
+
+def test_the_model_with_its_decoder_compiled_computes_and_learns_as_the_eager_one():
+    """Training's compile for this family (DecoderCompiled, chosen by DynamicsFamily.compile_model): the same
+    predictions and the same gradients as the eager model (fp32: fusion only reorders float sums), the same
+    parameters, and under bf16 autocast close to them."""
+    from lorel.core.loop import compiler_found
+    from lorel.dynamics.model import DecoderCompiled
+    from lorel.dynamics.train import DynamicsFamily
+
+    if not compiler_found():
+        pytest.skip("torch.compile's CPU backend needs a C++ compiler on PATH")
+    torch.manual_seed(2)
+    m = tiny().train()
+    c = DynamicsFamily.compile_model(m)
+    assert isinstance(c, DecoderCompiled) and c.model is m
+    assert [id(p) for p in c.parameters()] == [id(p) for p in m.parameters()]
+    x = torch.rand(2, 1, 3, 64, 64)
+    a = torch.rand(2, 20, 5) * 2 - 1
+    steps = torch.tensor([3, 9, 20])
+    for autocast in (False, True):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            out = {name: net(x, a, steps) for name, net in (("eager", m), ("compiled", c))}
+        grads = {}
+        for name, y in out.items():
+            m.zero_grad(set_to_none=True)
+            y.float().square().mean().backward()
+            grads[name] = [p.grad.clone() for p in m.parameters()]
+        tol = dict(atol=2e-2, rtol=2e-2) if autocast else dict(atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(out["compiled"].float(), out["eager"].float(), **tol)
+        for ge, gc in zip(grads["eager"], grads["compiled"]):
+            torch.testing.assert_close(gc, ge, **({"atol": 5e-2, "rtol": 5e-2} if autocast else tol))
