@@ -4,13 +4,14 @@
 #   small  fits about 2 hours of a 2-core CPU:
 #          2,000 episodes; five rewards of 3,800 steps each: LOReL at training seeds 0 and 1, -PM, without
 #          different-instruction negatives and without flipped negatives (this one at lr 3e-4); dynamics
-#          3,800 steps; LCBC/LCRL 2,400 steps each (the bf16/torch.compile training path of
+#          4,200 steps; LCBC/LCRL 2,400 steps each (the bf16/torch.compile training path of
 #          benchmarks/train_speed.py; two trainings at a time, one thread each; every training also stops
 #          at a wall-time cap and says so in its log, and the last stage prints the steps each model got).
 #          The step counts are those of results/small (3,000 / 3,000 / 2,000, commit 96964a5) scaled by the
 #          training path's measured gain since (results/speed/README.md: fast over fp32 at one thread, reward
 #          compiled 2.62x -> 3.36x, dynamics 1.55x -> 1.94x, LCBC 2.09x -> 2.50x, LCRL 1.78x -> 2.06x), so
-#          the same wall time;
+#          the same wall time; dynamics then 3,800 -> 4,200 for its compiled decoder (600-step trainings side
+#          by side, one thread each: 124 against 138 s; results/speed/dynamics_compile/);
 #          evaluation: 50 trials per task per seed, 2 seeds (600 a method; seed s plans with reward
 #          training seed s), true-simulator planners 15 per task per seed (180 a method), rephrasings
 #          6 per task, category and seed, ablations 25 per task per seed.
@@ -52,7 +53,7 @@ case "$SCALE" in
     # prior (1,200 steps in the first small run). lr 3e-4 keeps the image path and leaves the prior
     # (docs/protocol.md, "Training"); the summary's left_prior says whether it did.
     NOFLIP_ARGS="--steps 3800 --eval-every 200 --lr 3e-4 --max-minutes 30"
-    DYN_ARGS="--steps 3800 --eval-every 200 --ckpt-every 200 --max-minutes 30"
+    DYN_ARGS="--steps 4200 --eval-every 200 --ckpt-every 200 --max-minutes 30"
     BL_ARGS="--steps 2400 --lr 1e-4 --eval-every 200 --ckpt-every 200 --max-minutes 10"
     EVAL_ARGS="--trials 50 --seeds 2 --sim-trials-factor 0.3 --gen-trials 6 --ablation-trials 25"
     ;;
