@@ -26,7 +26,9 @@ from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from sqlalchemy.ext.asyncio import AsyncSession, create_async_engine
 from sqlalchemy.orm import sessionmaker
+from sqlalchemy.util import greenlet_spawn
 
+from . import rawsql
 from .settings import REPO_ROOT, Settings
 
 MIGRATIONS_DIR = REPO_ROOT / "migrations"
@@ -189,12 +191,17 @@ class Store:
             return await s.run_sync(fn, *args)
 
     async def run_read(self, fn, *args):
-        """``fn(connection, *args)`` on a connection for one read statement (as ``quick_read``), from a coroutine."""
+        """``fn(connection, *args)`` on a connection for one read statement (as ``quick_read``), from a coroutine.
+        On asyncpg the connection is app.rawsql's: the part of a Connection such reads use, sent to the driver
+        directly."""
         if self.is_sqlite:
             import anyio.to_thread
 
             return await anyio.to_thread.run_sync(self._read_sync, fn, args)
-        _, quick, running = self._async_engine()
+        engine, quick, running = self._async_engine()
+        if engine.dialect.driver == "asyncpg":  # the statement straight to the driver (app.rawsql)
+            async with self._turn(running):
+                return await greenlet_spawn(rawsql.run, engine.sync_engine, fn, args)
         async with self._turn(running), quick.connect() as conn:
             return await conn.run_sync(fn, *args)
 
