@@ -227,9 +227,9 @@ class Store:
         with self._hot_writer, self.writing() as s:
             return fn(s, *args)
 
-    def _read_sync(self, fn, args):
+    def _read_sync(self, fn, args):  # SQLite's (PostgreSQL's reads are async)
         with self.quick_read() as conn:
-            return fn(conn, *args)
+            return fn(rawsql.SQLiteConnection(conn), *args)
 
     def engines(self) -> list[Engine]:
         """The engines this store sends statements through (the async one's sync face, once a hot route made it):

@@ -47,6 +47,7 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
 from .models import Annotation, Annotator, Assignment, Dataset, Episode, Review, Study, UTCDateTime, utcnow
+from .rawsql import direct
 from .textnorm import normalise_text
 
 
@@ -248,7 +249,7 @@ def _submit_row_with_progress(by_dataset: bool, in_study: bool):
 
 
 def _lock_annotator(s: Session, annotator_id: int) -> None:
-    s.connection().execute(_LOCK_ANNOTATOR, {"me": annotator_id})
+    direct(s).execute(_LOCK_ANNOTATOR, {"me": annotator_id})
 
 
 def _lock_episode(s: Session, episode_id: int) -> Episode | None:
@@ -268,7 +269,7 @@ def next_task(s: Session, annotator: Annotator, *, target: int, lease_seconds: f
     fixed = now
     me = annotator.id
     st = _statements(dataset_id is not None)
-    conn = s.connection()  # Core statements on the session's connection: the ORM's per-statement work is skipped
+    conn = direct(s)  # Core statements on the session's connection, sent to the driver (app.rawsql)
     if not locked:
         _lock_annotator(s, me)
     now = fixed or utcnow()  # read the clock after each lock wait, so lease checks follow the lock order
@@ -341,7 +342,7 @@ def _submit(s: Session, annotator: Annotator, assignment_id: int, text: str, did
     """submit's body; ``scope`` (dataset id, study): also the progress in that scope after the label."""
     text = validate_label(text, did_nothing, cant_tell, max_chars)
     me = annotator.id
-    conn = s.connection()
+    conn = direct(s)
     if not locked:
         _lock_annotator(s, me)
     if scope is None:
@@ -665,7 +666,7 @@ def progress(s: Session, annotator: Annotator, *, target: int, dataset_id: int |
              study: Study | None = None) -> Progress:
     st = _statements(dataset_id is not None)
     params = {"me": annotator.id, "target": target, "ds": dataset_id, "study": study.id if study else None}
-    conn = s.connection()
+    conn = direct(s)
     done, mine = conn.execute(st["progress_in_study" if study is not None else "progress"], params).one()
     return _progress(s.info, conn, st, params, done, mine, study)
 
@@ -681,7 +682,7 @@ def progress_and_live(s: Session, annotator: Annotator, *, target: int, dataset_
     st = _statements(dataset_id is not None)
     params = {"me": annotator.id, "target": target, "ds": dataset_id, "study": study.id if study else None,
               "now": utcnow()}
-    conn = s.connection()
+    conn = direct(s)
     name = "progress_in_study_live" if study is not None else "progress_live"
     if order is None:
         row = conn.execute(st[name], params).one()

@@ -9,6 +9,7 @@ from fastapi import APIRouter, Body, Path, Response
 
 from .. import gold, label_order, queue
 from ..deps import SettingsDep, StoreDep, TokenDep, authenticate, unauthorized
+from ..rawsql import direct
 from ..users import hash_token, is_crowd_token, token_ok
 from ..schemas import Message, NextTaskIn, NextTaskOut, SubmitIn, SubmitOut, TaskOut
 from .common import annotation_out, episode_out, progress_out
@@ -60,7 +61,7 @@ def _next_in_transaction(s, token: str, body: NextTaskIn, settings, checked: boo
     """next_task's write transaction: the answer, or (user, study options) when the gold pause check must run
     first."""
     # Signing in takes the queue's first lock (the annotator's row) in the same statement (app.queue).
-    caller = authenticate(s.connection(), token, lock=True)
+    caller = authenticate(direct(s), token, lock=True)
     study = caller.study
     opts = gold.study_options(s, study.id) if study is not None else None  # gold and order options
     if checked or opts is None or opts.gold_pause_below is None:
@@ -145,7 +146,7 @@ def _submit_in_one_call(conn, assignment_id: int, body: SubmitIn, token: str, se
 
 def _submit_in_transaction(s, assignment_id: int, body: SubmitIn, token: str, settings) -> tuple[SubmitOut, bool]:
     target = settings.annotations_per_episode
-    caller = authenticate(s.connection(), token, lock=True)
+    caller = authenticate(direct(s), token, lock=True)
     # Gold leases exist only in crowd studies (app.gold): other callers skip the lookup.
     done = None if caller.study is None else gold.submit_gold(
         s, caller.user, assignment_id, body.instruction, did_nothing=body.did_nothing, cant_tell=body.cant_tell,
