@@ -14,7 +14,6 @@ both, and prints the ratio.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from benchmarks import load_service as L  # noqa: E402
+from benchmarks.round_trips import medians, on_fresh_database  # noqa: E402
 
 # A statement shaped like the hot reads: bound parameters in, a row of several types out.
 SQL = "SELECT CAST(:a AS integer) + 1 AS n, now() AS at, CAST(:b AS text) AS s, CAST('{\"k\": 1}' AS json) AS j"
@@ -78,24 +78,13 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--postgres-url", default=L.DEFAULT_PG)
     args = p.parse_args()
-    import asyncio
-
-    import uvloop
-
-    database, url = L.create_database(args.postgres_url, prefix="lorel_raw")
-    try:
-        runner = uvloop.run if hasattr(uvloop, "run") else asyncio.run
-        res = runner(measure(url, database, args.reads, args.rounds))
-    finally:
-        L.drop_database(args.postgres_url, database)
+    res = on_fresh_database(args.postgres_url, "lorel_raw", measure, args.reads, args.rounds)
     print(f"one-statement reads as app.db.Store.run_read runs them, {args.reads} a path and round, {args.rounds} "
           f"rounds alternating; CPU a read (us), median over rounds (each round's service figure in brackets)")
     print(f"{'path':>11}{'service':>10}{'database':>10}{'total':>9}")
-    med = {}
-    for name, runs in res.items():
-        svc, pg = statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
-        med[name] = svc, pg
-        rounds_ = ", ".join(f"{r[0]:.0f}" for r in runs)
+    med = medians(res)
+    for name, (svc, pg) in med.items():
+        rounds_ = ", ".join(f"{r[0]:.0f}" for r in res[name])
         print(f"{name:>11}{svc:>10.0f}{pg:>10.0f}{svc + pg:>9.0f}   [{rounds_}]")
     (s0, p0), (s1, p1) = med["sqlalchemy"], med["rawsql"]
     print(f"rawsql / sqlalchemy: service x{s1 / s0:.2f}, service + database x{(s1 + p1) / (s0 + p0):.2f}; "

@@ -72,6 +72,27 @@ def fit(xs: list[int], ys: list[float]) -> tuple[float, float]:
     return my - b * mx, b
 
 
+def on_fresh_database(postgres_url: str, prefix: str, measure, *args):
+    """``measure(url, database, *args)`` (a coroutine function) under uvloop, as the service runs, on a PostgreSQL
+    database made for it and dropped after."""
+    import asyncio
+
+    import uvloop
+
+    database, url = L.create_database(postgres_url, prefix=prefix)
+    try:
+        runner = uvloop.run if hasattr(uvloop, "run") else asyncio.run
+        return runner(measure(url, database, *args))
+    finally:
+        L.drop_database(postgres_url, database)
+
+
+def medians(res: dict) -> dict:
+    """{level: [(service, database) per round]} -> {level: (median service, median database)}."""
+    return {k: (statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs))
+            for k, runs in res.items()}
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--transactions", type=int, default=2000, help="transactions timed per level and round")
@@ -81,23 +102,13 @@ def main() -> int:
     args = p.parse_args()
     if args.max_statements < 2:
         p.error("--max-statements must be at least 2 (the fit needs two levels)")
-    import asyncio
-
-    import uvloop
-
-    database, url = L.create_database(args.postgres_url, prefix="lorel_rt")
-    try:
-        runner = uvloop.run if hasattr(uvloop, "run") else asyncio.run
-        res = runner(measure(url, database, args.transactions, args.max_statements, args.rounds))
-    finally:
-        L.drop_database(args.postgres_url, database)
+    res = on_fresh_database(args.postgres_url, "lorel_rt", measure, args.transactions, args.max_statements,
+                            args.rounds)
     print(f"AsyncSession over asyncpg (app.db's hot routes), SELECT 1 statements, {args.transactions} transactions "
           f"a level, {args.rounds} rounds; CPU a transaction (ms), median over rounds")
     print(f"{'statements':>11}{'service':>10}{'database':>10}{'total':>9}")
-    med = {}
-    for k, runs in res.items():
-        svc, pg = statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
-        med[k] = (svc, pg)
+    med = medians(res)
+    for k, (svc, pg) in med.items():
         print(f"{k:>11}{svc:>10.3f}{pg:>10.3f}{svc + pg:>9.3f}")
     ks = list(med)
     for name, i in (("service", 0), ("database", 1)):
