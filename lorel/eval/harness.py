@@ -111,6 +111,13 @@ def main_methods(ck: Checkpoints, cfg: EvalConfig) -> tuple[dict[str, MethodSpec
                                                          cem=cem), rewards)
     else:
         skipped["lorel"] = "needs reward and dynamics checkpoints"
+    if cfg.methods and "lorel_ensemble" in cfg.methods:  # asked for by name only: not the paper's method
+        distinct = list(dict.fromkeys(str(r) for r in rewards if r))
+        if len(distinct) >= 2 and _exists(ck.dynamics):
+            specs["lorel_ensemble"] = PlannerSpec("lorel_ensemble", "learned", "lorel", reward=distinct[0],
+                                                  reward_ensemble=tuple(distinct[1:]), dynamics=ck.dynamics, cem=cem)
+        else:
+            skipped["lorel_ensemble"] = "needs two or more reward checkpoints (--reward A B) and dynamics"
     if _exists(ck.dynamics):
         specs["pixel"] = PlannerSpec("pixel", "learned", "pixel", dynamics=ck.dynamics, cem=cem)
         try:

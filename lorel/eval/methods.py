@@ -51,7 +51,12 @@ class PlannerMethod(Method):
 
         self.spec = spec
         self.model = factory.build_model(spec.model, spec.dynamics, spec.device)
-        self.reward = factory.load_reward_for_planning(spec.reward, spec.device) if spec.cost == "lorel" else None
+        self.reward = None
+        if spec.cost == "lorel":
+            self.reward = factory.load_reward_for_planning(spec.reward, spec.device)
+            if spec.reward_ensemble:  # the mean of their probabilities (EnsembleRewardCost)
+                self.reward = [self.reward] + [factory.load_reward_for_planning(p, spec.device)
+                                               for p in spec.reward_ensemble]
         self.lpips = None
         if spec.cost == "lpips":
             from ..plan.goal_image import load_lpips

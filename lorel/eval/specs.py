@@ -34,6 +34,9 @@ class PlannerSpec:
     cost: Literal["lorel", "oracle", "pixel", "lpips"]
     dynamics: str | None = None
     reward: str | None = None
+    # further reward checkpoints: the cost is then the mean probability of all of them and ``reward``
+    # (lorel.plan.costs.EnsembleRewardCost; not the paper's method)
+    reward_ensemble: tuple[str, ...] = ()
     lpips_weights: str | None = None
     cem: CEMConfig = field(default_factory=lambda: PRESETS["sim"])
     device: str = "cpu"
@@ -50,6 +53,8 @@ class PlannerSpec:
             raise ValueError(f"{self.name}: the learned-dynamics planner needs a dynamics checkpoint")
         if self.cost == "lorel" and not self.reward:
             raise ValueError(f"{self.name}: the LOReL cost needs a reward checkpoint")
+        if self.reward_ensemble and self.cost != "lorel":
+            raise ValueError(f"{self.name}: a reward ensemble is for the LOReL cost only")
         if self.cost == "oracle" and self.model != "simulator":
             raise ValueError(f"{self.name}: the oracle cost reads simulator states; use model='simulator'")
         self.cem.validate()
@@ -101,7 +106,11 @@ def method_fingerprint(spec: MethodSpec) -> str:
         if f.name in _NOT_IDENTITY:
             continue
         v = getattr(spec, f.name)
-        if f.name in _FILES:
+        if f.name == "reward_ensemble":
+            if not v:  # no ensemble: the fingerprint of every spec made before the field existed
+                continue
+            v = [checkpoint_hash(p) for p in v]
+        elif f.name in _FILES:
             v = checkpoint_hash(v) if v else None
         elif isinstance(v, CEMConfig):
             v = _cem_identity(spec, v)

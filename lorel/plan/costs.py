@@ -68,6 +68,39 @@ class LorelRewardCost(Cost):
         return score
 
 
+class EnsembleRewardCost(Cost):
+    """The mean of several LOReL rewards' probabilities R_i(s0, s_H, l), e.g. one classifier per training seed.
+    Not the paper's method (it plans with one classifier): two trainings of the same data rank the top of a
+    start state's candidates differently (results/small/ANALYSIS.md), and the mean is what they agree on."""
+
+    name = "lorel_reward_ensemble"
+
+    def __init__(self, members: list[LorelRewardCost]):
+        if len(members) < 2:
+            raise ValueError("an ensemble needs at least two rewards")
+        self.members = members
+
+    @property
+    def version(self) -> str:
+        return "mean(" + ", ".join(m.version for m in self.members) + ")"
+
+    @property
+    def device(self) -> torch.device:
+        return self.members[0].device
+
+    @property
+    def thread_safe(self) -> bool:
+        return all(m.thread_safe for m in self.members)
+
+    def bind(self, s0: Observation):
+        scores = [m.bind(s0) for m in self.members]
+
+        def score(r: Rollout) -> Tensor:
+            return torch.stack([f(r) for f in scores]).mean(0)
+
+        return score
+
+
 class OracleCost(Cost):
     """The task's true progress from simulator states (an upper bound for diagnostics)."""
 

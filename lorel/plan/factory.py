@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from .costs import Cost, LorelRewardCost, OracleCost
+from .costs import Cost, EnsembleRewardCost, LorelRewardCost, OracleCost
 from .models import LearnedDynamics, SimulatorModel
 
 MODEL_KINDS = ("learned", "simulator")
@@ -105,13 +105,17 @@ def build_model(kind: str, dynamics: str | os.PathLike | None = None, device="cp
     raise ValueError(f"unknown rollout model {kind!r}; choose from {list(MODEL_KINDS)}")
 
 
-def build_cost(kind: str, *, task=None, instruction: str | None = None, reward: LoadedReward | None = None,
-               goal_images=None, lpips=None) -> Cost:
-    """One cost for one trial or request: 'lorel' needs the reward and the instruction, 'oracle' the
+def build_cost(kind: str, *, task=None, instruction: str | None = None,
+               reward: LoadedReward | list[LoadedReward] | None = None, goal_images=None, lpips=None) -> Cost:
+    """One cost for one trial or request: 'lorel' needs the reward (or a list: their mean probability,
+    EnsembleRewardCost) and the instruction, 'oracle' the
     task, 'pixel' and 'lpips' the goal images (and 'lpips' the loaded network)."""
     if kind == "lorel":
-        if reward is None:
+        if reward is None or (isinstance(reward, (list, tuple)) and not reward):
             raise ValueError("the LOReL cost needs a reward checkpoint")
+        if isinstance(reward, (list, tuple)):  # several rewards: the mean of their probabilities
+            members = [LorelRewardCost(r.scorer, instruction or "", r.version) for r in reward]
+            return members[0] if len(members) == 1 else EnsembleRewardCost(members)
         return LorelRewardCost(reward.scorer, instruction or "", reward.version)
     if kind == "oracle":
         if task is None:

@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -256,3 +257,37 @@ def test_the_seed_note_says_when_seeds_are_trainings():
     one = report.comparison_note(("random",), training_seeds=1)
     two = report.comparison_note(("random",), training_seeds=2)
     assert "one trained model" in one and "trained 2 times" in two and "start-state streams" in two
+
+
+def test_a_reward_ensemble_is_asked_for_by_name_and_has_its_own_identity(tmp_path):
+    """lorel_ensemble (not the paper's method) plans with the mean of every reward checkpoint given: only when
+    named in --methods, one spec for all seeds, a fingerprint over each member's content; with one reward it is
+    skipped with the reason."""
+    from lorel.eval.specs import method_fingerprint
+
+    def folder(name, content):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "model.safetensors").write_bytes(content)
+        (d / "config.json").write_text("{}")
+        return str(d)
+
+    r0, r1, dyn = folder("r0", b"seed 0"), folder("r1", b"seed 1"), folder("dyn", b"d")
+    ck = Checkpoints(reward=[r0, r1], dynamics=dyn)
+    plain = plan_experiments(EvalConfig(out=str(tmp_path), checkpoints=ck, trials=1, seeds=2,
+                                        experiments=("main",)))[0]["main"]
+    assert "lorel_ensemble" not in {s.method.name for s in plain}
+    exps, skipped = plan_experiments(EvalConfig(out=str(tmp_path), checkpoints=ck, trials=1, seeds=2,
+                                                experiments=("main",), methods=("lorel", "lorel_ensemble")))
+    ens = [s for s in exps["main"] if s.method.name == "lorel_ensemble"]
+    assert len(ens) == 6 * 2 and {(s.method.reward, s.method.reward_ensemble) for s in ens} == {(r0, (r1,))}
+    lorel_fps = {method_fingerprint(s.method) for s in exps["main"] if s.method.name == "lorel"}
+    fp = method_fingerprint(ens[0].method)
+    assert fp not in lorel_fps and len(lorel_fps) == 2
+    Path(r1, "model.safetensors").write_bytes(b"seed 1, retrained")  # a member retrained: a new identity
+    assert method_fingerprint(ens[0].method) != fp
+    _, skipped = plan_experiments(EvalConfig(out=str(tmp_path), checkpoints=Checkpoints(reward=[r0], dynamics=dyn),
+                                             trials=1, seeds=2, experiments=("main",), methods=("lorel_ensemble",)))
+    assert "two or more reward checkpoints" in skipped["lorel_ensemble"]
+    with pytest.raises(ValueError, match="for the LOReL cost only"):
+        PlannerSpec("x", "simulator", "oracle", reward_ensemble=(r1,))

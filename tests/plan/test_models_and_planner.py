@@ -269,3 +269,34 @@ def test_a_forked_child_plans_on_its_own_worker_threads(plan_dynamics_ckpt, plan
         child.kill()
     assert child.exitcode == 0, "the forked child's plan did not finish"
     assert out.get(timeout=5) == (20, 5)
+
+
+def test_a_reward_ensemble_scores_the_mean_of_its_members(plan_dynamics_ckpt, plan_scorer, start_view):
+    """EnsembleRewardCost: the mean of its members' probabilities, candidate by candidate; factory.build_cost
+    makes one from a list of rewards (a list of one is that reward's own cost); the planner reports it."""
+    from lorel.plan import factory
+    from lorel.plan.costs import EnsembleRewardCost
+    from lorel.reward.model import RewardClassifier
+    from lorel.reward.scorer import RewardScorer
+
+    torch.manual_seed(0)  # a second, different classifier of the same shape (He-initialised)
+    other = RewardScorer(RewardClassifier(plan_scorer.dim).to(memory_format=torch.channels_last),
+                         plan_scorer.config, text_encoder=plan_scorer.text_encoder)
+    a, b = factory.LoadedReward(plan_scorer, "a", ""), factory.LoadedReward(other, "b", "")
+    ens = factory.build_cost("lorel", instruction="open drawer", reward=[a, b])
+    assert isinstance(ens, EnsembleRewardCost) and ens.version == "mean(a, b)"
+    assert isinstance(factory.build_cost("lorel", instruction="open drawer", reward=[a]), LorelRewardCost)
+    with pytest.raises(ValueError, match="at least two"):
+        EnsembleRewardCost([LorelRewardCost(plan_scorer, "open drawer")])
+    obs = Observation(start_view[0])
+    dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
+    actions = torch.from_numpy(np.random.default_rng(0).uniform(-1, 1, (8, 20, 5)).astype(np.float32))
+    with torch.inference_mode():
+        rollout = dyn.bind(obs, need_frames=True)(actions)
+        sa = LorelRewardCost(plan_scorer, "open drawer").bind(obs)(rollout)
+        sb = LorelRewardCost(other, "open drawer").bind(obs)(rollout)
+        se = ens.bind(obs)(rollout)
+    assert not torch.allclose(sa, sb)
+    assert torch.allclose(se, (sa + sb) / 2, atol=1e-6)
+    res = Planner(dyn, ens, CEMConfig(samples=16, iterations=2, precision="fp32")).plan(obs, seed=0)
+    assert res.versions["cost"] == "mean(a, b)" and 0.0 <= res.score <= 1.0
