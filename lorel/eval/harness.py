@@ -16,7 +16,7 @@ REPHRASINGS_FILE = Path(__file__).with_name("rephrasings.json")
 # "project_written": free rephrasings written by this project's authors (the paper's fifth category
 # was written by people it recruited; ours were not).
 CATEGORIES = ["original", "unseen_verb", "unseen_noun", "unseen_verb_noun", "project_written"]
-MAIN_ORDER = ["lorel", "lorel_sim", "oracle", "lcbc", "lcrl", "pixel", "lpips", "random"]
+MAIN_ORDER = ["lorel", "lorel_ensemble", "lorel_sim", "oracle", "lcbc", "lcrl", "pixel", "lpips", "random"]
 
 
 def rephrasings() -> dict[str, dict[str, list[str]]]:
@@ -261,10 +261,11 @@ def write_experiment(name: str, rows: list[dict], out: Path, skipped: dict,
     if name == "main":
         table = report.success_table(rows)
         compared = report.comparisons(rows, refs)
-        md = report.markdown_main(table, MAIN_ORDER, compared, training_seeds=training_seeds)
-        report.bar_chart(table, MAIN_ORDER, out / "main_average.png", "Six-task average success",
+        order = MAIN_ORDER + sorted(m for m in table if m not in MAIN_ORDER)  # a method of its own is shown too
+        md = report.markdown_main(table, order, compared, training_seeds=training_seeds)
+        report.bar_chart(table, order, out / "main_average.png", "Six-task average success",
                          paper=report.PAPER_AVERAGE)
-        report.per_task_chart(table, MAIN_ORDER, out / "main_per_task.png", "Success per task")
+        report.per_task_chart(table, order, out / "main_per_task.png", "Success per task")
     elif name == "generalisation":
         tables, compared = {}, {}
         md_parts = []

@@ -75,3 +75,17 @@ def test_every_table_states_paired_differences_against_random_and_lorel(tmp_path
     pw = gen["comparisons"]["lorel"]["project_written"]
     assert pw["random"]["n"] == 4 and pw["random"]["diff"] == pytest.approx(75.0)  # only the trials both ran
     assert "project_written" in (tmp_path / "generalisation.md").read_text()
+
+
+def test_the_main_table_shows_every_method_it_has_rows_for(tmp_path):
+    """A method outside the usual order (lorel_ensemble, or one of a user's own) gets its row and its paired
+    differences instead of being left out of main.md."""
+    rnd = _rows("random", [0, 0, 1, 0])
+    lorel = _rows("lorel", [1, 1, 1, 0])
+    rows = rnd + lorel + _rows("lorel_ensemble", [1, 1, 1, 1]) + _rows("my_method", [0, 1, 0, 0])
+    write_experiment("main", rows, tmp_path, {}, {"random": rnd, "lorel": lorel})
+    md = (tmp_path / "main.md").read_text()
+    names = [line.split("|")[1].strip() for line in md.splitlines() if line.startswith("| ")]
+    assert names.index("lorel") < names.index("lorel_ensemble") < names.index("random") < names.index("my_method")
+    ens = next(line for line in md.splitlines() if line.startswith("| lorel_ensemble "))
+    assert "+25 [" in ens  # against lorel: one trial more of four
