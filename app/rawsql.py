@@ -61,7 +61,7 @@ class Compiled:
             procs = st.processors
             return st.statement, [procs[n](st.parameters[n]) if procs.get(n) is not None else st.parameters[n]
                                   for n in st.positiontup]
-        given = self.compiled.construct_params(params, _check=True)
+        given = self.compiled.construct_params(params)
         return self.sql, [self.bind[n](given[n]) if n in self.bind else given[n] for n in self.names]
 
     def processors(self, names: tuple, coltypes=None) -> list:
@@ -89,6 +89,9 @@ class Compiled:
 
 _COMPILED: dict = {}  # (statement, dialect class) -> Compiled
 _LOCK = threading.Lock()
+# The hot statements are module constants (a few dozen); a caller that builds statements afresh at every call
+# would otherwise grow the cache without end: past this many it starts over.
+MAX_COMPILED = 512
 
 
 def _compiled(statement, dialect) -> Compiled:
@@ -97,6 +100,8 @@ def _compiled(statement, dialect) -> Compiled:
     if comp is None:
         comp = Compiled(statement, dialect)
         with _LOCK:
+            if len(_COMPILED) >= MAX_COMPILED:
+                _COMPILED.clear()
             _COMPILED[key] = comp
     return comp
 

@@ -205,6 +205,15 @@ def test_bf16_and_fp32_planner_trials_have_different_fingerprints_and_fp32_keeps
     assert method_fingerprint(spec("bf16", cost="oracle")) == method_fingerprint(spec("fp32", cost="oracle"))
 
 
+def _model_folder(root, name: str, content: bytes) -> str:
+    """A "checkpoint" for trial identity: any folder of model files; its content is what the fingerprint covers."""
+    d = root / name
+    d.mkdir()
+    (d / "model.safetensors").write_bytes(content)
+    (d / "config.json").write_text("{}")
+    return str(d)
+
+
 def test_reward_training_seeds_pair_with_evaluation_seeds_and_must_match_in_number(tmp_path):
     """Two reward checkpoints are two training seeds: evaluation seed s plans with the s-th, wherever LOReL's
     reward is used (main, rephrasings, the ablations' reference row); the models trained once serve every seed;
@@ -212,11 +221,7 @@ def test_reward_training_seeds_pair_with_evaluation_seeds_and_must_match_in_numb
     from lorel.eval.specs import method_fingerprint
 
     def folder(name, content):
-        d = tmp_path / name
-        d.mkdir()
-        (d / "model.safetensors").write_bytes(content)
-        (d / "config.json").write_text("{}")
-        return str(d)
+        return _model_folder(tmp_path, name, content)
 
     r0, r1, pm, dyn = folder("r0", b"seed 0"), folder("r1", b"seed 1"), folder("pm", b"pm"), folder("dyn", b"d")
     ck = Checkpoints(reward=[r0, r1], reward_pm=pm, reward_no_flipped=pm, dynamics=dyn)
@@ -266,11 +271,7 @@ def test_a_reward_ensemble_is_asked_for_by_name_and_has_its_own_identity(tmp_pat
     from lorel.eval.specs import method_fingerprint
 
     def folder(name, content):
-        d = tmp_path / name
-        d.mkdir()
-        (d / "model.safetensors").write_bytes(content)
-        (d / "config.json").write_text("{}")
-        return str(d)
+        return _model_folder(tmp_path, name, content)
 
     r0, r1, dyn = folder("r0", b"seed 0"), folder("r1", b"seed 1"), folder("dyn", b"d")
     ck = Checkpoints(reward=[r0, r1], dynamics=dyn)

@@ -249,3 +249,20 @@ def test_a_cancelled_statement_drops_its_connection(pg_store):
         later = await _raw(store, lambda conn: conn.execute(pid).scalar_one())
         assert later != first
     _run(go())
+
+
+def test_the_compiled_statements_stay_bounded(sqlite_url, tmp_path, monkeypatch):
+    """Statements built afresh at every call (not the hot routes' module constants) do not grow the cache of
+    compiled statements without end, and each still runs."""
+    from sqlalchemy import literal, select
+
+    monkeypatch.setattr(rawsql, "MAX_COMPILED", 8)
+    monkeypatch.setattr(rawsql, "_COMPILED", {})
+    store = Store(make_settings(sqlite_url, tmp_path / "data"))
+    try:
+        with store.writing() as s:
+            conn = rawsql.direct(s)
+            got = [conn.execute(select(literal(i).label("n"))).scalar_one() for i in range(30)]
+        assert got == list(range(30)) and len(rawsql._COMPILED) <= 8
+    finally:
+        store.dispose()
