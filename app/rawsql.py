@@ -52,7 +52,9 @@ class Compiled:
         self.bind = {k: p for k, p in (c._bind_processors or {}).items() if p is not None}
         # IN lists expanded at execution: the SQL text depends on the lengths given (SQLAlchemy's ExpandedState)
         self.expanding = bool(c.literal_execute_params or c.post_compile_params)
-        self._procs: dict = {}  # column names -> result processors by position
+        # result processors by position, keyed by the result's column names (SQLite) or by the SQL text sent
+        # (asyncpg, whose processors depend on the column types the server gives that text)
+        self._procs: dict = {}
         self._rows: dict = {}  # column names -> row class
 
     def sql_and_values(self, params: dict) -> tuple[str, list]:
@@ -143,7 +145,7 @@ class RawConnection:
     (autocommit: asyncpg opens no transaction). Used inside a greenlet (``run``)."""
 
     def __init__(self, pooled, engine):
-        self._pooled, self.engine = pooled, engine  # engine: the async engine's sync face (app.queue._store_key)
+        self.engine = engine  # the async engine's sync face (app.queue._store_key)
         self.dialect = engine.dialect
         self.driver = pooled.driver_connection
         self.broken = False
