@@ -23,6 +23,7 @@ def main() -> None:
     for f, s in runs:
         a = s.get("arithmetic", {})
         how = a.get("precision", "fp32") + (" compiled" if a.get("compiled") else "")
+        how += f" ema {s['ema']:g}" if s.get("ema") else ""
         print(f"  {f.parent.name:20s} {s['step']:>7} of {s['steps']:>7} steps, stopped by {s['stopped']:10s} "
               f"{s['elapsed_s']:>7.0f} s  {how:14s} {_held_out(s)}")
 

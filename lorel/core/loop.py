@@ -32,6 +32,7 @@ import math
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, ClassVar, Protocol
@@ -111,6 +112,7 @@ class RunConfig:
     fused_optimizer: bool = True  # Adam as one fused kernel over all parameters (set_fused_adam)
     prefetch: bool = True  # prepare the next batch in a background thread while this step runs (prefetch_pays)
     compile: str = "auto"  # torch.compile the training model: auto (long runs, see COMPILE_MIN_STEPS), on, off
+    ema: float = 0.0  # decay of a moving average of the weights (e.g. 0.999) validated, saved, tested; 0 = off
 
     CHOICES: ClassVar[dict] = {"precision": PRECISIONS, "compile": ("auto", "on", "off")}
     # settings a resumed run may change; every other one must equal the checkpoint's
@@ -135,6 +137,8 @@ class RunConfig:
             raise TrainingError(f"compile must be auto, on or off, got {self.compile!r}")
         if self.precision not in PRECISIONS:
             raise TrainingError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if not 0.0 <= self.ema < 1.0:
+            raise TrainingError(f"ema must be in [0, 1) (0 = off), got {self.ema}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -308,6 +312,47 @@ def set_fused_adam(opt: torch.optim.Optimizer, on: bool, device: torch.device) -
                 st["step"] = st["step"].to(device=p.device, dtype=torch.float32)
 
 
+class WeightAverage:
+    """An exponential moving average of a model's floating-point weights and buffers (``RunConfig.ema``).
+
+    After step t (1-based) the average moves towards the weights by 1 - min(decay, (1 + t) / (10 + t)), so the
+    first steps are not held at the random initialisation. ``swapped()`` puts the average into the model for
+    validation and saving and the trained weights back afterwards; the optimiser only ever sees the latter.
+    """
+
+    def __init__(self, model: torch.nn.Module, decay: float, average: dict[str, torch.Tensor] | None = None):
+        self.decay = decay
+        state = model.state_dict()
+        self.keys = [k for k, v in state.items() if v.is_floating_point()]
+        self.live = [state[k] for k in self.keys]  # views of the model's own tensors (updated in place)
+        src = average if average is not None else state
+        missing = [k for k in self.keys if k not in src]
+        if missing:
+            raise CheckpointError(f"the weight average lacks {missing[:3]}")
+        self.avg = [src[k].detach().to(v.device, v.dtype).clone() for k, v in zip(self.keys, self.live)]
+
+    @torch.no_grad()
+    def update(self, step: int) -> None:
+        d = min(self.decay, (1.0 + step) / (10.0 + step))
+        torch._foreach_lerp_(self.avg, self.live, 1.0 - d)
+
+    def trained_weights(self) -> dict[str, torch.Tensor]:
+        return {k: v.detach().clone() for k, v in zip(self.keys, self.live)}
+
+    @contextmanager
+    def swapped(self):
+        kept = [v.detach().clone() for v in self.live]
+        with torch.no_grad():
+            for v, a in zip(self.live, self.avg):
+                v.copy_(a)
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for v, k in zip(self.live, kept):
+                    v.copy_(k)
+
+
 class _Runner:
     def __init__(self, cfg: RunConfig, make_family, info: DistInfo, device: torch.device):
         self.cfg, self.info, self.device = cfg, info, device
@@ -321,7 +366,10 @@ class _Runner:
         self.running: dict[str, list[float]] = {}
         self.best: dict = {"step": None, "value": None, "metric": f"val_{self.fam.select}"}
         self.last_val: dict = {}
+        self.average: WeightAverage | None = None  # RunConfig.ema
         self._prepare()
+        if cfg.ema > 0 and self.average is None:
+            self.average = WeightAverage(self.fam.model, cfg.ema)
         self.net = self.fam.model
         if info.distributed:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -357,7 +405,14 @@ class _Runner:
             raise CheckpointError(f"{folder}: saved with {prev.get('world_size', 1)} process(es), resuming with "
                                   f"{self.info.world}: the batches would differ")
         st = load_train_state(folder)
-        self.fam.model.load_state_dict(read_weights(folder, prev))
+        weights = read_weights(folder, prev)
+        if self.cfg.ema > 0:  # the files hold the average; the weights training goes on from are in the state
+            if "trained_weights" not in st:
+                raise CheckpointError(f"{folder}: trained without --ema; resume it without --ema or start a new run")
+            self.fam.model.load_state_dict({**weights, **st["trained_weights"]})
+            self.average = WeightAverage(self.fam.model, self.cfg.ema, weights)
+        else:
+            self.fam.model.load_state_dict(weights)
         self.fam.opt.load_state_dict(st["optimizer"])
         set_fused_adam(self.fam.opt, self.cfg.fused_optimizer, self.device)
         self.fam.load_extra_state(st.get("extra", {}))
@@ -382,12 +437,19 @@ class _Runner:
         if not self.info.is_main:
             return
         config = self._config()
-        if best:
-            save_checkpoint(self.out / "best", self.fam.model, config)
         state = {"optimizer": self.fam.opt.state_dict(), "extra": self.fam.extra_state(), "running": self.running,
                  "elapsed_s": self._elapsed(), "best": self.best}
-        save_checkpoint(self.out / "last", self.fam.model, config, train_state=state)
+        if self.average is not None:
+            state["trained_weights"] = self.average.trained_weights()
+        with self._averaged():
+            if best:
+                save_checkpoint(self.out / "best", self.fam.model, config)
+            save_checkpoint(self.out / "last", self.fam.model, config, train_state=state)
         self._plot()
+
+    def _averaged(self):
+        """The model holds the weight average inside this context (RunConfig.ema), else its trained weights."""
+        return self.average.swapped() if self.average is not None else nullcontext()
 
     def _plot(self) -> None:
         fam = self.fam
@@ -422,13 +484,14 @@ class _Runner:
         self.running = {}
         improved = False
         if evaluate:
-            improved = self._evaluate()
-            row.update({f"val_{k}": _fmt(v) for k, v in self.last_val.items()})
-            extra = getattr(self.fam, "extra_eval", None)
-            if extra:
-                with torch.no_grad(), autocast(self.device, self.precision):
-                    row.update({k: _fmt(float(v)) for k, v in extra().items()})
-                self.fam.model.train()
+            with self._averaged():
+                improved = self._evaluate()
+                row.update({f"val_{k}": _fmt(v) for k, v in self.last_val.items()})
+                extra = getattr(self.fam, "extra_eval", None)
+                if extra:
+                    with torch.no_grad(), autocast(self.device, self.precision):
+                        row.update({k: _fmt(float(v)) for k, v in extra().items()})
+                    self.fam.model.train()
         self.log.append(row)
         return improved
 
@@ -479,6 +542,8 @@ class _Runner:
                     if pool and self.step + 1 < cfg.steps:
                         ahead[self.step + 1] = prepare(self.step + 1)
                     metrics = self._train_step(rng, batch)
+                if self.average is not None:
+                    self.average.update(self.step + 1)
                 for k, v in metrics.items():
                     if not math.isfinite(v):
                         raise TrainingError(f"{fam.name}: {k} became {v} at step {self.step}; lower --lr")
@@ -523,6 +588,7 @@ class _Runner:
                                   "fused_optimizer": bool(fam.opt.param_groups[0].get("fused")),
                                   "prefetch": self.prefetching, "compiled": self.compiled,
                                   "threads": torch.get_num_threads()},
+                   "ema": cfg.ema,
                    "val": self.last_val, "best": self.best}
         if info.distributed:
             summary["ddp"] = replica_check(fam.model)
@@ -533,6 +599,10 @@ class _Runner:
             summary.update(getattr(fam, "summary", lambda: {})())
             atomic_write_text(self.out / "summary.json", _json(summary))
         if keep_model:  # in the layout a reloaded checkpoint has, so both compute alike
+            if self.average is not None:  # the weights the checkpoints hold
+                with torch.no_grad():
+                    for v, a in zip(self.average.live, self.average.avg):
+                        v.copy_(a)
             summary["model"] = fam.model.to(memory_format=torch.contiguous_format).eval()
         return summary
 

@@ -220,3 +220,56 @@ def test_precision_switch(sim_snapshot_path, text_cache_dir, tmp_path, tiny_conf
     assert all(close)
     with pytest.raises(TrainingError, match="precision must be one of"):
         train(tiny_config(sim_snapshot_path, tmp_path / "bad", text_cache_dir, precision="fp8"))
+
+
+def test_weight_average(sim_snapshot_path, text_cache_dir, tmp_path, tiny_config):
+    """--ema: the checkpoints hold the moving average of the weights, training itself is unchanged, and the
+    average is the one the decay schedule defines (checked against plain runs of 0, 1 and 2 steps)."""
+    from lorel.core.loop import TrainingError
+
+    plain = {}
+    for n in (0, 1, 2):
+        plain[n] = tmp_path / f"plain{n}"
+        train(tiny_config(sim_snapshot_path, plain[n], text_cache_dir, steps=n, eval_every=1, precision="fp32"))
+    avg = tmp_path / "avg"
+    summary = train(tiny_config(sim_snapshot_path, avg, text_cache_dir, steps=2, eval_every=1, precision="fp32",
+                                ema=0.5))
+    assert summary["ema"] == 0.5
+    w = {n: _weights(plain[n]) for n in plain}
+    trained = load_train_state(avg / "last")["trained_weights"]
+    saved = _weights(avg)
+    for k in trained:  # the optimiser's weights are those of the plain run
+        assert torch.equal(trained[k], w[2][k]), k
+    d1, d2 = min(0.5, 2 / 11), min(0.5, 3 / 12)
+    changed = 0
+    for k in saved:
+        expect = torch.lerp(torch.lerp(w[0][k], w[1][k], 1 - d1), w[2][k], 1 - d2)
+        assert torch.allclose(saved[k], expect, atol=1e-6, rtol=1e-5), k
+        changed += not torch.equal(saved[k], w[2][k])
+    assert changed > 0
+    assert _rows(avg)[-1]["batch_loss"] == _rows(plain[2])[-1]["batch_loss"]
+
+    # a resumed averaged run is the uninterrupted one
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    train(tiny_config(sim_snapshot_path, straight, text_cache_dir, steps=4, eval_every=2, ema=0.9))
+    train(tiny_config(sim_snapshot_path, split, text_cache_dir, steps=2, eval_every=2, ema=0.9))
+    train(tiny_config(sim_snapshot_path, split, text_cache_dir, steps=4, eval_every=2, ema=0.9, resume=True))
+    a, b = _weights(straight), _weights(split)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    ta, tb = (load_train_state(r / "last")["trained_weights"] for r in (straight, split))
+    assert all(torch.equal(ta[k], tb[k]) for k in ta)
+    # runs are resumed with the setting they were trained with
+    with pytest.raises(CheckpointError, match="ema"):
+        train(tiny_config(sim_snapshot_path, split, text_cache_dir, steps=6, eval_every=2, resume=True))
+    with pytest.raises(CheckpointError, match="cannot resume with ema=0.9; the run used 0.0"):
+        train(tiny_config(sim_snapshot_path, plain[2], text_cache_dir, steps=3, eval_every=1, precision="fp32",
+                          ema=0.9, resume=True))
+    cfg_file = plain[2] / "last" / "config.json"  # a run from before the setting existed
+    cfg = json.loads(cfg_file.read_text())
+    del cfg["train"]["ema"]
+    cfg_file.write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="trained without --ema"):
+        train(tiny_config(sim_snapshot_path, plain[2], text_cache_dir, steps=3, eval_every=1, precision="fp32",
+                          ema=0.9, resume=True))
+    with pytest.raises(TrainingError, match="ema must be in"):
+        train(tiny_config(sim_snapshot_path, tmp_path / "bad", text_cache_dir, ema=1.0))
