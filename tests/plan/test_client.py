@@ -111,7 +111,8 @@ def test_a_plan_whose_client_went_away_is_dropped(server, start_view, png_b64):
     def first():
         # 10x the work of 400 x 5, with which the bf16 planner finished inside the second client's 1 s wait
         body = _body(start_view, png_b64, samples=2000, iterations=10, horizon=30)  # the most a request may ask
-        long["r"] = httpx.post(f"{url}/api/plan", json=body, headers=auth, timeout=300)
+        # a generous timeout: on a loaded 2-core machine this plan took over 300 s (a CI run beside evaluations)
+        long["r"] = httpx.post(f"{url}/api/plan", json=body, headers=auth, timeout=900)
 
     t = threading.Thread(target=first)
     t.start()
@@ -122,7 +123,8 @@ def test_a_plan_whose_client_went_away_is_dropped(server, start_view, png_b64):
     with pytest.raises(httpx.TimeoutException):
         httpx.post(f"{url}/api/plan", json=_body(start_view, png_b64, samples=8, iterations=1), headers=auth,
                    timeout=httpx.Timeout(10, read=1.0))
-    t.join(300)
+    t.join(900)
+    assert "r" in long, "the long plan did not answer within 900 s"
     assert long["r"].status_code == 200, long["r"].text
     deadline = time.time() + 30
     while True:
