@@ -326,9 +326,6 @@ class WeightAverage:
         self.keys = [k for k, v in state.items() if v.is_floating_point()]
         self.live = [state[k] for k in self.keys]  # views of the model's own tensors (updated in place)
         src = average if average is not None else state
-        missing = [k for k in self.keys if k not in src]
-        if missing:
-            raise CheckpointError(f"the weight average lacks {missing[:3]}")
         self.avg = [src[k].detach().to(v.device, v.dtype).clone() for k, v in zip(self.keys, self.live)]
 
     @torch.no_grad()
@@ -336,17 +333,18 @@ class WeightAverage:
         d = min(self.decay, (1.0 + step) / (10.0 + step))
         torch._foreach_lerp_(self.avg, self.live, 1.0 - d)
 
-    def trained_weights(self) -> dict[str, torch.Tensor]:
-        return {k: v.detach().clone() for k, v in zip(self.keys, self.live)}
+    @torch.no_grad()
+    def load_into_model(self) -> None:
+        for v, a in zip(self.live, self.avg):
+            v.copy_(a)
 
     @contextmanager
     def swapped(self):
+        """Yields a copy of the trained weights (name -> tensor) while the model holds the average."""
         kept = [v.detach().clone() for v in self.live]
-        with torch.no_grad():
-            for v, a in zip(self.live, self.avg):
-                v.copy_(a)
+        self.load_into_model()
         try:
-            yield
+            yield dict(zip(self.keys, kept))
         finally:
             with torch.no_grad():
                 for v, k in zip(self.live, kept):
@@ -439,16 +437,17 @@ class _Runner:
         config = self._config()
         state = {"optimizer": self.fam.opt.state_dict(), "extra": self.fam.extra_state(), "running": self.running,
                  "elapsed_s": self._elapsed(), "best": self.best}
-        if self.average is not None:
-            state["trained_weights"] = self.average.trained_weights()
-        with self._averaged():
+        with self._averaged() as trained:
+            if trained is not None:  # what training goes on from: the files hold the average
+                state["trained_weights"] = trained
             if best:
                 save_checkpoint(self.out / "best", self.fam.model, config)
             save_checkpoint(self.out / "last", self.fam.model, config, train_state=state)
         self._plot()
 
     def _averaged(self):
-        """The model holds the weight average inside this context (RunConfig.ema), else its trained weights."""
+        """The model holds the weight average inside this context (RunConfig.ema), else its trained weights; it
+        yields a copy of the trained weights when averaging, else None."""
         return self.average.swapped() if self.average is not None else nullcontext()
 
     def _plot(self) -> None:
@@ -600,9 +599,7 @@ class _Runner:
             atomic_write_text(self.out / "summary.json", _json(summary))
         if keep_model:  # in the layout a reloaded checkpoint has, so both compute alike
             if self.average is not None:  # the weights the checkpoints hold
-                with torch.no_grad():
-                    for v, a in zip(self.average.live, self.average.avg):
-                        v.copy_(a)
+                self.average.load_into_model()
             summary["model"] = fam.model.to(memory_format=torch.contiguous_format).eval()
         return summary
 
