@@ -112,11 +112,18 @@ def _(grad_out, x, w, stride, padding, groups, need_x):
     return gx, torch.empty_like(w, memory_format=torch.channels_last), w.new_empty(w.shape[0])
 
 
-def fused_conv_relu_available() -> bool:
-    """oneDNN's convolution with the ReLU as a post-op (the kernel torch.compile's CPU backend calls), unless
-    oneDNN was switched off (``torch.backends.mkldnn.enabled = False``)."""
-    return (torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled
-            and hasattr(torch.ops.mkldnn, "_convolution_pointwise"))
+def fused_conv_relu_available(dtype: torch.dtype = torch.float32) -> bool:
+    """oneDNN's convolution with the ReLU as a post-op (the kernel torch.compile's CPU backend calls) in
+    ``dtype``, unless oneDNN was switched off (``torch.backends.mkldnn.enabled = False``). In bf16 it needs
+    the CPU features oneDNN's bf16 path asks for (AVX-512 BW/VL/DQ or AVX-NE-CONVERT): on a CPU without them
+    (an AMD EPYC of the Zen 3 generation, for one) the kernel raises instead of falling back, so the plain
+    convolution and ReLU run there."""
+    if not (torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled
+            and hasattr(torch.ops.mkldnn, "_convolution_pointwise")):
+        return False
+    if dtype == torch.bfloat16:
+        return bool(getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)())
+    return dtype == torch.float32
 
 
 class Conv2d(nn.Conv2d):
@@ -267,11 +274,13 @@ class ConvEncoder(nn.Module):
         b, v, _, h, w = s.shape
         dev = s.device.type
         # (torch.compile does its own fusing, from the plain ops)
-        if (self.fused_inference and not torch.is_grad_enabled() and dev == "cpu" and fused_conv_relu_available()
+        if (self.fused_inference and not torch.is_grad_enabled() and dev == "cpu"
                 and not torch.compiler.is_compiling()):
             dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else s.dtype
-            if dtype in (torch.float32, torch.bfloat16):
+            if fused_conv_relu_available(dtype):
                 return self.fc(self._conv_inference(s0, s, dtype).flatten(1))
+        if s0.shape[0] == 1 and b != 1:  # one start frame for every candidate, as the inference path takes it
+            s0 = s0.expand(b, -1, -1, -1, -1)
         x = torch.cat([s0, s], dim=2).reshape(b, v * 6, h, w) - 0.5
         return self.fc(self.conv(x))
 

@@ -286,6 +286,8 @@ def test_the_encoders_inference_path_equals_the_plain_stack(views, channels_last
         fast, plain = enc(s0, s).float(), _plain_conv_stack(enc, s0, s).float()
     torch.testing.assert_close(fast, plain, rtol=2e-2, atol=2e-2)
     assert (fast - plain).abs().max() < 0.05 * plain.abs().max()
+    # fused in bf16 only where oneDNN's bf16 kernels run on this CPU (elsewhere the plain modules, no error)
+    assert calls[8:] == ([torch.bfloat16] * 8 if fused_conv_relu_available(torch.bfloat16) else [])
     # gradients enabled: the plain path, and the gradients reach the first convolution
     enc(s0.expand_as(s), s).sum().backward()
     assert enc.conv[0].weight.grad is not None and enc.conv[0].weight.grad.abs().sum() > 0
