@@ -3,13 +3,15 @@
 Every caller that plans (``lorel plan``, the plan service, the evaluation) builds
 its parts here, so a model is loaded, prepared and named the same way
 everywhere. A version names where a model came from (class, step, snapshot)
-and the content hash of its files, so two trainings from the same recipe
-never share a name.
+and the content hash of its files, so two checkpoints share a name only when
+their weights and model settings are the same to the bit (a training repeated
+exactly, in another folder or at another speed, is the same model).
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,9 +35,33 @@ def checkpoint_folder(path: str | os.PathLike) -> Path:
     return path
 
 
+# What config.json records about the run rather than the model: where it ran, from which folder, how long it took
+# and how it was driven. A training repeated exactly writes the same weights with other values here.
+_RUN_RECORD = {"elapsed_s", "device", "world_size"}
+_RUN_RECORD_TRAIN = {"out", "snapshot", "threads", "device", "resume", "progress", "max_minutes", "stop_after"}
+
+
+def _model_config_bytes(raw: bytes) -> bytes:
+    """config.json without its run record (the snapshot's content hash stays, its path goes), canonically
+    serialised; a file that is not a JSON object is hashed as it is."""
+    try:
+        cfg = json.loads(raw)
+    except (UnicodeDecodeError, ValueError):
+        return raw
+    if not isinstance(cfg, dict):
+        return raw
+    cfg = {k: v for k, v in cfg.items() if k not in _RUN_RECORD}
+    if isinstance(cfg.get("train"), dict):
+        cfg["train"] = {k: v for k, v in cfg["train"].items() if k not in _RUN_RECORD_TRAIN}
+    if isinstance(cfg.get("snapshot"), dict):
+        cfg["snapshot"] = {k: v for k, v in cfg["snapshot"].items() if k != "path"}
+    return json.dumps(cfg, sort_keys=True, separators=(",", ":")).encode()
+
+
 def checkpoint_hash(path: str | os.PathLike) -> str:
-    """sha256 over the files that make a checkpoint's model: its weights and config.json (every file
-    but the training state when it holds no safetensors weights, e.g. LPIPS .pth files)."""
+    """sha256 over the files that make a checkpoint's model: its weights and config.json less the run record
+    (_RUN_RECORD: the run's folder, wall time, threads...), or every file but the training state when it holds
+    no safetensors weights (e.g. LPIPS .pth files)."""
     folder = checkpoint_folder(path)
     if not folder.exists():
         raise FileNotFoundError(f"{path}: no such checkpoint")
@@ -53,9 +79,12 @@ def checkpoint_hash(path: str | os.PathLike) -> str:
     h = hashlib.sha256()
     for p in files:
         h.update(p.name.encode() + b"\0")
-        with open(p, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
+        if p.name == "config.json":
+            h.update(_model_config_bytes(p.read_bytes()))
+        else:
+            with open(p, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
         h.update(b"\0")
     return h.hexdigest()
 

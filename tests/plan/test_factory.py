@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import torch
@@ -36,6 +37,30 @@ def test_versions_tell_retrained_models_apart(plan_reward_run, plan_dynamics_ckp
     assert h == checkpoint_hash(plan_reward_run)  # same files, same hash, wherever they are
     (run / "best" / "train_state.pt").write_bytes(b"optimiser moments")  # not model content
     assert checkpoint_hash(run) == h
+    # the run record in config.json is not model content either: a training repeated exactly, from another
+    # folder, at another speed, or resumed, writes the same weights and must keep its trials (issue 11)
+    cfg_path = run / "best" / "config.json"
+    original = cfg_path.read_text()
+    cfg = json.loads(original)
+    assert "elapsed_s" in cfg and isinstance(cfg.get("train"), dict)
+    cfg["elapsed_s"] = cfg["elapsed_s"] + 1234.5
+    cfg["device"], cfg["world_size"] = "cuda", 1
+    cfg["train"].update(out="/elsewhere/reward_s0", threads=7, resume=True, max_minutes=5.0)
+    if isinstance(cfg.get("snapshot"), dict):
+        cfg["snapshot"]["path"] = "/moved/snapshot"
+    cfg_path.write_text(json.dumps(cfg, indent=4))
+    assert checkpoint_hash(run) == h
+    # what the model is stays in: its settings, the data it saw, how it was trained
+    for key, value in (("model", {**cfg["model"], "_changed": 1}), ("step", cfg["step"] + 1)):
+        cfg_path.write_text(json.dumps({**cfg, key: value}))
+        assert checkpoint_hash(run) != h, key
+    cfg_path.write_text(json.dumps({**cfg, "train": {**cfg["train"], "lr": 0.5}}))
+    assert checkpoint_hash(run) != h
+    if isinstance(cfg.get("snapshot"), dict):
+        cfg_path.write_text(json.dumps({**cfg, "snapshot": {**cfg["snapshot"], "content_hash": "0" * 64}}))
+        assert checkpoint_hash(run) != h
+    cfg_path.write_text(original)
+    assert checkpoint_hash(run) == h
     weights = next((run / "best").glob("*.safetensors"))
     data = bytearray(weights.read_bytes())
     data[-1] ^= 1  # one bit of one weight
@@ -43,3 +68,26 @@ def test_versions_tell_retrained_models_apart(plan_reward_run, plan_dynamics_ckp
     assert checkpoint_hash(run) != h
     dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
     assert dyn.version.endswith(f"/sha:{checkpoint_hash(plan_dynamics_ckpt)[:12]}")
+
+
+def test_a_training_repeated_exactly_is_the_same_model(sim_snapshot_path, plan_text_cache, plan_reward_run,
+                                                          tmp_path):
+    """Retrained from the same seed into another folder, the reward's weights are the same to the bit; its
+    content hash (and so every evaluated trial's identity) must be too, and another seed's must not be."""
+    from lorel.reward.train import TrainConfig, train
+
+    def run(name, seed):
+        out = tmp_path / name
+        train(TrainConfig(snapshot=str(sim_snapshot_path), out=str(out), steps=4, n_pos=4, eval_every=2,
+                          eval_rows=16, threads=1, device="cpu", cache_dir=str(plan_text_cache), progress=False,
+                          test_fraction=0.25, seed=seed))
+        return out
+
+    again, other = run("again", 0), run("other_seed", 1)
+    cfg = json.loads((plan_reward_run / "best" / "config.json").read_text())
+    cfg_again = json.loads((again / "best" / "config.json").read_text())
+    assert cfg["train"]["out"] != cfg_again["train"]["out"]
+    assert (again / "best" / "model.safetensors").read_bytes() == (plan_reward_run / "best" /
+                                                                    "model.safetensors").read_bytes()
+    assert checkpoint_hash(again) == checkpoint_hash(plan_reward_run)
+    assert checkpoint_hash(other) != checkpoint_hash(plan_reward_run)
