@@ -383,12 +383,15 @@ def main(argv=None) -> int:
     for threads, row in res["threads"].items():
         mm = row["matmul_gflops"]
         print(f"\n{threads} thread(s), 1-min load {row['load_average_1m']}; 2048^2 matmul: fp32 {mm['fp32']:.0f} "
-              f"GFLOP/s, bf16 {mm['bf16']:.0f} GFLOP/s")
-        print(f"  {'path':8}{'p50 s':>8}{'p90 s':>8}{'n':>4}{'GFLOP/s':>9}{'of bf16':>9}   dynamics / reward / other")
+              f"GFLOP/s, bf16 {mm['bf16']:.1f} GFLOP/s")
+        # against the rate of the arithmetic the fast path runs: bf16 where the CPU has bf16 matrix units; without
+        # them the fast path is fp32 and torch's bf16 matmul is emulated, a rate no plan is measured against
+        ref = "bf16" if fast_precision == "bf16" else "fp32"
+        print(f"  {'path':8}{'p50 s':>8}{'p90 s':>8}{'n':>4}{'GFLOP/s':>9}{'of ' + ref:>9}   dynamics / reward / other")
         for k in paths:
             r = row[k]
             print(f"  {k:8}{r['p50_s']:8.3f}{r['p90_s']:8.3f}{r['n']:4d}{r['gflops']:9.0f}"
-                  f"{r['fraction_of_bf16_matmul']:9.0%}   {r['dynamics_share']:.0%} / {r['reward_share']:.0%} / "
+                  f"{r['gflops'] / mm[ref]:9.0%}   {r['dynamics_share']:.0%} / {r['reward_share']:.0%} / "
                   f"{r['cem_other_share']:.0%}")
         print(f"  fast / fp32 (p50): {row['fast_over_fp32_p50']:.2f}x; fast / one-batch: "
               f"{row['fast_over_one_batch_p50']:.2f}x ({row['candidate_threads']} candidate thread(s) at "

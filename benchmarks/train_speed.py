@@ -270,26 +270,40 @@ def bench_family(name, args, threads, rates, tmp) -> dict:
     best = out.get("compiled", out["fast"])
     out["speedup"] = best["samples_per_s"] / out["fp32"]["samples_per_s"]
     out["best_of_bf16_matmul"] = best["of_bf16_matmul"]
+    out["best_of_fp32_matmul"] = best["gflop_per_s"] / rates["fp32"]
+    # The bf16 goal is for a machine whose fast path runs bf16; without bf16 matrix hardware auto means fp32 and
+    # torch's bf16 matmul is emulated (well under 1 GFLOP/s on an AMD Zen 3), a rate no step is measured against.
+    out["bf16_goal_applies"] = out["fast"]["precision"] == "bf16"
     return out
+
+
+def _pct(x: float, applies: bool = True) -> str:
+    return f"{100 * x:7.0f}%" if applies else f"{'n/a':>8s}"
 
 
 def print_family(r: dict, rates: dict) -> None:
     print(f"\n{r['family']} at {r['threads']} thread(s), batch {r['fast']['batch']}")
     print(f"  {'path':5s} {'prec':5s} {'samples/s':>10s} {'GFLOP/smp':>10s} {'GFLOP/s':>8s} {'%fp32mm':>8s} "
           f"{'%bf16mm':>8s}   stages ms (fetch / prepare / forward / backward / optimiser / total)")
+    applies = r.get("bf16_goal_applies", True)
     for p in ("fp32", "fast"):
         x = r[p]
         st = x["stages_ms"]
         print(f"  {p:5s} {x['precision']:5s} {x['samples_per_s']:10.1f} {x['gflop_per_sample']:10.3f} "
-              f"{x['gflop_per_s']:8.1f} {100 * x['of_fp32_matmul']:7.0f}% {100 * x['of_bf16_matmul']:7.0f}%   "
+              f"{x['gflop_per_s']:8.1f} {_pct(x['of_fp32_matmul'])} {_pct(x['of_bf16_matmul'], applies)}   "
               + " / ".join(f"{st[s]:.0f}" for s in ("fetch", "prepare", "forward", "backward", "optimiser", "total")))
     if "compiled" in r:
         c = r["compiled"]
         print(f"  fast+compile   {c['samples_per_s']:10.1f} {'':10s} {c['gflop_per_s']:8.1f} {'':8s} "
-              f"{100 * c['of_bf16_matmul']:7.0f}%   step {c['step_ms']:.0f} ms; compiling cost {c['compile_s']:.0f} s")
+              f"{_pct(c['of_bf16_matmul'], applies)}   step {c['step_ms']:.0f} ms; "
+              f"compiling cost {c['compile_s']:.0f} s")
     print(f"  speed-up {r['speedup']:.2f}x ({'fast+compile' if 'compiled' in r else 'fast'} over fp32)", end="")
     if r["family"] in ("reward", "dynamics"):
         print(f"   goal >= {GOAL_SPEEDUP:.0f}x: {'PASS' if r['speedup'] >= GOAL_SPEEDUP else 'MISS'}", end="")
+    if not applies:
+        print(f"   step at {100 * r['best_of_fp32_matmul']:.0f}% of the fp32 matmul rate; bf16 goal: n/a (the fast "
+              "path runs fp32 here: no bf16 matrix hardware)")
+        return
     frac = r["best_of_bf16_matmul"]
     print(f"   step at {100 * frac:.0f}% of the bf16 matmul rate, goal >= {100 * GOAL_BF16_FRACTION:.0f}%: "
           f"{'PASS' if frac >= GOAL_BF16_FRACTION else 'MISS'}")
@@ -308,9 +322,31 @@ def side_by_side(args) -> None:
           f"({sum(fast) / sum(slow):.2f}x)")
 
 
+def reprint(path: str) -> None:
+    """The tables of a saved run, with the figures derived since it was saved computed from its own rates."""
+    try:
+        doc = json.loads(open(path).read())
+        results, machine = doc["results"], doc["machine"]
+    except (OSError, ValueError, KeyError) as e:
+        sys.exit(f"{path}: not a train_speed.py --json file ({e})")
+    print(f"(reprinted from {path}; measured with torch {machine.get('torch')}, "
+          f"bf16 flags {machine.get('cpu_bf16') or 'none'})")
+    shown = None
+    for r in results:
+        rates = machine[f"matmul_gflops_{r['threads']}t"]
+        if r["threads"] != shown:
+            shown = r["threads"]
+            print(f"\n== {shown} thread(s): 2048x2048 matmul fp32 {rates['fp32']:.0f} GFLOP/s, "
+                  f"bf16 {rates['bf16']:.1f} GFLOP/s")
+        best = r.get("compiled", r["fast"])
+        r.setdefault("best_of_fp32_matmul", best["gflop_per_s"] / rates["fp32"])
+        r.setdefault("bf16_goal_applies", r["fast"]["precision"] == "bf16")
+        print_family(r, rates)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--snapshot", required=True)
+    ap.add_argument("--snapshot", help="the snapshot to train from (required unless --reprint)")
     ap.add_argument("--steps", type=int, default=6, help="timed steps per path per round")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
@@ -320,7 +356,13 @@ def main() -> None:
                     help="also time the fast path under torch.compile, for the families that compile by default")
     ap.add_argument("--json", help="also write the figures here")
     ap.add_argument("--json-only", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--reprint", metavar="JSON", help="print the tables of a run saved with --json, measuring nothing")
     args = ap.parse_args()
+    if args.reprint:
+        reprint(args.reprint)
+        return
+    if not args.snapshot:
+        ap.error("--snapshot is required (or --reprint a saved run)")
     results, machine = [], {"cpu_bf16": list(cpu_bf16_flags()), "torch": torch.__version__}
     with tempfile.TemporaryDirectory() as tmp:
         for threads in args.threads:
@@ -329,7 +371,7 @@ def main() -> None:
             machine[f"matmul_gflops_{threads}t"] = {k: round(v, 1) for k, v in rates.items()}
             if not args.json_only:
                 print(f"\n== {threads} thread(s): 2048x2048 matmul fp32 {rates['fp32']:.0f} GFLOP/s, "
-                      f"bf16 {rates['bf16']:.0f} GFLOP/s")
+                      f"bf16 {rates['bf16']:.1f} GFLOP/s")
             for name in args.families:
                 with contextlib.redirect_stdout(sys.stderr) if args.json_only else contextlib.nullcontext():
                     r = bench_family(name, args, threads, rates, tmp)
