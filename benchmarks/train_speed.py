@@ -270,11 +270,12 @@ def bench_family(name, args, threads, rates, tmp) -> dict:
     best = out.get("compiled", out["fast"])
     out["speedup"] = best["samples_per_s"] / out["fp32"]["samples_per_s"]
     out["best_of_bf16_matmul"] = best["of_bf16_matmul"]
-    out["best_of_fp32_matmul"] = best["gflop_per_s"] / rates["fp32"]
-    # The bf16 goal is for a machine whose fast path runs bf16; without bf16 matrix hardware auto means fp32 and
-    # torch's bf16 matmul is emulated (well under 1 GFLOP/s on an AMD Zen 3), a rate no step is measured against.
-    out["bf16_goal_applies"] = out["fast"]["precision"] == "bf16"
     return out
+
+
+def print_rates(threads: int, rates: dict) -> None:
+    print(f"\n== {threads} thread(s): 2048x2048 matmul fp32 {rates['fp32']:.0f} GFLOP/s, "
+          f"bf16 {rates['bf16']:.1f} GFLOP/s")
 
 
 def _pct(x: float, applies: bool = True) -> str:
@@ -285,7 +286,9 @@ def print_family(r: dict, rates: dict) -> None:
     print(f"\n{r['family']} at {r['threads']} thread(s), batch {r['fast']['batch']}")
     print(f"  {'path':5s} {'prec':5s} {'samples/s':>10s} {'GFLOP/smp':>10s} {'GFLOP/s':>8s} {'%fp32mm':>8s} "
           f"{'%bf16mm':>8s}   stages ms (fetch / prepare / forward / backward / optimiser / total)")
-    applies = r.get("bf16_goal_applies", True)
+    # The bf16 goal is for a machine whose fast path runs bf16; without bf16 matrix hardware auto means fp32 and
+    # torch's bf16 matmul is emulated (well under 1 GFLOP/s on an AMD Zen 3), a rate no step is measured against.
+    applies = r["fast"]["precision"] == "bf16"
     for p in ("fp32", "fast"):
         x = r[p]
         st = x["stages_ms"]
@@ -301,7 +304,8 @@ def print_family(r: dict, rates: dict) -> None:
     if r["family"] in ("reward", "dynamics"):
         print(f"   goal >= {GOAL_SPEEDUP:.0f}x: {'PASS' if r['speedup'] >= GOAL_SPEEDUP else 'MISS'}", end="")
     if not applies:
-        print(f"   step at {100 * r['best_of_fp32_matmul']:.0f}% of the fp32 matmul rate; bf16 goal: n/a (the fast "
+        of_fp32 = r.get("compiled", r["fast"])["gflop_per_s"] / rates["fp32"]
+        print(f"   step at {100 * of_fp32:.0f}% of the fp32 matmul rate; bf16 goal: n/a (the fast "
               "path runs fp32 here: no bf16 matrix hardware)")
         return
     frac = r["best_of_bf16_matmul"]
@@ -323,7 +327,7 @@ def side_by_side(args) -> None:
 
 
 def reprint(path: str) -> None:
-    """The tables of a saved run, with the figures derived since it was saved computed from its own rates."""
+    """The tables of a saved run, its derived figures computed from its own matmul rates."""
     try:
         doc = json.loads(open(path).read())
         results, machine = doc["results"], doc["machine"]
@@ -336,11 +340,7 @@ def reprint(path: str) -> None:
         rates = machine[f"matmul_gflops_{r['threads']}t"]
         if r["threads"] != shown:
             shown = r["threads"]
-            print(f"\n== {shown} thread(s): 2048x2048 matmul fp32 {rates['fp32']:.0f} GFLOP/s, "
-                  f"bf16 {rates['bf16']:.1f} GFLOP/s")
-        best = r.get("compiled", r["fast"])
-        r.setdefault("best_of_fp32_matmul", best["gflop_per_s"] / rates["fp32"])
-        r.setdefault("bf16_goal_applies", r["fast"]["precision"] == "bf16")
+            print_rates(shown, rates)
         print_family(r, rates)
 
 
@@ -370,8 +370,7 @@ def main() -> None:
             rates = {"fp32": matmul_rate(torch.float32), "bf16": matmul_rate(torch.bfloat16)}
             machine[f"matmul_gflops_{threads}t"] = {k: round(v, 1) for k, v in rates.items()}
             if not args.json_only:
-                print(f"\n== {threads} thread(s): 2048x2048 matmul fp32 {rates['fp32']:.0f} GFLOP/s, "
-                      f"bf16 {rates['bf16']:.1f} GFLOP/s")
+                print_rates(threads, rates)
             for name in args.families:
                 with contextlib.redirect_stdout(sys.stderr) if args.json_only else contextlib.nullcontext():
                     r = bench_family(name, args, threads, rates, tmp)
