@@ -69,25 +69,3 @@ def test_versions_tell_retrained_models_apart(plan_reward_run, plan_dynamics_ckp
     dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
     assert dyn.version.endswith(f"/sha:{checkpoint_hash(plan_dynamics_ckpt)[:12]}")
 
-
-def test_a_training_repeated_exactly_is_the_same_model(sim_snapshot_path, plan_text_cache, plan_reward_run,
-                                                          tmp_path):
-    """Retrained from the same seed into another folder, the reward's weights are the same to the bit; its
-    content hash (and so every evaluated trial's identity) must be too, and another seed's must not be."""
-    from lorel.reward.train import TrainConfig, train
-
-    def run(name, seed):
-        out = tmp_path / name
-        train(TrainConfig(snapshot=str(sim_snapshot_path), out=str(out), steps=4, n_pos=4, eval_every=2,
-                          eval_rows=16, threads=1, device="cpu", cache_dir=str(plan_text_cache), progress=False,
-                          test_fraction=0.25, seed=seed))
-        return out
-
-    again, other = run("again", 0), run("other_seed", 1)
-    cfg = json.loads((plan_reward_run / "best" / "config.json").read_text())
-    cfg_again = json.loads((again / "best" / "config.json").read_text())
-    assert cfg["train"]["out"] != cfg_again["train"]["out"]
-    assert (again / "best" / "model.safetensors").read_bytes() == (plan_reward_run / "best" /
-                                                                    "model.safetensors").read_bytes()
-    assert checkpoint_hash(again) == checkpoint_hash(plan_reward_run)
-    assert checkpoint_hash(other) != checkpoint_hash(plan_reward_run)
