@@ -58,10 +58,31 @@ def _model_config_bytes(raw: bytes) -> bytes:
     return json.dumps(cfg, sort_keys=True, separators=(",", ":")).encode()
 
 
+def _safetensors_header_bytes(f) -> bytes:
+    """A safetensors file's header, canonically serialised; ``f`` is left at the start of the tensor data.
+
+    The safetensors writer keeps the metadata (format, family, step) in a hash map whose order changes from one
+    save to the next, so one model saved twice can get two header byte strings (three 4-step trainings from one
+    seed in one process: equal tensors, two different files each for best/ and last/). The header's JSON with
+    sorted keys, followed by the data bytes, is the same for equal tensors and metadata. A file too short or
+    whose header is not JSON is hashed as it is, from its first byte."""
+    head = f.read(8)
+    n = int.from_bytes(head, "little") if len(head) == 8 else -1
+    raw = f.read(n) if 0 < n <= 100_000_000 else b""
+    try:
+        header = json.loads(raw)
+    except (UnicodeDecodeError, ValueError):
+        header = None
+    if not isinstance(header, dict):
+        f.seek(0)
+        return b""
+    return b"safetensors-header:" + json.dumps(header, sort_keys=True, separators=(",", ":")).encode() + b"\0"
+
+
 def checkpoint_hash(path: str | os.PathLike) -> str:
-    """sha256 over the files that make a checkpoint's model: its weights and config.json less the run record
-    (_RUN_RECORD: the run's folder, wall time, threads...), or every file but the training state when it holds
-    no safetensors weights (e.g. LPIPS .pth files)."""
+    """sha256 over the files that make a checkpoint's model: its weights (a safetensors header with sorted keys)
+    and config.json less the run record (_RUN_RECORD: the run's folder, wall time, threads...), or every file but
+    the training state when it holds no safetensors weights (e.g. LPIPS .pth files)."""
     folder = checkpoint_folder(path)
     if not folder.exists():
         raise FileNotFoundError(f"{path}: no such checkpoint")
@@ -83,6 +104,8 @@ def checkpoint_hash(path: str | os.PathLike) -> str:
             h.update(_model_config_bytes(p.read_bytes()))
         else:
             with open(p, "rb") as f:
+                if p.suffix == ".safetensors":
+                    h.update(_safetensors_header_bytes(f))
                 for block in iter(lambda: f.read(1 << 20), b""):
                     h.update(block)
         h.update(b"\0")

@@ -69,3 +69,68 @@ def test_versions_tell_retrained_models_apart(plan_reward_run, plan_dynamics_ckp
     dyn = LearnedDynamics.from_checkpoint(plan_dynamics_ckpt)
     assert dyn.version.endswith(f"/sha:{checkpoint_hash(plan_dynamics_ckpt)[:12]}")
 
+
+
+def _rewrite_header(path, edit):
+    """Rewrite a safetensors file's JSON header through ``edit`` (tensor data untouched), padded as the format
+    asks (the header's length a multiple of 8)."""
+    raw = path.read_bytes()
+    n = int.from_bytes(raw[:8], "little")
+    header = edit(json.loads(raw[8:8 + n]))
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    path.write_bytes(len(text).to_bytes(8, "little") + text + raw[8 + n:])
+
+
+def test_the_hash_ignores_the_order_of_a_safetensors_header(plan_reward_run, tmp_path):
+    """The safetensors writer orders the metadata map differently from one save to the next; one model saved
+    twice must keep one hash, while a changed metadata value or tensor entry must not."""
+    run = tmp_path / "reward"
+    shutil.copytree(plan_reward_run, run)
+    weights = next((run / "best").glob("*.safetensors"))
+    h = checkpoint_hash(run)
+
+    def reverse(header):
+        out = {k: header[k] for k in reversed(list(header))}
+        out["__metadata__"] = {k: v for k, v in reversed(list(header["__metadata__"].items()))}
+        return out
+
+    before = weights.read_bytes()
+    _rewrite_header(weights, reverse)
+    assert weights.read_bytes() != before and checkpoint_hash(run) == h
+    _rewrite_header(weights, lambda hd: {**hd, "__metadata__": {**hd["__metadata__"], "step": "999"}})
+    assert checkpoint_hash(run) != h
+    weights.write_bytes(before)
+    name = next(k for k in json.loads(before[8:8 + int.from_bytes(before[:8], "little")]) if k != "__metadata__")
+
+    def rename(header):
+        return {("renamed" if k == name else k): v for k, v in header.items()}
+
+    _rewrite_header(weights, rename)
+    assert checkpoint_hash(run) != h
+
+
+def test_a_training_repeated_exactly_is_the_same_model(sim_snapshot_path, plan_text_cache, plan_reward_run,
+                                                          tmp_path):
+    """Retrained from the same seed into another folder, the reward's tensors are the same to the bit; its
+    content hash (and so every evaluated trial's identity) must be too, and another seed's must not be. (The
+    weight files' bytes may differ: see test_the_hash_ignores_the_order_of_a_safetensors_header.)"""
+    from safetensors.torch import load_file
+
+    from lorel.reward.train import TrainConfig, train
+
+    def run(name, seed):
+        out = tmp_path / name
+        train(TrainConfig(snapshot=str(sim_snapshot_path), out=str(out), steps=4, n_pos=4, eval_every=2,
+                          eval_rows=16, threads=1, device="cpu", cache_dir=str(plan_text_cache), progress=False,
+                          test_fraction=0.25, seed=seed))
+        return out
+
+    again, other = run("again", 0), run("other_seed", 1)
+    cfg = json.loads((plan_reward_run / "best" / "config.json").read_text())
+    cfg_again = json.loads((again / "best" / "config.json").read_text())
+    assert cfg["train"]["out"] != cfg_again["train"]["out"]
+    mine, theirs = (load_file(str(r / "best" / "model.safetensors")) for r in (again, plan_reward_run))
+    assert mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine)
+    assert checkpoint_hash(again) == checkpoint_hash(plan_reward_run)
+    assert checkpoint_hash(other) != checkpoint_hash(plan_reward_run)
