@@ -38,7 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--experiment", choices=["main", "generalisation", "ablations", "all"], default="main")
     p.add_argument("--out", required=True, help="results folder (trials.jsonl there makes reruns resume)")
     p.add_argument("--reward", nargs="+", help="LOReL reward checkpoint, or one per training seed (evaluation "
-                   "seed s plans with the s-th; their number must equal --seeds)")
+                   "seed s plans with the s-th; their number must equal --seeds, except when --methods names "
+                   "lorel_ensemble without lorel and lorel_sim: then any number, all averaged at every seed)")
     p.add_argument("--reward-pm", help="reward checkpoint trained without the pretrained LM (-PM)")
     p.add_argument("--reward-no-flipped", help="reward checkpoint trained without flipped negatives")
     p.add_argument("--reward-no-diff", help="reward checkpoint trained without different-instruction negatives")

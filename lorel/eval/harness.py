@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -65,8 +66,25 @@ def reward_seeds(ck: Checkpoints, seeds: int) -> list[str | None]:
         return r * seeds
     if len(r) != seeds:
         raise ValueError(f"{len(r)} reward checkpoints (one per training seed) but {seeds} evaluation seeds; "
-                         "give one reward per seed or set --seeds to the number of rewards")
+                         "give one reward per seed or set --seeds to the number of rewards (or, for an ensemble "
+                         "of all of them, --experiment main --methods lorel_ensemble without lorel and lorel_sim)")
     return r
+
+
+PER_SEED_REWARD = ("lorel", "lorel_sim")  # main-table methods whose seed s plans with reward training seed s
+
+
+def ensemble_only(cfg: EvalConfig) -> bool:
+    """Whether the run asks for no method that pairs rewards with seeds (only the main table, and --methods
+    without lorel and lorel_sim): then any number of rewards may be given, all of them members of
+    lorel_ensemble, which plans every seed with their mean."""
+    return (set(cfg.experiments) == {"main"} and bool(cfg.methods)
+            and not any(m in cfg.methods for m in PER_SEED_REWARD))
+
+
+def all_rewards(ck: Checkpoints) -> list:
+    r = ck.reward
+    return [] if r is None else [r] if isinstance(r, (str, os.PathLike)) else list(r)
 
 
 def _exists(p) -> bool:
@@ -97,7 +115,7 @@ def main_methods(ck: Checkpoints, cfg: EvalConfig) -> tuple[dict[str, MethodSpec
     """Method specs for the main table (a list of one spec per seed where the spec depends on the seed's
     reward), and the methods that cannot run here with the reason."""
     cem = cem_config(cfg)
-    rewards = reward_seeds(ck, cfg.seeds)
+    rewards = all_rewards(ck) if ensemble_only(cfg) else reward_seeds(ck, cfg.seeds)
     specs, skipped = {}, {}
     specs["random"] = RandomSpec()
     specs["oracle"] = PlannerSpec("oracle", "simulator", "oracle", cem=cem)
@@ -220,6 +238,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
                                              "sim_trials_factor": cfg.sim_trials_factor,
                                              "reward_per_seed": rewards,
                                              "training_seeds": len(set(rewards)) if any(rewards) else 0,
+                                             "ensemble_rewards": [str(r) for r in all_rewards(cfg.checkpoints)]
+                                             if "lorel_ensemble" in (cfg.methods or ()) else [],
                                              "cem": cfg.cem, "replan_every": cfg.replan_every}}
     rows_of = {name: [dict(done[_identity(s)], experiment=name, category=s.category) for s in specs]
                for name, specs in experiments.items()}
@@ -232,6 +252,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
 
 
 def ck_rewards(cfg: EvalConfig) -> list[str | None]:
+    """Each seed's own reward; none where no method plans a seed with its own (ensemble_only)."""
+    if ensemble_only(cfg):
+        return [None] * cfg.seeds
     return [str(r) if r else None for r in reward_seeds(cfg.checkpoints, cfg.seeds)]
 
 

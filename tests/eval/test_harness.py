@@ -292,3 +292,25 @@ def test_a_reward_ensemble_is_asked_for_by_name_and_has_its_own_identity(tmp_pat
     assert "two or more reward checkpoints" in skipped["lorel_ensemble"]
     with pytest.raises(ValueError, match="for the LOReL cost only"):
         PlannerSpec("x", "simulator", "oracle", reward_ensemble=(r1,))
+
+
+def test_an_ensemble_alone_takes_more_rewards_than_seeds(tmp_path):
+    """Asked for without lorel and lorel_sim (which plan seed s with reward s), lorel_ensemble may average
+    more rewards than there are seeds, every seed planning with all of them; naming a per-seed method with it
+    brings the one-to-one rule back."""
+    rewards = [_model_folder(tmp_path, f"r{i}", f"seed {i}".encode()) for i in range(4)]
+    dyn = _model_folder(tmp_path, "dyn", b"d")
+    ck = Checkpoints(reward=rewards, dynamics=dyn)
+    cfg = EvalConfig(out=str(tmp_path), checkpoints=ck, trials=1, seeds=2, experiments=("main",),
+                     methods=("random", "lorel_ensemble"))
+    rows = plan_experiments(cfg)[0]["main"]
+    ens = [s for s in rows if s.method.name == "lorel_ensemble"]
+    assert {s.seed for s in ens} == {0, 1} and len(ens) == 6 * 2
+    assert {(s.method.reward, s.method.reward_ensemble) for s in ens} == {(rewards[0], tuple(rewards[1:]))}
+    assert {s.method.name for s in rows} == {"random", "lorel_ensemble"}
+    with pytest.raises(ValueError, match="4 reward checkpoints .* but 2 evaluation seeds"):
+        plan_experiments(EvalConfig(out=str(tmp_path), checkpoints=ck, trials=1, seeds=2, experiments=("main",),
+                                    methods=("lorel", "lorel_ensemble")))
+    with pytest.raises(ValueError, match="4 reward checkpoints"):  # the other tables pair rewards with seeds
+        plan_experiments(EvalConfig(out=str(tmp_path), checkpoints=ck, trials=1, seeds=2,
+                                    experiments=("main", "ablations"), methods=("lorel_ensemble",)))
