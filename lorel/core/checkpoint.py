@@ -29,7 +29,8 @@ from pathlib import Path
 from typing import Callable
 
 import torch
-from safetensors.torch import load_file, safe_open, save_file
+from safetensors.torch import load_file, safe_open
+from safetensors.torch import save as safetensors_save
 
 from .atomic import atomic_dir, recover_dir
 
@@ -77,6 +78,29 @@ LEGACY: dict[str, tuple[Callable[[dict], dict], tuple]] = {
 }
 
 
+def canonical_safetensors_header(header: dict) -> bytes:
+    """A safetensors header as compact JSON with sorted keys (what lorel.plan.factory.checkpoint_hash reads)."""
+    return json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+
+
+def save_safetensors(tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict[str, str]) -> Path:
+    """Write ``tensors`` as a safetensors file whose bytes depend only on the tensors and ``metadata``.
+
+    safetensors' own writer lists the metadata map in an order that changes from one save to the next, so a
+    model saved twice made two files; here its header is rewritten with sorted keys (padded to 8 bytes as the
+    format asks), the tensor data left as written. Any safetensors reader loads it."""
+    raw = safetensors_save(tensors, metadata=metadata)
+    n = int.from_bytes(raw[:8], "little")
+    text = canonical_safetensors_header(json.loads(raw[8:8 + n]))
+    text += b" " * (-len(text) % 8)
+    path = Path(path)
+    with open(path, "wb") as f:
+        f.write(len(text).to_bytes(8, "little"))
+        f.write(text)
+        f.write(memoryview(raw)[8 + n:])
+    return path
+
+
 def save_checkpoint(folder: str | os.PathLike, model: torch.nn.Module, config: dict,
                     train_state: dict | None = None) -> Path:
     """Write one checkpoint folder atomically. ``config`` must hold family and step; model_class and
@@ -89,7 +113,7 @@ def save_checkpoint(folder: str | os.PathLike, model: torch.nn.Module, config: d
             "model": getattr(model, "hparams", {}), **config}
     with atomic_dir(folder) as tmp:
         weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-        save_file(weights, tmp / WEIGHTS, metadata={"format": FORMAT, "family": family, "step": str(step)})
+        save_safetensors(weights, tmp / WEIGHTS, {"format": FORMAT, "family": family, "step": str(step)})
         if train_state is not None:
             torch.save({**train_state, "step": step}, tmp / TRAIN_STATE)
         (tmp / CONFIG).write_text(json.dumps(full, indent=2, default=str))

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import save_file
 
 from ..core.atomic import atomic_dir
-from ..core.checkpoint import CONFIG, FORMAT, WEIGHTS, CheckpointError, find_checkpoint, read_config, read_weights
+from ..core.checkpoint import CONFIG, FORMAT, WEIGHTS, CheckpointError, find_checkpoint, read_config, read_weights, \
+    save_safetensors
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEMO_MODELS_DIR = REPO_ROOT / "models" / "demo"
@@ -102,7 +102,7 @@ def _convert(src: str | os.PathLike, family: str, dtype: torch.dtype, dst: Path,
     config["format"] = FORMAT
     config["demo_export"] = {**export, "source": str(Path(folder).resolve()), "dtype": str(dtype).split(".")[-1]}
     dst.mkdir(parents=True)
-    save_file(small, dst / WEIGHTS, metadata={"format": FORMAT, "family": family, "step": str(config["step"])})
+    save_safetensors(small, dst / WEIGHTS, {"format": FORMAT, "family": family, "step": str(config["step"])})
     (dst / CONFIG).write_text(json.dumps(config, indent=2, default=str))
     os.chmod(dst / WEIGHTS, 0o644)  # shipped files: readable by the service's user, like config.json
     src_bytes = sum(v.numel() * v.element_size() for v in state.values())

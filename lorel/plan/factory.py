@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from ..core.checkpoint import canonical_safetensors_header
 from .costs import Cost, EnsembleRewardCost, LorelRewardCost, OracleCost
 from .models import LearnedDynamics, SimulatorModel
 
@@ -64,8 +65,9 @@ def _safetensors_header_bytes(f) -> bytes:
     The safetensors writer keeps the metadata (format, family, step) in a hash map whose order changes from one
     save to the next, so one model saved twice can get two header byte strings (three 4-step trainings from one
     seed in one process: equal tensors, two different files each for best/ and last/). The header's JSON with
-    sorted keys, followed by the data bytes, is the same for equal tensors and metadata. A file too short or
-    whose header is not JSON is hashed as it is, from its first byte."""
+    sorted keys, followed by the data bytes, is the same for equal tensors and metadata (lorel.core.checkpoint.
+    save_safetensors writes files so since; older ones and other tools' may not be). A file too short or whose
+    header is not JSON is hashed as it is, from its first byte."""
     head = f.read(8)
     n = int.from_bytes(head, "little") if len(head) == 8 else -1
     raw = f.read(n) if 0 < n <= 100_000_000 else b""
@@ -76,7 +78,7 @@ def _safetensors_header_bytes(f) -> bytes:
     if not isinstance(header, dict):
         f.seek(0)
         return b""
-    return b"safetensors-header:" + json.dumps(header, sort_keys=True, separators=(",", ":")).encode() + b"\0"
+    return b"safetensors-header:" + canonical_safetensors_header(header) + b"\0"
 
 
 def checkpoint_hash(path: str | os.PathLike) -> str:

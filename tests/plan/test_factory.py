@@ -113,8 +113,8 @@ def test_the_hash_ignores_the_order_of_a_safetensors_header(plan_reward_run, tmp
 def test_a_training_repeated_exactly_is_the_same_model(sim_snapshot_path, plan_text_cache, plan_reward_run,
                                                           tmp_path):
     """Retrained from the same seed into another folder, the reward's tensors are the same to the bit; its
-    content hash (and so every evaluated trial's identity) must be too, and another seed's must not be. (The
-    weight files' bytes may differ: see test_the_hash_ignores_the_order_of_a_safetensors_header.)"""
+    content hash (and so every evaluated trial's identity) must be too, and another seed's must not be; the weight
+    files are byte-for-byte equal (lorel.core.checkpoint.save_safetensors)."""
     from safetensors.torch import load_file
 
     from lorel.reward.train import TrainConfig, train
@@ -132,5 +132,31 @@ def test_a_training_repeated_exactly_is_the_same_model(sim_snapshot_path, plan_t
     assert cfg["train"]["out"] != cfg_again["train"]["out"]
     mine, theirs = (load_file(str(r / "best" / "model.safetensors")) for r in (again, plan_reward_run))
     assert mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine)
+    assert (again / "best" / "model.safetensors").read_bytes() == (plan_reward_run / "best" /
+                                                                    "model.safetensors").read_bytes()
     assert checkpoint_hash(again) == checkpoint_hash(plan_reward_run)
     assert checkpoint_hash(other) != checkpoint_hash(plan_reward_run)
+
+
+def test_a_model_saved_twice_is_one_file(tmp_path):
+    """save_safetensors sorts the header that safetensors' writer orders at random, so the bytes repeat; any
+    safetensors reader loads the file, with its tensors and metadata."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    from lorel.core.checkpoint import save_safetensors
+
+    g = torch.Generator().manual_seed(0)
+    tensors = {"b.weight": torch.randn(5, 3, generator=g), "a.bias": torch.randn(7, generator=g),
+               "steps": torch.arange(4), "half": torch.randn(3, generator=g).to(torch.bfloat16)}
+    meta = {"format": "lorel-checkpoint/2", "family": "reward", "step": "12", "zeta": "last"}
+    files = [save_safetensors(tensors, tmp_path / f"m{i}.safetensors", dict(reversed(list(meta.items())) if i % 2
+                                                                              else meta.items())) for i in range(6)]
+    raw = files[0].read_bytes()
+    assert all(f.read_bytes() == raw for f in files[1:])
+    n = int.from_bytes(raw[:8], "little")
+    assert n % 8 == 0 and list(json.loads(raw[8:8 + n])) == sorted(json.loads(raw[8:8 + n]))
+    back = load_file(str(files[0]))
+    assert back.keys() == tensors.keys() and all(torch.equal(back[k], tensors[k]) for k in tensors)
+    with safe_open(str(files[0]), "pt") as f:
+        assert f.metadata() == meta
