@@ -23,6 +23,7 @@ naming the file.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from pathlib import Path
@@ -78,9 +79,25 @@ LEGACY: dict[str, tuple[Callable[[dict], dict], tuple]] = {
 }
 
 
-def canonical_safetensors_header(header: dict) -> bytes:
-    """A safetensors header as compact JSON with sorted keys (what lorel.plan.factory.checkpoint_hash reads)."""
-    return json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+def canonical_json(obj) -> bytes:
+    """Compact JSON with sorted keys: one byte string for equal content, whatever the dicts' order."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
+
+
+def read_safetensors_header(f) -> dict | None:
+    """The JSON header of the safetensors file open in ``f``, leaving ``f`` at the start of the tensor data; None
+    (``f`` back at its start) for a file too short or whose header is not a JSON object."""
+    head = f.read(8)
+    n = int.from_bytes(head, "little") if len(head) == 8 else -1
+    raw = f.read(n) if 0 < n <= 100_000_000 else b""
+    try:
+        header = json.loads(raw)
+    except (UnicodeDecodeError, ValueError):
+        header = None
+    if not isinstance(header, dict):
+        f.seek(0)
+        return None
+    return header
 
 
 def save_safetensors(tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict[str, str]) -> Path:
@@ -89,15 +106,14 @@ def save_safetensors(tensors: dict[str, torch.Tensor], path: str | os.PathLike, 
     safetensors' own writer lists the metadata map in an order that changes from one save to the next, so a
     model saved twice made two files; here its header is rewritten with sorted keys (padded to 8 bytes as the
     format asks), the tensor data left as written. Any safetensors reader loads it."""
-    raw = safetensors_save(tensors, metadata=metadata)
-    n = int.from_bytes(raw[:8], "little")
-    text = canonical_safetensors_header(json.loads(raw[8:8 + n]))
+    buf = io.BytesIO(safetensors_save(tensors, metadata=metadata))
+    text = canonical_json(read_safetensors_header(buf))
     text += b" " * (-len(text) % 8)
     path = Path(path)
     with open(path, "wb") as f:
         f.write(len(text).to_bytes(8, "little"))
         f.write(text)
-        f.write(memoryview(raw)[8 + n:])
+        f.write(buf.getbuffer()[buf.tell():])
     return path
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from ..core.checkpoint import canonical_safetensors_header
+from ..core.checkpoint import canonical_json, read_safetensors_header
 from .costs import Cost, EnsembleRewardCost, LorelRewardCost, OracleCost
 from .models import LearnedDynamics, SimulatorModel
 
@@ -56,29 +56,7 @@ def _model_config_bytes(raw: bytes) -> bytes:
         cfg["train"] = {k: v for k, v in cfg["train"].items() if k not in _RUN_RECORD_TRAIN}
     if isinstance(cfg.get("snapshot"), dict):
         cfg["snapshot"] = {k: v for k, v in cfg["snapshot"].items() if k != "path"}
-    return json.dumps(cfg, sort_keys=True, separators=(",", ":")).encode()
-
-
-def _safetensors_header_bytes(f) -> bytes:
-    """A safetensors file's header, canonically serialised; ``f`` is left at the start of the tensor data.
-
-    The safetensors writer keeps the metadata (format, family, step) in a hash map whose order changes from one
-    save to the next, so one model saved twice can get two header byte strings (three 4-step trainings from one
-    seed in one process: equal tensors, two different files each for best/ and last/). The header's JSON with
-    sorted keys, followed by the data bytes, is the same for equal tensors and metadata (lorel.core.checkpoint.
-    save_safetensors writes files so since; older ones and other tools' may not be). A file too short or whose
-    header is not JSON is hashed as it is, from its first byte."""
-    head = f.read(8)
-    n = int.from_bytes(head, "little") if len(head) == 8 else -1
-    raw = f.read(n) if 0 < n <= 100_000_000 else b""
-    try:
-        header = json.loads(raw)
-    except (UnicodeDecodeError, ValueError):
-        header = None
-    if not isinstance(header, dict):
-        f.seek(0)
-        return b""
-    return b"safetensors-header:" + canonical_safetensors_header(header) + b"\0"
+    return canonical_json(cfg)
 
 
 def checkpoint_hash(path: str | os.PathLike) -> str:
@@ -106,8 +84,13 @@ def checkpoint_hash(path: str | os.PathLike) -> str:
             h.update(_model_config_bytes(p.read_bytes()))
         else:
             with open(p, "rb") as f:
-                if p.suffix == ".safetensors":
-                    h.update(_safetensors_header_bytes(f))
+                # safetensors' own writer orders its metadata map differently from one save to the next (three
+                # 4-step trainings from one seed: equal tensors, two different files each for best/ and last/), so
+                # the header is hashed with sorted keys, then the data (lorel.core.checkpoint.save_safetensors
+                # writes it so; older files and other tools' may not); a header that does not parse is hashed as is
+                header = read_safetensors_header(f) if p.suffix == ".safetensors" else None
+                if header is not None:
+                    h.update(b"safetensors-header:" + canonical_json(header) + b"\0")
                 for block in iter(lambda: f.read(1 << 20), b""):
                     h.update(block)
         h.update(b"\0")

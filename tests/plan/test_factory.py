@@ -70,16 +70,16 @@ def test_versions_tell_retrained_models_apart(plan_reward_run, plan_dynamics_ckp
     assert dyn.version.endswith(f"/sha:{checkpoint_hash(plan_dynamics_ckpt)[:12]}")
 
 
-
 def _rewrite_header(path, edit):
     """Rewrite a safetensors file's JSON header through ``edit`` (tensor data untouched), padded as the format
     asks (the header's length a multiple of 8)."""
-    raw = path.read_bytes()
-    n = int.from_bytes(raw[:8], "little")
-    header = edit(json.loads(raw[8:8 + n]))
+    from lorel.core.checkpoint import read_safetensors_header
+
+    with open(path, "rb") as f:
+        header, data = edit(read_safetensors_header(f)), f.read()
     text = json.dumps(header, separators=(",", ":")).encode()
     text += b" " * (-len(text) % 8)
-    path.write_bytes(len(text).to_bytes(8, "little") + text + raw[8 + n:])
+    path.write_bytes(len(text).to_bytes(8, "little") + text + data)
 
 
 def test_the_hash_ignores_the_order_of_a_safetensors_header(plan_reward_run, tmp_path):
