@@ -424,8 +424,11 @@ class _Runner:
     # -- checkpoints ---------------------------------------------------------------------------------------------
     def _config(self) -> dict:
         snap = self.snap
+        source = {"path": str(snap.path), "content_hash": snap.content_hash}
+        if getattr(snap, "mug_slides", None) is not None:  # the scene variant its episodes came from
+            source["mug_slides"] = snap.mug_slides
         return {"family": self.fam.name, **self.fam.checkpoint_config(),
-                "snapshot": {"path": str(snap.path), "content_hash": snap.content_hash}, "cameras": snap.cameras,
+                "snapshot": source, "cameras": snap.cameras,
                 "episodes": len(snap), "split": self.split.describe(), "train": self.cfg.to_dict(),
                 "step": self.step, "examples": self.step * self.fam.examples_per_step,
                 "elapsed_s": round(self._elapsed(), 1), "world_size": self.info.world, "device": self.device.type,

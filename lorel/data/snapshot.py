@@ -178,7 +178,7 @@ def write_snapshot(
                                                (len(episodes), len(cams), nf, h, w, 3))
             actions = np.lib.format.open_memmap(tmp / "actions.npy", "w+", np.float32, (len(episodes), ns, adim))
             states = np.lib.format.open_memmap(tmp / "states.npy", "w+", np.float32, (len(episodes), nf, sdim))
-            hashes, changed = [], []
+            hashes, changed, scenes = [], [], set()
             for i, ref in enumerate(tqdm(episodes, desc="snapshot", unit="ep", disable=not progress)):
                 try:
                     digest = file_sha256(ref.path)
@@ -196,6 +196,7 @@ def write_snapshot(
                         raise SnapshotError(f"{ref.path}: cameras/length {r.cameras}/{r.num_frames} differ from "
                                             f"the first episode's {cams}/{nf}")
                     ep = r.read()
+                scenes.add(ep.metadata.get("mug_slides"))
                 frames[i] = ep.stacked_frames()
                 actions[i] = ep.actions
                 states[i] = ep.states
@@ -235,6 +236,9 @@ def write_snapshot(
                 "actions_shape": [len(episodes), ns, adim],
                 "states_shape": [len(episodes), nf, sdim],
                 "content_hash": _hash_files(tmp),
+                # the simulated scene's variant (docs/scene.md), so an evaluation can plan in the scene its models
+                # were trained on; null for episodes that do not record one (robot data, older collections)
+                "mug_slides": _one_scene(scenes),
                 **(extra or {}),
             }
             with open(tmp / "manifest.json", "w") as f:
@@ -243,6 +247,13 @@ def write_snapshot(
         lock.unlink(missing_ok=True)
         os.close(lock_fd)
     return out
+
+
+def _one_scene(scenes: set) -> str | list | None:
+    known = sorted(s for s in scenes if s)
+    if not known:
+        return None
+    return known[0] if len(known) == 1 and None not in scenes else sorted(scenes, key=str)
 
 
 class Snapshot:
@@ -286,6 +297,11 @@ class Snapshot:
     @property
     def cameras(self) -> list[str]:
         return self.manifest["cameras"]
+
+    @property
+    def mug_slides(self) -> str | list | None:
+        """The scene variant all its episodes were collected in; a list if they differ; None if unrecorded."""
+        return self.manifest.get("mug_slides")
 
     def __len__(self) -> int:
         return self.frames.shape[0]

@@ -21,7 +21,8 @@ def _evaluate(args) -> int:
     cfg = EvalConfig(out=args.out, checkpoints=ck, trials=args.trials, seeds=args.seeds, workers=args.workers,
                      experiments=exps, methods=tuple(args.methods) if args.methods else None, cem=cem,
                      replan_every=args.replan_every, sim_trials_factor=args.sim_trials_factor,
-                     generalisation_trials=args.gen_trials, ablation_trials=args.ablation_trials)
+                     generalisation_trials=args.gen_trials, ablation_trials=args.ablation_trials,
+                     mug_slides=args.mug_slides)
     try:
         summary = evaluate(cfg)
     except ValueError as exc:  # e.g. rewards and seeds that do not pair up
@@ -60,4 +61,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--replan-every", type=int, help="closed-loop: replan every k steps (default open-loop)")
     p.add_argument("--sim-trials-factor", type=float, default=1.0,
                    help="fraction of trials for the true-simulator methods (they are the slowest)")
+    p.add_argument("--mug-slides", choices=["limited", "unlimited"],
+                   help="scene variant the trials run in (docs/scene.md); default: the one the checkpoints' "
+                   "training data was collected in (refused if they differ), else the scene's default")
     p.set_defaults(func=_evaluate)

@@ -11,7 +11,7 @@ from ..envs import TASKS
 from ..plan.cem import PRESETS, CEMConfig
 from . import report
 from .runner import run_trials, with_fingerprints
-from .specs import MethodSpec, PlannerSpec, PolicySpec, RandomSpec, TrialSpec
+from .specs import KEYLESS_SCENE, MethodSpec, PlannerSpec, PolicySpec, RandomSpec, TrialSpec
 
 REPHRASINGS_FILE = Path(__file__).with_name("rephrasings.json")
 # "project_written": free rephrasings written by this project's authors (the paper's fifth category
@@ -53,6 +53,9 @@ class EvalConfig:
     sim_trials_factor: float = 1.0  # fewer trials for the slow true-simulator methods if < 1
     generalisation_trials: int | None = None  # per task, category and seed (default: trials)
     ablation_trials: int | None = None  # per task and seed for the ablations (default: trials)
+    # the scene variant the trials run in (docs/scene.md, "Mug slides"); None: the one the checkpoints' training
+    # data was collected in, or the scene's default when none records it
+    mug_slides: str | None = None
 
 
 def reward_seeds(ck: Checkpoints, seeds: int) -> list[str | None]:
@@ -85,6 +88,56 @@ def ensemble_only(cfg: EvalConfig) -> bool:
 def all_rewards(ck: Checkpoints) -> list:
     r = ck.reward
     return [] if r is None else [r] if isinstance(r, (str, os.PathLike)) else list(r)
+
+
+def checkpoint_paths(ck: Checkpoints) -> list[str]:
+    """Every model checkpoint the run was given (not the LPIPS weights, which are not trained on our data)."""
+    out = [str(p) for p in all_rewards(ck)]
+    for name in ("reward_pm", "reward_no_flipped", "reward_no_diff", "dynamics", "lcbc", "lcrl"):
+        p = getattr(ck, name)
+        if p:
+            out.append(str(p))
+    return out
+
+
+def trained_scene(path: str) -> str | list | None:
+    """The scene variant a checkpoint's training snapshot was collected in, as its config.json records it (None
+    for a checkpoint that does not: trained before snapshots recorded it, or on robot data)."""
+    from ..core.checkpoint import CheckpointError, find_checkpoint, read_config
+
+    try:
+        snap = read_config(find_checkpoint(path)).get("snapshot")
+    except CheckpointError:  # not readable here: the method that loads it says why, in its own words
+        return None
+    return snap.get("mug_slides") if isinstance(snap, dict) else None
+
+
+def resolve_scene(cfg: EvalConfig) -> str:
+    """The scene the trials run in: --mug-slides if given, else the one every checkpoint was trained in. A
+    checkpoint trained in another scene than the one asked for, or checkpoints from different scenes, are refused:
+    a model planning in a scene it never saw would be measured against the wrong physics without a word."""
+    from ..envs import DEFAULT_MUG_SLIDES, MUG_SLIDES
+
+    if cfg.mug_slides is not None and cfg.mug_slides not in MUG_SLIDES:
+        raise ValueError(f"unknown scene variant {cfg.mug_slides!r}; choose from {list(MUG_SLIDES)}")
+    recorded = {}
+    for p in checkpoint_paths(cfg.checkpoints):
+        if _exists(p):
+            scene = trained_scene(p)
+            if scene is not None:
+                recorded[p] = scene if isinstance(scene, str) else "mixed (" + ", ".join(map(str, scene)) + ")"
+    scenes = sorted(set(recorded.values()))
+    if cfg.mug_slides is not None:
+        other = {p: v for p, v in recorded.items() if v != cfg.mug_slides}
+        if other:
+            raise ValueError(f"--mug-slides {cfg.mug_slides} asked, but " + "; ".join(
+                f"{p} was trained on {v} data" for p, v in sorted(other.items()))
+                + " (docs/scene.md, \"Mug slides\"); evaluate in the scene the models were trained in")
+        return cfg.mug_slides
+    if len(scenes) > 1 or (scenes and scenes[0] not in MUG_SLIDES):
+        raise ValueError("the checkpoints were trained in different scene variants: " + "; ".join(
+            f"{p}: {v}" for p, v in sorted(recorded.items())) + "; give models of one scene, or --mug-slides")
+    return scenes[0] if scenes else DEFAULT_MUG_SLIDES
 
 
 def _exists(p) -> bool:
@@ -159,7 +212,7 @@ def main_methods(ck: Checkpoints, cfg: EvalConfig) -> tuple[dict[str, MethodSpec
     return specs, skipped
 
 
-def _trials(experiment, method, cfg, instructions_by_task, categories=("original",), factor=1.0):
+def _trials(experiment, method, cfg, instructions_by_task, categories=("original",), factor=1.0, scene=None):
     """``method``: one spec for every seed, or a list with one spec per seed."""
     n = max(1, round(cfg.trials * factor))
     per_seed = method if isinstance(method, list) else [method] * cfg.seeds
@@ -171,12 +224,13 @@ def _trials(experiment, method, cfg, instructions_by_task, categories=("original
                 for trial in range(n):
                     # Several rephrasings per category: trials cycle through them.
                     out.append(TrialSpec(experiment, per_seed[seed], task, seed, trial,
-                                         phrases[trial % len(phrases)], cat))
+                                         phrases[trial % len(phrases)], cat, scene=scene or KEYLESS_SCENE))
     return out
 
 
 def plan_experiments(cfg: EvalConfig) -> tuple[dict[str, list[TrialSpec]], dict[str, str]]:
     ck = cfg.checkpoints
+    scene = resolve_scene(cfg)
     reph = rephrasings()
     original = {t: {"original": [TASKS[t].instruction]} for t in TASKS}
     experiments, skipped = {}, {}
@@ -186,7 +240,7 @@ def plan_experiments(cfg: EvalConfig) -> tuple[dict[str, list[TrialSpec]], dict[
         for name, spec in specs.items():
             first = spec[0] if isinstance(spec, list) else spec
             slow = isinstance(first, PlannerSpec) and first.slow
-            rows += _trials("main", spec, cfg, original, factor=cfg.sim_trials_factor if slow else 1.0)
+            rows += _trials("main", spec, cfg, original, factor=cfg.sim_trials_factor if slow else 1.0, scene=scene)
         experiments["main"] = rows
     cem = cem_config(cfg)
 
@@ -200,7 +254,7 @@ def plan_experiments(cfg: EvalConfig) -> tuple[dict[str, list[TrialSpec]], dict[
             if _exists(reward) and _exists(ck.dynamics):
                 spec = planner(name, reward_seeds(Checkpoints(reward=reward), cfg.seeds))
                 factor = (cfg.generalisation_trials or cfg.trials) / cfg.trials
-                rows += _trials("generalisation", spec, cfg, reph, categories=CATEGORIES, factor=factor)
+                rows += _trials("generalisation", spec, cfg, reph, categories=CATEGORIES, factor=factor, scene=scene)
             else:
                 skipped[f"generalisation/{name}"] = "needs its reward checkpoint and the dynamics checkpoint"
         experiments["generalisation"] = rows
@@ -211,7 +265,7 @@ def plan_experiments(cfg: EvalConfig) -> tuple[dict[str, list[TrialSpec]], dict[
             if _exists(reward) and _exists(ck.dynamics):
                 spec = planner(name, reward_seeds(Checkpoints(reward=reward), cfg.seeds))
                 factor = (cfg.ablation_trials or cfg.trials) / cfg.trials
-                rows += _trials("ablations", spec, cfg, original, factor=factor)
+                rows += _trials("ablations", spec, cfg, original, factor=factor, scene=scene)
             else:
                 skipped[f"ablations/{name}"] = "needs its reward checkpoint and the dynamics checkpoint"
         experiments["ablations"] = rows
@@ -240,7 +294,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
                                              "training_seeds": len(set(rewards)) if any(rewards) else 0,
                                              "ensemble_rewards": [str(r) for r in all_rewards(cfg.checkpoints)]
                                              if "lorel_ensemble" in (cfg.methods or ()) else [],
-                                             "cem": cfg.cem, "replan_every": cfg.replan_every}}
+                                             "cem": cfg.cem, "replan_every": cfg.replan_every,
+                                             "mug_slides": resolve_scene(cfg)}}
     rows_of = {name: [dict(done[_identity(s)], experiment=name, category=s.category) for s in specs]
                for name, specs in experiments.items()}
     refs = references(rows_of)

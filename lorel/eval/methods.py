@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .specs import MethodSpec, PlannerSpec, PolicySpec, RandomSpec
+from .specs import KEYLESS_SCENE, MethodSpec, PlannerSpec, PolicySpec, RandomSpec
 
 
 class Method:
@@ -46,11 +46,12 @@ def _observe(env):
 class PlannerMethod(Method):
     """Models load once per worker (here); each trial gets its own cost and MPC run."""
 
-    def __init__(self, spec: PlannerSpec):
+    def __init__(self, spec: PlannerSpec, scene: str = KEYLESS_SCENE):
         from ..plan import factory
 
         self.spec = spec
-        self.model = factory.build_model(spec.model, spec.dynamics, spec.device)
+        # the true simulator plans in the scene its trials run in
+        self.model = factory.build_model(spec.model, spec.dynamics, spec.device, mug_slides=scene)
         self.reward = None
         if spec.cost == "lorel":
             self.reward = factory.load_reward_for_planning(spec.reward, spec.device)
@@ -95,11 +96,12 @@ class PolicyMethod(Method):
         return np.asarray(self.policy.act(self.s0, obs["image"][None], self.emb)[0], np.float64)
 
 
-def build_method(spec: MethodSpec) -> Method:
+def build_method(spec: MethodSpec, scene: str = KEYLESS_SCENE) -> Method:
+    """The method of ``spec`` for trials in the scene variant ``scene``."""
     if isinstance(spec, RandomSpec):
         return RandomMethod()
     if isinstance(spec, PlannerSpec):
-        return PlannerMethod(spec)
+        return PlannerMethod(spec, scene)
     if isinstance(spec, PolicySpec):
         return PolicyMethod(spec)
     raise ValueError(f"not a method spec: {spec!r}")

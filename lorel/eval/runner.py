@@ -39,22 +39,34 @@ def _worker_init(cameras):
     import torch
 
     torch.set_num_threads(1)
-    from ..envs import LorelTabletopEnv
-
-    _WORKER["env"] = LorelTabletopEnv(cameras=tuple(cameras))
+    _WORKER["cameras"] = tuple(cameras)
+    _WORKER["envs"] = {}
     _WORKER["methods"] = {}
 
 
-def _method(spec: MethodSpec):
-    m = _WORKER["methods"].get(spec)
+def _env(scene: str):
+    """This worker's simulator of one scene variant (made on first use)."""
+    env = _WORKER["envs"].get(scene)
+    if env is None:
+        from ..envs import LorelTabletopEnv
+
+        env = _WORKER["envs"][scene] = LorelTabletopEnv(cameras=_WORKER["cameras"], mug_slides=scene)
+    return env
+
+
+def _method(spec: MethodSpec, scene: str):
+    m = _WORKER["methods"].get((spec, scene))
     if m is None:
-        m = _WORKER["methods"][spec] = build_method(spec)
+        m = _WORKER["methods"][(spec, scene)] = build_method(spec, scene)
     return m
 
 
 def run_trial(spec: TrialSpec, env=None, method=None) -> dict:
-    env = env if env is not None else _WORKER["env"]
-    method = method if method is not None else _method(spec.method)
+    env = env if env is not None else _env(spec.scene)
+    if env.mug_slides != spec.scene:
+        raise ValueError(f"trial {spec.base_key} is for the {spec.scene!r} scene, the simulator given is "
+                         f"{env.mug_slides!r}")
+    method = method if method is not None else _method(spec.method, spec.scene)
     task = TASKS[spec.task]
     rng = trial_rng(spec.task, spec.seed, spec.trial)
     layout = task.start(rng)
@@ -76,7 +88,7 @@ def run_trial(spec: TrialSpec, env=None, method=None) -> dict:
         "key": spec.key, "fingerprint": spec.fingerprint, "experiment": spec.experiment,
         "method": spec.method.name, "task": spec.task,
         "seed": spec.seed, "trial": spec.trial, "instruction": spec.instruction, "category": spec.category,
-        "success": success_step is not None, "success_step": success_step,
+        "scene": spec.scene, "success": success_step is not None, "success_step": success_step,
         "best_progress": float(best_progress), "wall_s": time.perf_counter() - t0,
         **method.trial_info(),
     }

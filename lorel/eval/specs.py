@@ -77,6 +77,9 @@ class PolicySpec:
 
 MethodSpec = Union[RandomSpec, PlannerSpec, PolicySpec]
 
+# Trials in this scene variant keep the keys they had before the variant became part of a trial's identity.
+KEYLESS_SCENE = "limited"
+
 # The options that change what a method does (device does not), and the model files it reads.
 _FILES = {"dynamics", "reward", "lpips_weights", "checkpoint"}
 _NOT_IDENTITY = {"device", "name"}
@@ -128,12 +131,16 @@ class TrialSpec:
     instruction: str
     category: str = "original"
     fingerprint: str = ""  # method_fingerprint(method), computed once by whoever plans the trials
+    scene: str = KEYLESS_SCENE  # the mug-slide variant the trial runs in (lorel.envs.MUG_SLIDES, docs/scene.md)
 
     @property
     def base_key(self) -> str:
-        """Which trial this is, whatever models ran it."""
-        return "|".join(str(x) for x in (self.experiment, self.method.name, self.task, self.category, self.instruction,
-                                         self.seed, self.trial))
+        """Which trial this is, whatever models ran it. The scene is part of it, except the one every trial ran in
+        before the variants existed, so those rows keep their keys."""
+        parts = [self.experiment, self.method.name, self.task, self.category, self.instruction, self.seed, self.trial]
+        if self.scene != KEYLESS_SCENE:
+            parts.append(f"scene={self.scene}")
+        return "|".join(str(x) for x in parts)
 
     @property
     def key(self) -> str:

@@ -131,14 +131,15 @@ def load_reward_for_planning(path: str | os.PathLike, device="cpu", cache_dir=No
 
 
 def build_model(kind: str, dynamics: str | os.PathLike | None = None, device="cpu", image_size: int = 64,
-                cameras=("lorel_front",), compile: bool = False):
-    """'learned' (a dynamics checkpoint) or 'simulator' (the true simulator, for diagnostics)."""
+                cameras=("lorel_front",), compile: bool = False, mug_slides: str | None = None):
+    """'learned' (a dynamics checkpoint) or 'simulator' (the true simulator, for diagnostics; ``mug_slides``: its
+    scene variant, default the scene's default)."""
     if kind == "learned":
         if not dynamics:
             raise ValueError("the learned-dynamics planner needs a dynamics checkpoint")
         return LearnedDynamics.from_checkpoint(dynamics, device, compile=compile)
     if kind == "simulator":
-        return SimulatorModel(image_size=image_size, cameras=cameras)
+        return SimulatorModel(image_size=image_size, cameras=cameras, mug_slides=mug_slides)
     raise ValueError(f"unknown rollout model {kind!r}; choose from {list(MODEL_KINDS)}")
 
 

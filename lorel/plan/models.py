@@ -125,12 +125,12 @@ class SimulatorModel:
     name = "simulator"
     thread_safe = False  # one MuJoCo state, stepped candidate by candidate
 
-    def __init__(self, image_size: int = 64, cameras=("lorel_front",)):
-        from ..envs import LorelTabletopEnv
+    def __init__(self, image_size: int = 64, cameras=("lorel_front",), mug_slides: str | None = None):
+        from ..envs import DEFAULT_MUG_SLIDES, LorelTabletopEnv
         from ..envs.tabletop import Renderer
 
         self.env = LorelTabletopEnv(image_size=image_size, cameras=tuple(cameras), render=False,
-                                    max_episode_steps=10**9)
+                                    max_episode_steps=10**9, mug_slides=mug_slides or DEFAULT_MUG_SLIDES)
         self.renderer = Renderer(self.env.model, image_size, tuple(cameras))
         self.views = len(cameras)
         self.image_size = image_size

@@ -11,6 +11,7 @@ from lorel.data.collect import CollectConfig, collect, episode_name
 from lorel.data.episode import read_episode
 from lorel.data.hdf5io import FormatError, export_hdf5, read_labels_csv
 from lorel.data.snapshot import EpisodeRef, LabelRow, Snapshot, SnapshotError, write_snapshot
+from lorel.envs import DEFAULT_MUG_SLIDES
 
 LOREL = [sys.executable, "-m", "lorel"]
 
@@ -50,6 +51,7 @@ def test_snapshot_contents_and_hash(sim_snapshot_path, sim_episode_dir):
     m = snap.manifest
     assert m["counts"]["episodes"] == 48 and m["counts"]["labels"] == 48
     assert m["counts"]["did_nothing"] == sum(r["instruction"] == "do nothing" for r in snap.labels)
+    assert snap.mug_slides == DEFAULT_MUG_SLIDES  # the scene variant its episodes were collected in
     snap.verify()
     ep = read_episode(sim_episode_dir / episode_name(1005))
     i = [e["episode_id"] for e in snap.episodes].index("ep_00001005")

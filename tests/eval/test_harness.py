@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from lorel.envs import TASKS, LorelTabletopEnv
+from lorel.envs import STATE_NAMES, TASKS, LorelTabletopEnv
 from lorel.eval import report
 from lorel.eval.harness import CATEGORIES, Checkpoints, EvalConfig, main_methods, plan_experiments, rephrasings
 from lorel.eval.methods import PlannerMethod, build_method, render_goal
@@ -314,3 +314,67 @@ def test_an_ensemble_alone_takes_more_rewards_than_seeds(tmp_path):
     with pytest.raises(ValueError, match="4 reward checkpoints"):  # the other tables pair rewards with seeds
         plan_experiments(EvalConfig(out=str(tmp_path), checkpoints=ck, trials=1, seeds=2,
                                     experiments=("main", "ablations"), methods=("lorel_ensemble",)))
+
+
+def _trained_on(tmp_path, name: str, scene) -> str:
+    """A checkpoint folder whose config.json records the scene variant of its training snapshot."""
+    d = tmp_path / name
+    d.mkdir()
+    snapshot = {"path": "snap", "content_hash": "0" * 64}
+    if scene is not None:
+        snapshot["mug_slides"] = scene
+    (d / "config.json").write_text(json.dumps({"format": "lorel-checkpoint/2", "family": "reward", "step": 1,
+                                               "model_class": "RewardClassifier", "snapshot": snapshot}))
+    return str(d)
+
+
+def test_trials_run_in_the_scene_the_models_were_trained_in(tmp_path):
+    """The scene variant comes from the checkpoints' training data unless asked for; a model of one scene is
+    refused in the other, and models of two scenes together are refused."""
+    from lorel.envs import DEFAULT_MUG_SLIDES
+    from lorel.eval.harness import resolve_scene
+
+    unl, lim, old = (_trained_on(tmp_path, n, s) for n, s in (("u", "unlimited"), ("l", "limited"), ("o", None)))
+
+    def scene(mug_slides=None, **ck):
+        return resolve_scene(EvalConfig(out=str(tmp_path), checkpoints=Checkpoints(**ck), mug_slides=mug_slides))
+
+    assert scene(reward=[unl], dynamics=unl) == "unlimited"
+    assert scene(reward=old, dynamics=lim) == "limited"
+    assert scene(reward=old) == scene() == DEFAULT_MUG_SLIDES  # nothing recorded: the scene's default
+    assert scene("unlimited", reward=old) == "unlimited"
+    with pytest.raises(ValueError, match=f"--mug-slides limited asked, but {unl} was trained on unlimited"):
+        scene("limited", reward=[unl])
+    with pytest.raises(ValueError, match="different scene variants"):
+        scene(reward=[lim], dynamics=unl)
+    with pytest.raises(ValueError, match="unknown scene variant"):
+        scene("loose")
+    specs = plan_experiments(EvalConfig(out=str(tmp_path), checkpoints=Checkpoints(), trials=1, seeds=1,
+                                        experiments=("main",), mug_slides="unlimited"))[0]["main"]
+    assert specs and {s.scene for s in specs} == {"unlimited"}
+
+
+def test_the_scene_is_part_of_a_trials_identity_and_of_where_it_runs(tmp_path):
+    from lorel.eval import runner
+
+    lim = TrialSpec("main", RandomSpec(), "move_black_mug_right", 0, 0, "move black mug right")
+    unl = TrialSpec("main", RandomSpec(), "move_black_mug_right", 0, 0, "move black mug right", scene="unlimited")
+    # the scene every trial ran in before the variants were part of a trial keeps the old key
+    assert lim.base_key == "main|random|move_black_mug_right|original|move black mug right|0|0"
+    assert unl.base_key == lim.base_key + "|scene=unlimited"
+    rows = run_trials([lim, unl], tmp_path / "trials.jsonl", workers=1, progress=False)
+    assert [r["scene"] for r in rows] == ["limited", "unlimited"]
+    assert {k: e.mug_slides for k, e in runner._WORKER["envs"].items()} == {"limited": "limited",
+                                                                             "unlimited": "unlimited"}
+    layout = TASKS["move_black_mug_right"].start(trial_rng("move_black_mug_right", 0, 0))
+    black_x = {}
+    for k, e in runner._WORKER["envs"].items():
+        e.reset(options={"layout": layout})
+        black_x[k] = float(e.qpos_state[STATE_NAMES.index("black_mug_x")])
+    # the task puts the mug at x = -0.2 +- 0.05; the limited slide holds it at -0.1 (docs/scene.md, "Mug slides")
+    assert black_x["unlimited"] < -0.12 and black_x["limited"] > -0.105, black_x
+    with pytest.raises(ValueError, match="is for the 'unlimited' scene"):
+        run_trial(unl, env=runner._WORKER["envs"]["limited"], method=build_method(RandomSpec()))
+    # the true simulator plans in its trials' scene
+    method = build_method(PlannerSpec("oracle", "simulator", "oracle"), "unlimited")
+    assert method.model.env.mug_slides == "unlimited"

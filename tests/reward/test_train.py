@@ -42,6 +42,7 @@ def test_run_folder(tiny_run, sim_snapshot_path):
     assert cfg["text_encoder"]["dim"] == 384
     snap = json.loads((sim_snapshot_path / "manifest.json").read_text())
     assert cfg["snapshot"]["content_hash"] == snap["content_hash"]
+    assert cfg["snapshot"]["mug_slides"] == snap["mug_slides"] == "limited"  # the scene the data came from
     assert cfg["train"]["lr"] == 1e-3 and cfg["step"] == 4
     assert set(cfg["val"]) >= {"acc", "bal_acc", "precision", "recall", "left_prior"}
     # best/ is chosen on validation balanced accuracy (the first step that reached the maximum)
