@@ -34,15 +34,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 _W: dict = {}
 
 
-def _init(checkpoints: list[str], cameras: tuple[str, ...]):
+def _init(checkpoints: list[str], cameras: tuple[str, ...], scene: str):
     import torch
 
     torch.set_num_threads(1)
     from lorel.envs import LorelTabletopEnv
     from lorel.plan.factory import build_model, load_reward_for_planning
 
-    _W["env"] = LorelTabletopEnv(cameras=cameras)
-    _W["model"] = build_model("simulator", cameras=cameras)
+    _W["env"] = LorelTabletopEnv(cameras=cameras, mug_slides=scene)
+    _W["model"] = build_model("simulator", cameras=cameras, mug_slides=scene)
     _W["rewards"] = [load_reward_for_planning(c) for c in checkpoints]
     _W["costs"] = {}  # (reward index, task) -> its LorelRewardCost: the instruction encoded once a worker
 
@@ -93,6 +93,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the candidates' actions")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", required=True)
+    ap.add_argument("--mug-slides", choices=["limited", "unlimited"], help="scene variant (docs/scene.md); default: "
+                    "the one the rewards were trained in, as `lorel evaluate` picks it")
     args = ap.parse_args()
     labels = args.label or [Path(c).name for c in args.checkpoint]
     if len(labels) != len(args.checkpoint):
@@ -103,10 +105,19 @@ def main() -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from tqdm import tqdm
 
+    from lorel.eval.harness import Checkpoints, EvalConfig, resolve_scene
+
+    try:
+        scene = resolve_scene(EvalConfig(out=args.out, checkpoints=Checkpoints(reward=list(args.checkpoint)),
+                                         mug_slides=args.mug_slides))
+    except ValueError as exc:
+        ap.error(str(exc))
+    args.mug_slides = scene  # recorded in ranking.json's config
+
     from lorel.envs import TASKS
 
     jobs = [(t, k, args.candidates, args.seed) for t in TASKS for k in range(args.starts)]
-    with get_context("spawn").Pool(args.workers, _init, (args.checkpoint, ("lorel_front",))) as pool:
+    with get_context("spawn").Pool(args.workers, _init, (args.checkpoint, ("lorel_front",), scene)) as pool:
         rows = list(tqdm(pool.imap(_one, jobs), total=len(jobs), desc="start states"))
 
     out = Path(args.out)
@@ -130,7 +141,8 @@ def main() -> int:
     (out / "ranking.json").write_text(json.dumps({"config": vars(args), "labels": labels, "table": table,
                                                   "rows": rows}, indent=1))
     lines = [f"Within-start ranking: {args.candidates} uniform random action sequences from each of {args.starts} "
-             f"evaluation start states a task (seed-0 starts), rolled in the true simulator; success on the final "
+             f"evaluation start states a task (seed-0 starts), rolled in the true simulator ({scene} mug slides); "
+             f"success on the final "
              f"state. top-1: the best-scored candidate succeeds; AUC: within each start state, averaged over the "
              f"starts with both outcomes (their number in brackets).", "",
              "| task | candidates succeeding | starts with any success | "

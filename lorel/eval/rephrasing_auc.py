@@ -406,6 +406,14 @@ def run(checkpoints: list[str], out: str | os.PathLike, *, labels: list[str] | N
         if (s.views, s.image_size, s.config.get("cameras", cameras)) != (first.views, first.image_size, cameras):
             raise RephrasingAUCError(f"checkpoint {lab!r} sees other images ({s.views} view(s) of {s.image_size} px) "
                                      f"than {labels[0]!r}; score them in separate runs")
+    from ..envs import DEFAULT_MUG_SLIDES
+
+    for lab, s in scorers.items():  # the fresh episodes are collected in the default scene only
+        scene = (s.config.get("snapshot") or {}).get("mug_slides") if isinstance(s.config.get("snapshot"), dict) \
+            else None
+        if scene is not None and scene != DEFAULT_MUG_SLIDES:
+            raise RephrasingAUCError(f"checkpoint {lab!r} was trained on {scene} mug-slide data; the fresh episodes "
+                                     f"are collected in the default scene ({DEFAULT_MUG_SLIDES}) only")
     if steps is None:
         steps = _snapshot_steps(first.config)
     if steps is None:

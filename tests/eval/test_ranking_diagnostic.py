@@ -54,6 +54,12 @@ def test_end_to_end_tables_follow_the_rows(tiny_reward, tmp_path):
         top = np.mean([r["success"][int(np.argmax(r["scores"][0]))] for r in mine])
         assert v["rewards"]["a"]["top1"] == pytest.approx(top)
     assert "| close_drawer |" in (out / "ranking.md").read_text()
+    assert res["config"]["mug_slides"] == "limited"  # the scene the reward's training data came from
+    # asked for the other scene, the script refuses the reward rather than rank in physics it never saw
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "ranking_diagnostic.py"), "--checkpoint", str(ckpt),
+                        "--mug-slides", "unlimited", "--out", str(tmp_path / "o2")],
+                       capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+    assert p.returncode == 2 and "was trained on limited data" in p.stderr, p.stderr[-2000:]
 
 
 def test_a_missing_checkpoint_is_named(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import csv
 import subprocess
 import sys
@@ -195,3 +196,20 @@ def test_cli_errors_name_the_problem(tiny_reward, tmp_path):
         ra.run([str(tiny_reward[0])], afile, episodes=2, progress=False)
     with pytest.raises(ra.RephrasingAUCError, match="label"):
         ra.run([str(tiny_reward[0])], tmp_path / "o2", labels=["a", "b"], episodes=2, progress=False)
+
+
+def test_a_reward_of_the_other_scene_is_refused(tiny_reward, tmp_path):
+    """The fresh episodes are collected in the default scene, so a reward trained in the other is not scored."""
+    import shutil
+
+    from lorel.core.checkpoint import find_checkpoint
+
+    other = tmp_path / "unlimited_reward"
+    shutil.copytree(tiny_reward[0], other)
+    cfg_path = find_checkpoint(other) / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    assert cfg["snapshot"]["mug_slides"] == "limited"
+    cfg["snapshot"]["mug_slides"] = "unlimited"
+    cfg_path.write_text(json.dumps(cfg))
+    with pytest.raises(ra.RephrasingAUCError, match="trained on unlimited mug-slide data"):
+        ra.run([str(other)], tmp_path / "o", episodes=2, progress=False)
