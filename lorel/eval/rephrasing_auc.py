@@ -54,25 +54,28 @@ class Episodes:
     meta: dict
 
 
-def _episode_meta(seed: int, cameras, image_size: int, steps: int, chunk: int) -> dict:
-    from ..envs import DEFAULT_MUG_SLIDES
-
+def _episode_meta(seed: int, cameras, image_size: int, steps: int, chunk: int, mug_slides: str) -> dict:
     return {"format": "lorel-rephrasing-episodes/1", "seed_start": int(seed), "chunk": int(chunk),
             "cameras": list(cameras), "image_size": int(image_size), "steps": int(steps),
-            "mug_slides": DEFAULT_MUG_SLIDES, "policy": "uniform_random", "tasks": list(TASKS)}
+            "mug_slides": mug_slides, "policy": "uniform_random", "tasks": list(TASKS)}
 
 
 def fresh_episodes(folder: str | os.PathLike, n: int, *, seed: int = DEFAULT_SEED, cameras=("lorel_front",),
-                   image_size: int = 64, steps: int = 20, chunk: int = CHUNK, progress: bool = True) -> Episodes:
+                   image_size: int = 64, steps: int = 20, chunk: int = CHUNK, progress: bool = True,
+                   mug_slides: str | None = None) -> Episodes:
     """Episodes seed .. seed+n-1, collected in chunks of ``chunk`` episodes into ``folder`` (each chunk written
-    atomically); a rerun loads the chunks already there and collects only the missing ones."""
+    atomically) in the scene variant ``mug_slides`` (default: the scene's default); a rerun loads the chunks
+    already there and collects only the missing ones."""
+    from ..envs import DEFAULT_MUG_SLIDES
+
+    mug_slides = mug_slides or DEFAULT_MUG_SLIDES
     if n < 1 or chunk < 1:
         raise RephrasingAUCError(f"need at least one episode and chunk size, got {n} and {chunk}")
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise RephrasingAUCError(f"{folder}: exists and is not a folder")
     folder.mkdir(parents=True, exist_ok=True)
-    meta = _episode_meta(seed, cameras, image_size, steps, chunk)
+    meta = _episode_meta(seed, cameras, image_size, steps, chunk, mug_slides)
     meta_path = folder / "meta.json"
     if meta_path.exists():
         try:
@@ -101,7 +104,8 @@ def fresh_episodes(folder: str | os.PathLike, n: int, *, seed: int = DEFAULT_SEE
                 raise RephrasingAUCError(f"{path}: holds seeds {c['seeds'][0]}.. not those of chunk {k}")
         else:
             first = seed + k * chunk
-            s0, sT, st0, stT, _ = _fresh_episodes(chunk, first, cameras, image_size, steps, progress=False)
+            s0, sT, st0, stT, _ = _fresh_episodes(chunk, first, cameras, image_size, steps, progress=False,
+                                                  mug_slides=mug_slides)
             success = np.array([[t.success(a, b) for t in TASKS.values()] for a, b in zip(st0, stT)], bool)
             c = {"s0": s0, "sT": sT, "success": success, "seeds": np.arange(first, first + chunk)}
             buf = io.BytesIO()
@@ -406,14 +410,16 @@ def run(checkpoints: list[str], out: str | os.PathLike, *, labels: list[str] | N
         if (s.views, s.image_size, s.config.get("cameras", cameras)) != (first.views, first.image_size, cameras):
             raise RephrasingAUCError(f"checkpoint {lab!r} sees other images ({s.views} view(s) of {s.image_size} px) "
                                      f"than {labels[0]!r}; score them in separate runs")
-    from ..envs import DEFAULT_MUG_SLIDES
-
-    for lab, s in scorers.items():  # the fresh episodes are collected in the default scene only
-        scene = (s.config.get("snapshot") or {}).get("mug_slides") if isinstance(s.config.get("snapshot"), dict) \
-            else None
-        if scene is not None and scene != DEFAULT_MUG_SLIDES:
-            raise RephrasingAUCError(f"checkpoint {lab!r} was trained on {scene} mug-slide data; the fresh episodes "
-                                     f"are collected in the default scene ({DEFAULT_MUG_SLIDES}) only")
+    scenes = {}  # the fresh episodes are collected in the scene the rewards were trained in
+    for lab, s in scorers.items():
+        snap = s.config.get("snapshot")
+        scene = snap.get("mug_slides") if isinstance(snap, dict) else None
+        if scene is not None:
+            scenes[lab] = str(scene)
+    if len(set(scenes.values())) > 1:
+        raise RephrasingAUCError("the checkpoints were trained in different mug-slide scenes ("
+                                 + ", ".join(f"{k}: {v}" for k, v in scenes.items()) + "); score them in separate runs")
+    scene = next(iter(scenes.values()), None)
     if steps is None:
         steps = _snapshot_steps(first.config)
     if steps is None:
@@ -425,7 +431,7 @@ def run(checkpoints: list[str], out: str | os.PathLike, *, labels: list[str] | N
     except OSError as exc:
         raise RephrasingAUCError(f"{out}: cannot create the output folder ({exc})") from exc
     eps = fresh_episodes(episodes_dir or out / "episodes", episodes, seed=seed, cameras=cameras,
-                         image_size=first.image_size, steps=steps, chunk=chunk, progress=progress)
+                         image_size=first.image_size, steps=steps, chunk=chunk, progress=progress, mug_slides=scene)
     table = phrase_table()
     phrases = [p for *_, p in table]
     scores = {}

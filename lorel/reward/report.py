@@ -102,12 +102,15 @@ def _plot_roc(path: Path, curves: dict) -> None:
     save_figure(fig, path)
 
 
-def _fresh_episodes(n: int, seed: int, cameras, image_size: int, steps: int, progress: bool):
-    """First/last frames and states of new random-policy episodes (seeds outside any collection range)."""
+def _fresh_episodes(n: int, seed: int, cameras, image_size: int, steps: int, progress: bool,
+                    mug_slides: str | None = None):
+    """First/last frames and states of new random-policy episodes (seeds outside any collection range), in the
+    scene variant ``mug_slides`` (default: the scene's default)."""
     from ..data.collect import rollout_random
-    from ..envs import LorelTabletopEnv
+    from ..envs import DEFAULT_MUG_SLIDES, LorelTabletopEnv
 
-    env = LorelTabletopEnv(image_size=image_size, cameras=tuple(cameras), max_episode_steps=steps)
+    env = LorelTabletopEnv(image_size=image_size, cameras=tuple(cameras), max_episode_steps=steps,
+                           mug_slides=mug_slides or DEFAULT_MUG_SLIDES)
     s0, sT, st0, stT, labels = [], [], [], [], []
     try:
         for i in tqdm(range(n), desc="fresh episodes", disable=not progress):
@@ -194,8 +197,11 @@ def reward_report(checkpoint: str | os.PathLike, out: str | os.PathLike, *, snap
 
     # 3. Fresh random episodes from the simulator.
     if fresh_episodes > 0:
+        # in the scene the training data came from (docs/scene.md, "Mug slides")
+        scene = cfg["snapshot"].get("mug_slides") if isinstance(cfg.get("snapshot"), dict) else None
         f0, fT, st0, stT, labels = _fresh_episodes(fresh_episodes, fresh_seed, data.snapshot.cameras,
-                                                   data.image_size, data.num_frames - 1, progress)
+                                                   data.image_size, data.num_frames - 1, progress,
+                                                   mug_slides=scene if isinstance(scene, str) else None)
         drop = hp["filter_do_nothing"] in (True, "on")  # procedural labels: only "on" drops "do nothing"
         own = [i for i, l in enumerate(labels) if not (drop and l == "do nothing")]
         fresh = {"episodes": fresh_episodes, "seeds": [fresh_seed, fresh_seed + fresh_episodes - 1],

@@ -198,8 +198,9 @@ def test_cli_errors_name_the_problem(tiny_reward, tmp_path):
         ra.run([str(tiny_reward[0])], tmp_path / "o2", labels=["a", "b"], episodes=2, progress=False)
 
 
-def test_a_reward_of_the_other_scene_is_refused(tiny_reward, tmp_path):
-    """The fresh episodes are collected in the default scene, so a reward trained in the other is not scored."""
+def test_fresh_episodes_come_from_the_scene_the_rewards_were_trained_in(tiny_reward, tmp_path):
+    """A reward trained on unlimited mug-slide data is scored on episodes of that scene (recorded in the cache's
+    meta.json, so a cache of the other scene is refused); rewards of two scenes in one run are refused."""
     import shutil
 
     from lorel.core.checkpoint import find_checkpoint
@@ -211,5 +212,19 @@ def test_a_reward_of_the_other_scene_is_refused(tiny_reward, tmp_path):
     assert cfg["snapshot"]["mug_slides"] == "limited"
     cfg["snapshot"]["mug_slides"] = "unlimited"
     cfg_path.write_text(json.dumps(cfg))
-    with pytest.raises(ra.RephrasingAUCError, match="trained on unlimited mug-slide data"):
-        ra.run([str(other)], tmp_path / "o", episodes=2, progress=False)
+    with pytest.raises(ra.RephrasingAUCError, match="different mug-slide scenes"):
+        ra.run([str(tiny_reward[0]), str(other)], tmp_path / "o", labels=["a", "b"], episodes=2, progress=False)
+    caches = {}
+    for scene in ("limited", "unlimited"):
+        caches[scene] = tmp_path / scene
+        eps = ra.fresh_episodes(caches[scene], 2, chunk=2, progress=False, mug_slides=scene)
+        assert json.loads((caches[scene] / "meta.json").read_text())["mug_slides"] == scene
+        assert eps.meta["mug_slides"] == scene
+    # the same seeds, other physics: the mugs start elsewhere, so the first frames differ
+    assert not np.array_equal(ra.fresh_episodes(caches["limited"], 2, chunk=2, progress=False).s0,
+                              ra.fresh_episodes(caches["unlimited"], 2, chunk=2, progress=False,
+                                                mug_slides="unlimited").s0)
+    # run() collects in each reward's own scene: each is refused the other scene's cache
+    for reward, wrong in ((other, "limited"), (tiny_reward[0], "unlimited")):
+        with pytest.raises(ra.RephrasingAUCError, match="other settings .*mug_slides"):
+            ra.run([str(reward)], tmp_path / "o", episodes=2, chunk=2, episodes_dir=caches[wrong], progress=False)
