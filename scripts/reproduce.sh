@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
 # The whole chain, collection to tables: scripts/reproduce.sh --scale small|paper [--out DIR]
+#                                          [--mug-slides limited|unlimited]
 #
 #   small  fits about 2 hours of a 2-core CPU:
 #          2,000 episodes; five rewards of 3,800 steps each: LOReL at training seeds 0 and 1, -PM, without
@@ -15,9 +16,11 @@
 #          evaluation: 50 trials per task per seed, 2 seeds (600 a method; seed s plans with reward
 #          training seed s), true-simulator planners 15 per task per seed (180 a method), rephrasings
 #          6 per task, category and seed, ablations 25 per task per seed.
-#          Results are copied to results/small/.
+#          Results are copied to results/small/ (results/small-unlimited/ with --mug-slides unlimited).
 #   paper  the paper's sizes, for a GPU machine: 50,000 episodes, reward 400k steps at lr 1e-5,
 #          dynamics 300k steps, 3 seeds x 100 trials.
+#   --mug-slides  the scene variant the data is collected in (docs/scene.md, "Mug slides"; default: the
+#          scene's default, limited); the trainings record it and the evaluation plans in it.
 #
 # Every stage resumes after an interruption: collection skips finished episodes, training
 # continues its last checkpoint (--resume), evaluation skips trials already in trials.jsonl;
@@ -28,11 +31,13 @@ cd "$(dirname "$0")/.."
 
 SCALE=small
 OUT=""
+MUG_SLIDES=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --scale) SCALE=$2; shift 2 ;;
     --out) OUT=$2; shift 2 ;;
-    -h|--help) sed -n 2,16p "$0"; exit 0 ;;
+    --mug-slides) MUG_SLIDES=$2; shift 2 ;;
+    -h|--help) sed -n 2,23p "$0"; exit 0 ;;
     *) echo "reproduce.sh: unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -68,6 +73,12 @@ case "$SCALE" in
     ;;
   *) echo "reproduce.sh: --scale must be small or paper" >&2; exit 2 ;;
 esac
+case "$MUG_SLIDES" in
+  "") MUG_ARGS=""; DEST=results/small ;;
+  limited) MUG_ARGS="--mug-slides limited"; DEST=results/small ;;
+  unlimited) MUG_ARGS="--mug-slides unlimited"; DEST=results/small-unlimited ;;
+  *) echo "reproduce.sh: --mug-slides must be limited or unlimited" >&2; exit 2 ;;
+esac
 
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
 mkdir -p "$OUT/.done"
@@ -98,7 +109,7 @@ pool() {  # stages on two slots, longest first: a free slot takes the next one; 
   return $rc
 }
 
-collect() { $LOREL collect --episodes $EPISODES --workers "$WORKERS" --seed 0 --out "$EPS"; }
+collect() { $LOREL collect --episodes $EPISODES --workers "$WORKERS" --seed 0 $MUG_ARGS --out "$EPS"; }
 snapshot() {
   # A half-written snapshot never has a manifest; start such a folder over.
   [ -f "$SNAP/manifest.json" ] || rm -rf "$SNAP"
@@ -154,6 +165,6 @@ stage evaluate evaluate
 steps_report
 
 if [ "$SCALE" = small ]; then
-  $PY scripts/collect_results.py --run "$OUT" --dest results/small --scale "$SCALE"
+  $PY scripts/collect_results.py --run "$OUT" --dest "$DEST" --scale "$SCALE"
 fi
 echo "== all stages done; times in $OUT/stage_times.txt"
