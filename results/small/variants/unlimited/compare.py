@@ -74,3 +74,18 @@ sd = (sum((100 * x - mean) ** 2 for x in d) / (n - 1)) ** 0.5
 print(f"LOReL - Random: unlimited {100 * sum(gain_u) / n:+.1f}, limited {100 * sum(gain_l) / n:+.1f}; "
       f"difference of the gains {mean:+.1f} [{mean - 1.96 * sd / n ** 0.5:+.1f}, {mean + 1.96 * sd / n ** 0.5:+.1f}] "
       f"(normal interval over the {n} draws)")
+
+print()
+print("== the same rewards planning in the true simulator (lorel_sim, 15 trials a task and seed: 180)")
+sim_u = rows(HERE + "trials.jsonl", "lorel_sim")
+sim_l = rows("results/small/variants/pair_c/trials_lorel_sim.jsonl", "lorel_sim")
+ks = sorted(sim_u)
+assert set(ks) == set(sim_l)
+for name, x in (("unlimited lorel_sim", sim_u), ("unlimited lorel", unl["lorel"]), ("unlimited random", unl["random"]),
+                ("limited lorel_sim (pair C)", sim_l), ("limited lorel (pair C)", lim["lorel"])):
+    print(f"{name:27s} {pct(x, ks):5.1f} %  " + " / ".join(
+        f"{pct(x, [k for k in ks if k[0] == t]):.0f}" for t in TASKS))
+print("  unlimited: lorel_sim - lorel:", fmt(sim_u, unl["lorel"], ks))
+print("  unlimited: lorel_sim - random:", fmt(sim_u, unl["random"], ks))
+print("  limited:   lorel_sim - lorel:", fmt(sim_l, lim["lorel"], ks))
+print("  lorel_sim, unlimited - limited:", fmt(sim_u, sim_l, ks))
