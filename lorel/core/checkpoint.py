@@ -54,6 +54,13 @@ def _snapshot_record(cfg: dict) -> dict:
     return {"path": snap, "content_hash": cfg.get("snapshot_hash", "")}
 
 
+def trained_scene(cfg: dict) -> str | list | None:
+    """The mug-slide scene variant a checkpoint's training snapshot was collected in, as its config records it
+    (a list for a snapshot of mixed variants; None where unrecorded: older checkpoints, robot data)."""
+    snap = cfg.get("snapshot")
+    return snap.get("mug_slides") if isinstance(snap, dict) else None
+
+
 def _migrate_reward_v1(cfg: dict) -> dict:
     split = cfg.get("split", {})
     # v1 selected checkpoints on its one held-out set: that set is this layout's validation split.

@@ -100,16 +100,15 @@ def checkpoint_paths(ck: Checkpoints) -> list[str]:
     return out
 
 
-def trained_scene(path: str) -> str | list | None:
+def scene_of_checkpoint(path: str) -> str | list | None:
     """The scene variant a checkpoint's training snapshot was collected in, as its config.json records it (None
     for a checkpoint that does not: trained before snapshots recorded it, or on robot data)."""
-    from ..core.checkpoint import CheckpointError, find_checkpoint, read_config
+    from ..core.checkpoint import CheckpointError, find_checkpoint, read_config, trained_scene
 
     try:
-        snap = read_config(find_checkpoint(path)).get("snapshot")
+        return trained_scene(read_config(find_checkpoint(path)))
     except CheckpointError:  # not readable here: the method that loads it says why, in its own words
         return None
-    return snap.get("mug_slides") if isinstance(snap, dict) else None
 
 
 def resolve_scene(cfg: EvalConfig) -> str:
@@ -123,7 +122,7 @@ def resolve_scene(cfg: EvalConfig) -> str:
     recorded = {}
     for p in checkpoint_paths(cfg.checkpoints):
         if _exists(p):
-            scene = trained_scene(p)
+            scene = scene_of_checkpoint(p)
             if scene is not None:
                 recorded[p] = scene if isinstance(scene, str) else "mixed (" + ", ".join(map(str, scene)) + ")"
     scenes = sorted(set(recorded.values()))
@@ -295,7 +294,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
                                              "ensemble_rewards": [str(r) for r in all_rewards(cfg.checkpoints)]
                                              if "lorel_ensemble" in (cfg.methods or ()) else [],
                                              "cem": cfg.cem, "replan_every": cfg.replan_every,
-                                             "mug_slides": resolve_scene(cfg)}}
+                                             # the scene every planned trial runs in (resolve_scene)
+                                             "mug_slides": all_specs[0].scene if all_specs else resolve_scene(cfg)}}
     rows_of = {name: [dict(done[_identity(s)], experiment=name, category=s.category) for s in specs]
                for name, specs in experiments.items()}
     refs = references(rows_of)

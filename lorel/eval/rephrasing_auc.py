@@ -382,7 +382,7 @@ def run(checkpoints: list[str], out: str | os.PathLike, *, labels: list[str] | N
         device: str = "cpu", progress: bool = True) -> dict:
     """Scores every checkpoint on the same fresh episodes; writes rephrasing_auc.{json,md,png} and
     phrase_auc.csv into ``out`` (atomically). Episodes are cached in ``episodes_dir`` (default out/episodes)."""
-    from ..core.checkpoint import CheckpointError
+    from ..core.checkpoint import CheckpointError, trained_scene
 
     if not checkpoints:
         raise RephrasingAUCError("give at least one reward checkpoint")
@@ -412,8 +412,7 @@ def run(checkpoints: list[str], out: str | os.PathLike, *, labels: list[str] | N
                                      f"than {labels[0]!r}; score them in separate runs")
     scenes = {}  # the fresh episodes are collected in the scene the rewards were trained in
     for lab, s in scorers.items():
-        snap = s.config.get("snapshot")
-        scene = snap.get("mug_slides") if isinstance(snap, dict) else None
+        scene = trained_scene(s.config)
         if scene is not None:
             scenes[lab] = str(scene)
     if len(set(scenes.values())) > 1:

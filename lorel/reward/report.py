@@ -22,6 +22,7 @@ import torch
 from tqdm import tqdm
 
 from ..core.atomic import atomic_write_text, save_figure
+from ..core.checkpoint import trained_scene
 from ..core.split import recorded_split
 from ..envs import TASKS
 from .sampler import KIND_NAMES, RewardData, eval_pairs, gather_frames, open_snapshot
@@ -198,7 +199,7 @@ def reward_report(checkpoint: str | os.PathLike, out: str | os.PathLike, *, snap
     # 3. Fresh random episodes from the simulator.
     if fresh_episodes > 0:
         # in the scene the training data came from (docs/scene.md, "Mug slides")
-        scene = cfg["snapshot"].get("mug_slides") if isinstance(cfg.get("snapshot"), dict) else None
+        scene = trained_scene(cfg)
         f0, fT, st0, stT, labels = _fresh_episodes(fresh_episodes, fresh_seed, data.snapshot.cameras,
                                                    data.image_size, data.num_frames - 1, progress,
                                                    mug_slides=scene if isinstance(scene, str) else None)
