@@ -291,6 +291,15 @@ def analyse(scores: dict[str, np.ndarray], success: np.ndarray, table, *, bootst
     return res
 
 
+def _f(x: float | None, fmt: str = ".3f") -> str:
+    """A figure for the report; "n/a" where it is undefined (e.g. a task without successes among few episodes)."""
+    return "n/a" if x is None else format(x, fmt)
+
+
+def _with_ci(x: float | None, ci: list, fmt: str = "+.3f") -> str:
+    return f"{_f(x, fmt)} [{_f(ci[0], fmt)}, {_f(ci[1], fmt)}]"
+
+
 def markdown(res: dict) -> str:
     lines = [f"Fresh random-policy episodes: {res['episodes']} (seeds {res['seeds'][0]}..{res['seeds'][1]}); "
              f"successes a task: " + ", ".join(f"{t} {k}" for t, k in res["successes"].items()) + ".",
@@ -300,40 +309,37 @@ def markdown(res: dict) -> str:
              f"({res['bootstrap']['resamples']} resamples).", ""]
     for name, ck in res["checkpoints"].items():
         d = res["differences"][name]
-        lines += [f"### {name}", "", "| category | AUC | phrase slots: mean ± sd [min, max] | all (task, phrase) AUCs [min, max] "
-                  "| − original [95 % CI] |", "|---|---|---|---|---|"]
+        lines += [f"### {name}", "", "| category | AUC | phrase slots: mean ± sd [min, max] "
+                  "| all (task, phrase) AUCs [min, max] | − original [95 % CI] |", "|---|---|---|---|---|"]
         for c in CATEGORIES:
             s = ck["categories"][c]
             spread = "(one phrase)" if s["slot_sd"] is None else \
-                f"{s['slot_mean']:.3f} ± {s['slot_sd']:.3f} [{s['slot_min']:.3f}, {s['slot_max']:.3f}]"
+                f"{_f(s['slot_mean'])} ± {_with_ci(s['slot_sd'], [s['slot_min'], s['slot_max']], '.3f')}"
             if c == "original":
                 ci = d["original"]["ci95_auc"]
-                diff = f"(AUC CI [{ci[0]:.3f}, {ci[1]:.3f}])"
+                diff = f"(AUC CI [{_f(ci[0])}, {_f(ci[1])}])"
             else:
-                diff = f"{d[c]['minus_original']:+.3f} [{d[c]['ci95'][0]:+.3f}, {d[c]['ci95'][1]:+.3f}]"
-            lines.append(f"| {c} | {s['auc']:.3f} | {spread} | [{s['phrase_min']:.3f}, {s['phrase_max']:.3f}] "
+                diff = _with_ci(d[c]["minus_original"], d[c]["ci95"])
+            lines.append(f"| {c} | {_f(s['auc'])} | {spread} | [{_f(s['phrase_min'])}, {_f(s['phrase_max'])}] "
                          f"| {diff} |")
         p = d[POOLED]
         sp = ck["text_specificity"]
-        lines += [f"| rephrased, pooled | {p['auc']:.3f} | | | {p['minus_original']:+.3f} "
-                  f"[{p['ci95'][0]:+.3f}, {p['ci95'][1]:+.3f}] |", "",
+        lines += [f"| rephrased, pooled | {_f(p['auc'])} | | | {_with_ci(p['minus_original'], p['ci95'])} |", "",
                   f"Text specificity (own original instruction's AUC − the other tasks' instructions' AUC, on "
-                  f"each task's success; 0 = the reward ignores the text): mean "
-                  f"{'n/a' if sp['mean'] is None else format(sp['mean'], '+.3f')}; " +
-                  ", ".join(f"{t} {'n/a' if v is None else format(v, '+.3f')}" for t, v in sp["tasks"].items()), ""]
+                  f"each task's success; 0 = the reward ignores the text): mean {_f(sp['mean'], '+.3f')}; " +
+                  ", ".join(f"{t} {_f(v, '+.3f')}" for t, v in sp["tasks"].items()), ""]
     for g, d in res["group_means"].items():
         lines += [f"### {g}: mean of {len(res['groups'][g])} checkpoints ({', '.join(res['groups'][g])})", "",
                   "| category | AUC | − original [95 % CI] |", "|---|---|---|",
-                  f"| original | {d['original']['auc']:.3f} | |"]
+                  f"| original | {_f(d['original']['auc'])} | |"]
         for k in REPHRASED + [POOLED]:
-            lines.append(f"| {k} | {d[k]['auc']:.3f} | {d[k]['minus_original']:+.3f} "
-                         f"[{d[k]['ci95'][0]:+.3f}, {d[k]['ci95'][1]:+.3f}] |")
+            lines.append(f"| {k} | {_f(d[k]['auc'])} | {_with_ci(d[k]['minus_original'], d[k]['ci95'])} |")
         lines.append("")
     for g, v in res["group_differences"].items():
         lines += [f"### {g} − {v['versus']} (group means, same episodes, paired)", "",
                   "| category | difference [95 % CI] |", "|---|---|"]
         for k in ["original"] + REPHRASED + [POOLED]:
-            lines.append(f"| {k} | {v[k]['difference']:+.3f} [{v[k]['ci95'][0]:+.3f}, {v[k]['ci95'][1]:+.3f}] |")
+            lines.append(f"| {k} | {_with_ci(v[k]['difference'], v[k]['ci95'])} |")
         lines.append("")
     return "\n".join(lines)
 

@@ -95,6 +95,26 @@ def test_analyse_against_a_hand_computation():
             assert v["difference"] == 0 and v["ci95"] == [0.0, 0.0], k
 
 
+def test_the_report_writes_n_a_where_an_auc_is_undefined():
+    # Two episodes: a task without a success (or without a failure) has no AUC; the report says "n/a"
+    # instead of failing to format it.
+    table = ra.phrase_table()
+    a = np.random.default_rng(1).random((len(table), 2)).astype(np.float32)
+    success = np.zeros((2, len(TASKS)), bool)
+    res = ra.analyse({"x/a": a, "y/a": a + 0.1}, success, table, bootstrap=20, progress=False)
+    res["seeds"] = [0, 1]
+    assert res["checkpoints"]["x/a"]["categories"]["original"]["auc"] is None
+    text = ra.markdown(res)
+    assert "| original | n/a |" in text and "### y − x" in text
+    # Close drawer with one success and one failure: its AUC is defined and printed; its bootstrap CI, over
+    # resamples of two episodes, may or may not be.
+    success[0, 0] = True
+    res = ra.analyse({"x/a": a, "y/a": a + 0.1}, success, table, bootstrap=20, progress=False)
+    res["seeds"] = [0, 1]
+    auc = res["checkpoints"]["x/a"]["categories"]["original"]["auc"]
+    assert auc is not None and f"| original | {auc:.3f} |" in ra.markdown(res)
+
+
 def test_text_specificity():
     table = ra.phrase_table()
     rng = np.random.default_rng(2)
