@@ -331,6 +331,20 @@ def references(rows_of: dict[str, list[dict]]) -> dict[str, list[dict]]:
     return refs
 
 
+POOLED = "rephrased_pooled"  # the generalisation table's row of the four rephrased categories together
+SAME = "lorel, same instruction"
+GEN_NOTE = ("Δ vs lorel: against LOReL on the original instructions (the main table's trials, or this "
+            "experiment's original row), so LOReL's own rows show what a rephrasing costs. Δ vs lorel, same "
+            "instruction: against LOReL's trial of the same instruction from the same start state (task, seed, "
+            "trial, category, instruction), so another method's rows show whether it is below LOReL on the same "
+            f"words. {POOLED}: the four rephrased categories' trials together (its Δ vs random and vs lorel "
+            "are left out: its trials share their start states, four to one original trial).")
+
+
+def _same_key(row: dict) -> tuple:
+    return (row["task"], row["seed"], row["trial"], row["category"], row["instruction"])
+
+
 def write_experiment(name: str, rows: list[dict], out: Path, skipped: dict,
                      refs: dict[str, list[dict]] | None = None, training_seeds: int = 1) -> dict:
     refs = refs if refs is not None else references({name: rows})
@@ -347,16 +361,24 @@ def write_experiment(name: str, rows: list[dict], out: Path, skipped: dict,
     elif name == "generalisation":
         tables, compared = {}, {}
         md_parts = []
+        lorel_gen = [r for r in rows if r["method"] == "lorel"]
         for method in sorted({r["method"] for r in rows}):
             mine = [r for r in rows if r["method"] == method]
             t = report.success_table(mine, group="category")
+            rephrased = [dict(r, category=POOLED) for r in mine if r["category"] != "original"]
+            if rephrased:
+                t[POOLED] = report.success_table(rephrased, group="category")[POOLED]
             tables[method] = t
             compared[method] = report.comparisons(mine, refs, group="category")
+            if method != "lorel" and lorel_gen:  # against LOReL's own trials of the same instruction and start
+                for c in list(CATEGORIES) + [POOLED]:
+                    ours = [r for r in mine if (r["category"] != "original" if c == POOLED else r["category"] == c)]
+                    compared[method].setdefault(c, {})[SAME] = report.compare(ours, lorel_gen, key=_same_key)
             col = 0 if method == "lorel" else 1
             paper = {k: v[col] for k, v in report.PAPER_GENERALISATION.items()}
-            md_parts.append(f"### {method}\n\n" + report.markdown_grouped(t, CATEGORIES, paper,
-                                                                          compared=compared[method],
-                                                                          training_seeds=training_seeds))
+            md_parts.append(f"### {method}\n\n" + report.markdown_grouped(
+                t, list(CATEGORIES) + [POOLED], paper, compared=compared[method], training_seeds=training_seeds,
+                references=("random", "lorel", SAME)) + "\n\n" + GEN_NOTE)
             report.bar_chart(t, CATEGORIES, out / f"generalisation_{method}.png",
                              f"Rephrased instructions: {method}", paper=paper)
         md = "\n\n".join(md_parts)

@@ -116,10 +116,10 @@ def paired_difference(x: list[bool], y: list[bool]) -> dict:
             "p": mcnemar_exact(b, c), "b": b, "c": c}
 
 
-def compare(rows: list[dict], reference: list[dict]) -> dict:
-    """paired_difference of ``rows`` against ``reference`` over the trials both have."""
-    ref = {pair_key(r): bool(r["success"]) for r in reference}
-    pairs = [(bool(r["success"]), ref[pair_key(r)]) for r in rows if pair_key(r) in ref]
+def compare(rows: list[dict], reference: list[dict], key=pair_key) -> dict:
+    """paired_difference of ``rows`` against ``reference`` over the trials both have (matched by ``key``)."""
+    ref = {key(r): bool(r["success"]) for r in reference}
+    pairs = [(bool(r["success"]), ref[key(r)]) for r in rows if key(r) in ref]
     return paired_difference([u for u, _ in pairs], [v for _, v in pairs])
 
 

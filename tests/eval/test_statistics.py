@@ -77,6 +77,35 @@ def test_every_table_states_paired_differences_against_random_and_lorel(tmp_path
     assert "project_written" in (tmp_path / "generalisation.md").read_text()
 
 
+def test_the_rephrasing_table_pairs_another_method_with_lorel_on_the_same_instruction(tmp_path):
+    """-PM's rephrased rows are compared with LOReL's trials of the same instruction and start state (not only
+    with LOReL on the original instructions), category by category and pooled over the four rephrased ones."""
+    def gen(method, wins, category):
+        return [dict(r, instruction=f"{category} phrase") for r in _rows(method, wins, "generalisation", category)]
+    main_lorel = _rows("lorel", [1, 1, 1, 1, 1, 1, 1, 1])  # LOReL on the original instructions: always succeeds
+    refs = {"random": _rows("random", [0] * 8), "lorel": main_lorel}
+    verb = [1, 0, 1, 0, 1, 0, 1, 0]
+    lorel = gen("lorel", [1, 1, 1, 1, 0, 0, 0, 0], "unseen_noun") + gen("lorel", verb, "unseen_verb")
+    pm = gen("lorel_pm", [1, 1, 0, 0, 0, 0, 0, 0], "unseen_noun") + gen("lorel_pm", verb, "unseen_verb")
+    res = write_experiment("generalisation", lorel + pm, tmp_path, {}, refs)
+    c = res["comparisons"]["lorel_pm"]
+    same = "lorel, same instruction"
+    assert c["unseen_noun"][same]["diff"] == pytest.approx(-25.0) and c["unseen_noun"][same]["n"] == 8
+    assert (c["unseen_noun"][same]["b"], c["unseen_noun"][same]["c"]) == (0, 2)
+    assert c["unseen_verb"][same]["diff"] == pytest.approx(0.0)
+    assert c["rephrased_pooled"][same]["diff"] == pytest.approx(-12.5) and c["rephrased_pooled"][same]["n"] == 16
+    # Against LOReL on the original instructions the same rows are much further below.
+    assert c["unseen_noun"]["lorel"]["diff"] == pytest.approx(-75.0)
+    assert same not in res["comparisons"]["lorel"].get("unseen_noun", {})
+    t = res["table"]["lorel_pm"]["rephrased_pooled"]
+    assert t["n"] == 16 and t["average"][0] == pytest.approx(100 * 6 / 16)
+    md = (tmp_path / "generalisation.md").read_text()
+    pm_md = md[md.index("### lorel_pm"):]
+    row = next(line for line in pm_md.splitlines() if line.startswith("| rephrased_pooled "))
+    assert "-12 [" in row or "-13 [" in row
+    assert "Δ vs lorel, same instruction [95 % CI] p" in pm_md and "same instruction from the same start" in pm_md
+
+
 def test_the_main_table_shows_every_method_it_has_rows_for(tmp_path):
     """A method outside the usual order (lorel_ensemble, or one of a user's own) gets its row and its paired
     differences instead of being left out of main.md."""
