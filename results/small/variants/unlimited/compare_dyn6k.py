@@ -1,0 +1,98 @@
+"""The "unlimited" scene, two more runs, paired trial by trial with the committed ones:
+
+1. the same two rewards planning with a dynamics model trained on 6,000 episodes (the 2,000 + 4,000 more) against
+   the one trained on the 2,000 (every trial from the same start state, with the same reward);
+2. -PM (a text encoder trained from scratch) on the rephrased instructions against LOReL, both with the
+   2,000-episode dynamics model, pooled over the four rephrased categories and per category.
+
+Run from the repository root; it prints compare_dyn6k.txt:
+
+    .venv/bin/python results/small/variants/unlimited/compare_dyn6k.py
+"""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, ".")
+from lorel.envs import TASKS  # noqa: E402
+from lorel.eval.harness import CATEGORIES  # noqa: E402
+from lorel.eval.report import paired_difference  # noqa: E402
+from lorel.eval.runner import load_done  # noqa: E402
+
+HERE = "results/small/variants/unlimited/"
+
+
+def rows(path, method, experiment="main"):
+    """(task, seed, trial[, category]) -> success of one method's trials of one experiment in a trials.jsonl."""
+    out = {}
+    for r in load_done(Path(path)).values():
+        if r["method"] == method and r.get("experiment", "main") == experiment:
+            k = (r["task"], r["seed"], r["trial"])
+            out[k + (r["category"],) if experiment == "generalisation" else k] = bool(r["success"])
+    return out
+
+
+def fmt(x, y, keys):
+    d = paired_difference([x[k] for k in keys], [y[k] for k in keys])
+    return f"{d['diff']:+.1f} [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}], p = {d['p']:.2g} (n = {d['n']})"
+
+
+def pct(x, keys):
+    return 100 * sum(x[k] for k in keys) / len(keys)
+
+
+def per_task(x, keys):
+    return " / ".join(f"{pct(x, [k for k in keys if k[0] == t]):.0f}" for t in TASKS)
+
+
+def task_lines(x, y, rates=False):
+    """x - y on each task's trials (with both rates first if ``rates``)."""
+    for t in TASKS:
+        ks = [k for k in keys if k[0] == t]
+        both = f"{pct(x, ks):3.0f} against {pct(y, ks):3.0f} %: " if rates else ""
+        print(f"    {t:22s} {both}{fmt(x, y, ks)}")
+
+
+old = {m: rows(HERE + "trials.jsonl", m) for m in ("random", "pixel", "lorel")}
+old["lorel_ensemble"] = rows(HERE + "trials_ensemble.jsonl", "lorel_ensemble")
+new = {m: rows(HERE + "trials_dyn6k.jsonl", m) for m in ("random", "pixel", "lorel")}
+new["lorel_ensemble"] = rows(HERE + "trials_ensemble_dyn6k.jsonl", "lorel_ensemble")
+keys = sorted(new["lorel"])
+assert all(sorted(v) == keys for v in list(new.values()) + list(old.values()))
+assert new["random"] == old["random"]  # Random plans with no model: the same trials
+
+print("== planning with the dynamics model of 6,000 episodes (600 paired trials a row; per task in TASKS order)")
+for m in ("lorel", "lorel_ensemble", "pixel", "random"):
+    print(f"{m:15s} {pct(new[m], keys):5.1f} %  {per_task(new[m], keys)}   (2,000-episode model: "
+          f"{pct(old[m], keys):.1f} %  {per_task(old[m], keys)})")
+for a, b in (("lorel", "random"), ("lorel", "pixel"), ("lorel_ensemble", "random"), ("lorel_ensemble", "pixel"),
+             ("lorel_ensemble", "lorel"), ("pixel", "random")):
+    print(f"  {a} - {b}: {fmt(new[a], new[b], keys)}")
+print("  per task, lorel - random:")
+task_lines(new["lorel"], new["random"])
+print()
+print("== 6,000-episode dynamics model - 2,000-episode one, per method (same rewards, same start states)")
+for m in ("lorel", "lorel_ensemble", "pixel"):
+    print(f"{m}: {fmt(new[m], old[m], keys)}")
+    task_lines(new[m], old[m], rates=True)
+
+print()
+print("== the same rewards in the true simulator (lorel_sim, 180 trials) against the 6,000-episode model")
+sim = rows(HERE + "trials.jsonl", "lorel_sim")
+ks = sorted(sim)
+print(f"lorel_sim {pct(sim, ks):.1f} %, lorel (6,000-episode model) {pct(new['lorel'], ks):.1f} %, "
+      f"(2,000-episode model) {pct(old['lorel'], ks):.1f} % on those {len(ks)} start states")
+print("  lorel_sim - lorel (6,000):", fmt(sim, new["lorel"], ks))
+
+print()
+print("== rephrasings: -PM against LOReL (both with the 2,000-episode dynamics model; 72 trials a category)")
+gen = {m: rows(HERE + "trials.jsonl", m, "generalisation") for m in ("lorel", "lorel_pm")}
+gk = sorted(gen["lorel_pm"])
+assert set(gk) == set(gen["lorel"])
+for c in CATEGORIES:
+    ks = [k for k in gk if k[3] == c]
+    print(f"  {c:18s} lorel {pct(gen['lorel'], ks):3.0f} %, -PM {pct(gen['lorel_pm'], ks):3.0f} %; "
+          f"lorel - -PM {fmt(gen['lorel'], gen['lorel_pm'], ks)}")
+pooled = [k for k in gk if k[3] != "original"]
+print(f"  pooled rephrasings: lorel {pct(gen['lorel'], pooled):.1f} %, -PM {pct(gen['lorel_pm'], pooled):.1f} %; "
+      f"lorel - -PM {fmt(gen['lorel'], gen['lorel_pm'], pooled)}")
