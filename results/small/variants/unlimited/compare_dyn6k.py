@@ -1,9 +1,10 @@
-"""The "unlimited" scene, two more runs, paired trial by trial with the committed ones:
+"""The "unlimited" scene, three more runs, paired trial by trial with the committed ones:
 
 1. the same two rewards planning with a dynamics model trained on 6,000 episodes (the 2,000 + 4,000 more) against
    the one trained on the 2,000 (every trial from the same start state, with the same reward);
 2. -PM (a text encoder trained from scratch) on the rephrased instructions against LOReL, both with the
-   2,000-episode dynamics model, pooled over the four rephrased categories and per category.
+   2,000-episode dynamics model, pooled over the four rephrased categories and per category;
+3. a second dynamics model on the 6,000 episodes (training seed 1), planned with the same rewards.
 
 Run from the repository root; it prints compare_dyn6k.txt:
 
@@ -96,3 +97,15 @@ for c in CATEGORIES:
 pooled = [k for k in gk if k[3] != "original"]
 print(f"  pooled rephrasings: lorel {pct(gen['lorel'], pooled):.1f} %, -PM {pct(gen['lorel_pm'], pooled):.1f} %; "
       f"lorel - -PM {fmt(gen['lorel'], gen['lorel_pm'], pooled)}")
+
+print()
+print("== a second dynamics model on the 6,000 episodes (training seed 1), the same rewards and start states")
+s1 = {m: rows(HERE + "trials_dyn6k_s1.jsonl", m) for m in ("random", "pixel", "lorel")}
+assert all(sorted(v) == keys for v in s1.values()) and s1["random"] == new["random"]
+for m in ("lorel", "pixel"):
+    both = {(k, s): x[k] for s, x in ((0, new[m]), (1, s1[m])) for k in keys}
+    print(f"{m:6s} seed 1 {pct(s1[m], keys):5.1f} %  {per_task(s1[m], keys)}; seed 0 {pct(new[m], keys):.1f} %; "
+          f"mean of the two {pct(both, list(both)):.1f} %")
+    print(f"  {m} seed 1 - seed 0: {fmt(s1[m], new[m], keys)}")
+for a, b in (("lorel", "random"), ("lorel", "pixel")):
+    print(f"  seed 1: {a} - {b}: {fmt(s1[a], s1[b], keys)}")
