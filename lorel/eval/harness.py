@@ -17,6 +17,7 @@ REPHRASINGS_FILE = Path(__file__).with_name("rephrasings.json")
 # "project_written": free rephrasings written by this project's authors (the paper's fifth category
 # was written by people it recruited; ours were not).
 CATEGORIES = ["original", "unseen_verb", "unseen_noun", "unseen_verb_noun", "project_written"]
+POOLED = "rephrased_pooled"  # the four rephrased categories together (tables and AUC reports)
 MAIN_ORDER = ["lorel", "lorel_ensemble", "lorel_sim", "oracle", "lcbc", "lcrl", "pixel", "lpips", "random"]
 
 
@@ -331,7 +332,6 @@ def references(rows_of: dict[str, list[dict]]) -> dict[str, list[dict]]:
     return refs
 
 
-POOLED = "rephrased_pooled"  # the generalisation table's row of the four rephrased categories together
 SAME = "lorel, same instruction"
 GEN_NOTE = ("Δ vs lorel: against LOReL on the original instructions (the main table's trials, or this "
             "experiment's original row), so LOReL's own rows show what a rephrasing costs. Δ vs lorel, same "

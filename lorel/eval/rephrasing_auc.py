@@ -32,14 +32,13 @@ from ..envs import TASKS
 from ..reward.report import _fresh_episodes
 from ..reward.scorer import RewardScorer, load_reward, to_model_images
 from ..reward.train import roc_auc_rows as auc_rows  # one AUC per row (tasks x phrases)
-from .harness import CATEGORIES, rephrasings
+from .harness import CATEGORIES, POOLED, rephrasings
 
 # Collection uses episode seeds 0..49,999 (lorel/data/collect.py) and the reward report's fresh
 # episodes start at 900,000,000; this stream starts elsewhere so neither overlaps it.
 DEFAULT_SEED = 800_000_000
 CHUNK = 50  # episodes a cache file; a stopped run keeps every finished chunk
 REPHRASED = [c for c in CATEGORIES if c != "original"]
-POOLED = "rephrased_pooled"
 
 
 class RephrasingAUCError(ValueError):
