@@ -1,0 +1,83 @@
+"""The "unlimited" scene: rewards trained on the 6,000 episodes against the ones trained on the first 2,000.
+
+The same command and steps (3,800) for both pairs of rewards (training seeds 0 and 1), the same dynamics model
+(the 6,000-episode one, seed 0) and the same start states, so every trial is paired with the committed run of
+trials_dyn6k.jsonl / trials_ensemble_dyn6k.jsonl. Run from the repository root; it prints compare_r6k.txt:
+
+    .venv/bin/python results/small/variants/unlimited/compare_r6k.py
+"""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, ".")
+from lorel.envs import TASKS  # noqa: E402
+from lorel.eval.report import paired_difference  # noqa: E402
+from lorel.eval.runner import load_done  # noqa: E402
+
+HERE = Path("results/small/variants/unlimited")
+
+
+def rows(name, method):
+    """(task, seed, trial) -> success of one method's main-table trials in one trials file."""
+    return {(r["task"], r["seed"], r["trial"]): bool(r["success"]) for r in load_done(HERE / name).values()
+            if r["method"] == method and r.get("experiment", "main") == "main"}
+
+
+def diff(x, y, keys):
+    d = paired_difference([x[k] for k in keys], [y[k] for k in keys])
+    return f"{d['diff']:+.1f} [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}], p = {d['p']:.2g} (n = {d['n']})"
+
+
+def pct(x, keys):
+    return 100 * sum(x[k] for k in keys) / len(keys)
+
+
+def per_task(x, keys):
+    return " / ".join(f"{pct(x, [k for k in keys if k[0] == t]):.0f}" for t in TASKS)
+
+
+old = {m: rows("trials_dyn6k.jsonl", m) for m in ("random", "pixel", "lorel")}
+old["lorel_ensemble"] = rows("trials_ensemble_dyn6k.jsonl", "lorel_ensemble")
+new = {m: rows("trials_r6k.jsonl", m) for m in ("random", "pixel", "lorel")}
+new["lorel_ensemble"] = rows("trials_ensemble_r6k.jsonl", "lorel_ensemble")
+keys = sorted(new["lorel"])
+assert all(sorted(v) == keys for v in list(new.values()) + list(old.values()))
+assert new["random"] == old["random"] and new["pixel"] == old["pixel"]  # neither uses a reward
+
+print("== rewards of the 6,000 episodes, planning with the 6,000-episode dynamics model (600 paired trials a row;")
+print("   per task in TASKS order)")
+for m in ("lorel", "lorel_ensemble", "pixel", "random"):
+    print(f"{m:15s} {pct(new[m], keys):5.1f} %  {per_task(new[m], keys)}   (rewards of 2,000 episodes: "
+          f"{pct(old[m], keys):.1f} %  {per_task(old[m], keys)})")
+for a, b in (("lorel", "random"), ("lorel", "pixel"), ("lorel_ensemble", "random"), ("lorel_ensemble", "pixel"),
+             ("lorel_ensemble", "lorel")):
+    print(f"  {a} - {b}: {diff(new[a], new[b], keys)}")
+for a, b in (("lorel", "random"), ("lorel", "pixel")):
+    print(f"  per task, {a} - {b}:")
+    for t in TASKS:
+        ks = [k for k in keys if k[0] == t]
+        print(f"    {t:22s} {diff(new[a], new[b], ks)}")
+print()
+print("== rewards of 6,000 episodes - rewards of 2,000, per method (same dynamics model, same start states)")
+for m in ("lorel", "lorel_ensemble"):
+    print(f"{m}: {diff(new[m], old[m], keys)}")
+    for t in TASKS:
+        ks = [k for k in keys if k[0] == t]
+        print(f"    {t:22s} {pct(new[m], ks):3.0f} against {pct(old[m], ks):3.0f} %: {diff(new[m], old[m], ks)}")
+
+print()
+print("== the same rewards of 6,000 episodes with the second dynamics model of 6,000 (training seed 1)")
+d1 = {m: rows("trials_r6k_dyn6k_s1.jsonl", m) for m in ("random", "pixel", "lorel")}
+d1_old = rows("trials_dyn6k_s1.jsonl", "lorel")  # the rewards of 2,000 episodes with that model
+assert all(sorted(v) == keys for v in list(d1.values()) + [d1_old]) and d1["random"] == new["random"]
+for m in ("lorel", "pixel"):
+    both = {(k, s): x[k] for s, x in ((0, new[m]), (1, d1[m])) for k in keys}
+    print(f"{m:6s} {pct(d1[m], keys):5.1f} %  {per_task(d1[m], keys)}; with dynamics seed 0 {pct(new[m], keys):.1f} %; "
+          f"mean of the two {pct(both, list(both)):.1f} %")
+for a, b in (("lorel", "random"), ("lorel", "pixel")):
+    print(f"  {a} - {b}: {diff(d1[a], d1[b], keys)}")
+print(f"  lorel, rewards of 6,000 - rewards of 2,000 (this dynamics model): {diff(d1['lorel'], d1_old, keys)}")
+both = {m: {(k, s): x[k] for s, x in ((0, new[m]), (1, d1[m])) for k in keys} for m in ("lorel", "pixel")}
+print("  both dynamics models pooled (1,200 pairs; each start state twice, so the interval is a little narrow):")
+print(f"    lorel - pixel: {diff(both['lorel'], both['pixel'], list(both['lorel']))}")
