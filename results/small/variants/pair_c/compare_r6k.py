@@ -11,32 +11,11 @@ pair C's committed rows (trials_dyn4200.jsonl, trials_ensemble_dyn4200.jsonl) an
 import sys
 from pathlib import Path
 
-sys.path.insert(0, ".")
-from lorel.envs import TASKS  # noqa: E402
-from lorel.eval.report import paired_difference  # noqa: E402
-from lorel.eval.runner import load_done  # noqa: E402
+sys.path[:0] = [".", "results/small/variants"]
+from pairing import diff, pct, per_task, rows, task_lines  # noqa: E402
 
 HERE = Path("results/small/variants/pair_c")
 RERUN = Path("results/small/eval/trials.jsonl")
-
-
-def rows(path, method):
-    """(task, seed, trial) -> success of one method's main-table trials in one trials file."""
-    return {(r["task"], r["seed"], r["trial"]): bool(r["success"]) for r in load_done(path).values()
-            if r["method"] == method and r.get("experiment", "main") == "main"}
-
-
-def diff(x, y, keys):
-    d = paired_difference([x[k] for k in keys], [y[k] for k in keys])
-    return f"{d['diff']:+.1f} [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}], p = {d['p']:.2g} (n = {d['n']})"
-
-
-def pct(x, keys):
-    return 100 * sum(x[k] for k in keys) / len(keys)
-
-
-def per_task(x, keys):
-    return " / ".join(f"{pct(x, [k for k in keys if k[0] == t]):.0f}" for t in TASKS)
 
 
 new = {m: rows(HERE / "trials_r6k_dyn4200.jsonl", m) for m in ("lorel", "random")}
@@ -56,7 +35,4 @@ print(f"  lorel (6,000) - lorel (2,000): {diff(new['lorel'], old['lorel'], keys)
 print(f"  lorel (6,000) - random: {diff(new['lorel'], new['random'], keys)}")
 print(f"  lorel (6,000) - pixel: {diff(new['lorel'], pixel, keys)}")
 print("  per task, lorel (6,000) against lorel (2,000):")
-for t in TASKS:
-    ks = [k for k in keys if k[0] == t]
-    print(f"    {t:22s} {pct(new['lorel'], ks):3.0f} against {pct(old['lorel'], ks):3.0f} %: "
-          f"{diff(new['lorel'], old['lorel'], ks)}")
+task_lines(new["lorel"], old["lorel"], keys, rates=True)

@@ -9,32 +9,16 @@ Run from the repository root; it prints compare.txt:
 """
 
 import sys
-from pathlib import Path
 
-sys.path.insert(0, ".")
+sys.path[:0] = [".", "results/small/variants"]
 from lorel.envs import TASKS  # noqa: E402
-from lorel.eval.report import paired_difference  # noqa: E402
-from lorel.eval.runner import load_done  # noqa: E402
+from pairing import pct, rows  # noqa: E402
+from pairing import diff as fmt  # noqa: E402
 
 HERE = "results/small/variants/unlimited/"
 LIMITED = {"random": "results/small/eval/trials.jsonl", "pixel": "results/small/eval/trials.jsonl",
            "lorel": "results/small/variants/pair_c/trials_dyn4200.jsonl",
            "lorel_ensemble": "results/small/variants/pair_c/trials_ensemble_dyn4200.jsonl"}
-
-
-def rows(path, method):
-    """(task, seed, trial) -> success of one method's main-table trials in a trials.jsonl."""
-    return {(r["task"], r["seed"], r["trial"]): bool(r["success"]) for r in load_done(Path(path)).values()
-            if r["method"] == method and r.get("experiment", "main") == "main"}
-
-
-def fmt(x, y, keys):
-    d = paired_difference([x[k] for k in keys], [y[k] for k in keys])
-    return f"{d['diff']:+.1f} [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}], p = {d['p']:.2g} (n = {d['n']})"
-
-
-def pct(x, keys):
-    return 100 * sum(x[k] for k in keys) / len(keys)
 
 
 unl = {m: rows(HERE + "trials.jsonl", m) for m in ("random", "pixel", "lorel")}

@@ -12,46 +12,14 @@ Run from the repository root; it prints compare_dyn6k.txt:
 """
 
 import sys
-from pathlib import Path
 
-sys.path.insert(0, ".")
-from lorel.envs import TASKS  # noqa: E402
+sys.path[:0] = [".", "results/small/variants"]
 from lorel.eval.harness import CATEGORIES  # noqa: E402
-from lorel.eval.report import paired_difference  # noqa: E402
-from lorel.eval.runner import load_done  # noqa: E402
+from pairing import pct, per_task, rows, task_lines  # noqa: E402
+from pairing import diff as fmt  # noqa: E402
 
 HERE = "results/small/variants/unlimited/"
 
-
-def rows(path, method, experiment="main"):
-    """(task, seed, trial[, category]) -> success of one method's trials of one experiment in a trials.jsonl."""
-    out = {}
-    for r in load_done(Path(path)).values():
-        if r["method"] == method and r.get("experiment", "main") == experiment:
-            k = (r["task"], r["seed"], r["trial"])
-            out[k + (r["category"],) if experiment == "generalisation" else k] = bool(r["success"])
-    return out
-
-
-def fmt(x, y, keys):
-    d = paired_difference([x[k] for k in keys], [y[k] for k in keys])
-    return f"{d['diff']:+.1f} [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}], p = {d['p']:.2g} (n = {d['n']})"
-
-
-def pct(x, keys):
-    return 100 * sum(x[k] for k in keys) / len(keys)
-
-
-def per_task(x, keys):
-    return " / ".join(f"{pct(x, [k for k in keys if k[0] == t]):.0f}" for t in TASKS)
-
-
-def task_lines(x, y, rates=False):
-    """x - y on each task's trials (with both rates first if ``rates``)."""
-    for t in TASKS:
-        ks = [k for k in keys if k[0] == t]
-        both = f"{pct(x, ks):3.0f} against {pct(y, ks):3.0f} %: " if rates else ""
-        print(f"    {t:22s} {both}{fmt(x, y, ks)}")
 
 
 old = {m: rows(HERE + "trials.jsonl", m) for m in ("random", "pixel", "lorel")}
@@ -70,12 +38,12 @@ for a, b in (("lorel", "random"), ("lorel", "pixel"), ("lorel_ensemble", "random
              ("lorel_ensemble", "lorel"), ("pixel", "random")):
     print(f"  {a} - {b}: {fmt(new[a], new[b], keys)}")
 print("  per task, lorel - random:")
-task_lines(new["lorel"], new["random"])
+task_lines(new["lorel"], new["random"], keys)
 print()
 print("== 6,000-episode dynamics model - 2,000-episode one, per method (same rewards, same start states)")
 for m in ("lorel", "lorel_ensemble", "pixel"):
     print(f"{m}: {fmt(new[m], old[m], keys)}")
-    task_lines(new[m], old[m], rates=True)
+    task_lines(new[m], old[m], keys, rates=True)
 
 print()
 print("== the same rewards in the true simulator (lorel_sim, 180 trials) against the 6,000-episode model")

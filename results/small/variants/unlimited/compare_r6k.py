@@ -10,37 +10,16 @@ trials_dyn6k.jsonl / trials_ensemble_dyn6k.jsonl. Run from the repository root; 
 import sys
 from pathlib import Path
 
-sys.path.insert(0, ".")
-from lorel.envs import TASKS  # noqa: E402
-from lorel.eval.report import paired_difference  # noqa: E402
-from lorel.eval.runner import load_done  # noqa: E402
+sys.path[:0] = [".", "results/small/variants"]
+from pairing import diff, pct, per_task, rows, task_lines  # noqa: E402
 
 HERE = Path("results/small/variants/unlimited")
 
 
-def rows(name, method):
-    """(task, seed, trial) -> success of one method's main-table trials in one trials file."""
-    return {(r["task"], r["seed"], r["trial"]): bool(r["success"]) for r in load_done(HERE / name).values()
-            if r["method"] == method and r.get("experiment", "main") == "main"}
-
-
-def diff(x, y, keys):
-    d = paired_difference([x[k] for k in keys], [y[k] for k in keys])
-    return f"{d['diff']:+.1f} [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}], p = {d['p']:.2g} (n = {d['n']})"
-
-
-def pct(x, keys):
-    return 100 * sum(x[k] for k in keys) / len(keys)
-
-
-def per_task(x, keys):
-    return " / ".join(f"{pct(x, [k for k in keys if k[0] == t]):.0f}" for t in TASKS)
-
-
-old = {m: rows("trials_dyn6k.jsonl", m) for m in ("random", "pixel", "lorel")}
-old["lorel_ensemble"] = rows("trials_ensemble_dyn6k.jsonl", "lorel_ensemble")
-new = {m: rows("trials_r6k.jsonl", m) for m in ("random", "pixel", "lorel")}
-new["lorel_ensemble"] = rows("trials_ensemble_r6k.jsonl", "lorel_ensemble")
+old = {m: rows(HERE / "trials_dyn6k.jsonl", m) for m in ("random", "pixel", "lorel")}
+old["lorel_ensemble"] = rows(HERE / "trials_ensemble_dyn6k.jsonl", "lorel_ensemble")
+new = {m: rows(HERE / "trials_r6k.jsonl", m) for m in ("random", "pixel", "lorel")}
+new["lorel_ensemble"] = rows(HERE / "trials_ensemble_r6k.jsonl", "lorel_ensemble")
 keys = sorted(new["lorel"])
 assert all(sorted(v) == keys for v in list(new.values()) + list(old.values()))
 assert new["random"] == old["random"] and new["pixel"] == old["pixel"]  # neither uses a reward
@@ -55,21 +34,17 @@ for a, b in (("lorel", "random"), ("lorel", "pixel"), ("lorel_ensemble", "random
     print(f"  {a} - {b}: {diff(new[a], new[b], keys)}")
 for a, b in (("lorel", "random"), ("lorel", "pixel")):
     print(f"  per task, {a} - {b}:")
-    for t in TASKS:
-        ks = [k for k in keys if k[0] == t]
-        print(f"    {t:22s} {diff(new[a], new[b], ks)}")
+    task_lines(new[a], new[b], keys)
 print()
 print("== rewards of 6,000 episodes - rewards of 2,000, per method (same dynamics model, same start states)")
 for m in ("lorel", "lorel_ensemble"):
     print(f"{m}: {diff(new[m], old[m], keys)}")
-    for t in TASKS:
-        ks = [k for k in keys if k[0] == t]
-        print(f"    {t:22s} {pct(new[m], ks):3.0f} against {pct(old[m], ks):3.0f} %: {diff(new[m], old[m], ks)}")
+    task_lines(new[m], old[m], keys, rates=True)
 
 print()
 print("== the same rewards of 6,000 episodes with the second dynamics model of 6,000 (training seed 1)")
-d1 = {m: rows("trials_r6k_dyn6k_s1.jsonl", m) for m in ("random", "pixel", "lorel")}
-d1_old = rows("trials_dyn6k_s1.jsonl", "lorel")  # the rewards of 2,000 episodes with that model
+d1 = {m: rows(HERE / "trials_r6k_dyn6k_s1.jsonl", m) for m in ("random", "pixel", "lorel")}
+d1_old = rows(HERE / "trials_dyn6k_s1.jsonl", "lorel")  # the rewards of 2,000 episodes with that model
 assert all(sorted(v) == keys for v in list(d1.values()) + [d1_old]) and d1["random"] == new["random"]
 for m in ("lorel", "pixel"):
     both = {(k, s): x[k] for s, x in ((0, new[m]), (1, d1[m])) for k in keys}

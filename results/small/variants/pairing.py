@@ -1,0 +1,45 @@
+"""Helpers the comparison scripts under results/small/variants share: one method's trials from a trials file,
+keyed by start state, and paired differences between two methods over the same keys.
+
+The scripts run from the repository root and put both it and this folder on sys.path.
+"""
+
+from pathlib import Path
+
+from lorel.envs import TASKS
+from lorel.eval.report import paired_difference
+from lorel.eval.runner import load_done
+
+
+def rows(path, method, experiment="main"):
+    """(task, seed, trial) -> success of one method's trials of one experiment in a trials file; for the
+    generalisation experiment the key also holds the instruction's category."""
+    out = {}
+    for r in load_done(Path(path)).values():
+        if r["method"] == method and r.get("experiment", "main") == experiment:
+            k = (r["task"], r["seed"], r["trial"])
+            out[k + (r["category"],) if experiment == "generalisation" else k] = bool(r["success"])
+    return out
+
+
+def diff(x, y, keys):
+    """x - y in success points over the keys both ran: 95 % Newcombe interval, exact McNemar p, pairs."""
+    d = paired_difference([x[k] for k in keys], [y[k] for k in keys])
+    return f"{d['diff']:+.1f} [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}], p = {d['p']:.2g} (n = {d['n']})"
+
+
+def pct(x, keys):
+    return 100 * sum(x[k] for k in keys) / len(keys)
+
+
+def per_task(x, keys):
+    """Success % per task in TASKS order, 'a / b / ...'."""
+    return " / ".join(f"{pct(x, [k for k in keys if k[0] == t]):.0f}" for t in TASKS)
+
+
+def task_lines(x, y, keys, rates=False):
+    """Print x - y on each task's keys (with both rates first if ``rates``)."""
+    for t in TASKS:
+        ks = [k for k in keys if k[0] == t]
+        both = f"{pct(x, ks):3.0f} against {pct(y, ks):3.0f} %: " if rates else ""
+        print(f"    {t:22s} {both}{diff(x, y, ks)}")
