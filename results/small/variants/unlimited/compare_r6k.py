@@ -56,3 +56,9 @@ print(f"  lorel, rewards of 6,000 - rewards of 2,000 (this dynamics model): {dif
 both = {m: {(k, s): x[k] for s, x in ((0, new[m]), (1, d1[m])) for k in keys} for m in ("lorel", "pixel")}
 print("  both dynamics models pooled (1,200 pairs; each start state twice, so the interval is a little narrow):")
 print(f"    lorel - pixel: {diff(both['lorel'], both['pixel'], list(both['lorel']))}")
+ens1 = rows(HERE / "trials_ensemble_r6k_dyn6k_s1.jsonl", "lorel_ensemble")
+assert sorted(ens1) == keys
+print(f"lorel_ensemble {pct(ens1, keys):5.1f} %  {per_task(ens1, keys)}; with dynamics seed 0 "
+      f"{pct(new['lorel_ensemble'], keys):.1f} %")
+for b, y in (("random", d1["random"]), ("pixel", d1["pixel"]), ("lorel", d1["lorel"])):
+    print(f"  lorel_ensemble - {b}: {diff(ens1, y, keys)}")
