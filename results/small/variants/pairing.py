@@ -7,7 +7,7 @@ The scripts run from the repository root and put both it and this folder on sys.
 from pathlib import Path
 
 from lorel.envs import TASKS
-from lorel.eval.report import paired_difference
+from lorel.eval.report import pair_key, paired_difference
 from lorel.eval.runner import load_done
 
 
@@ -17,7 +17,7 @@ def rows(path, method, experiment="main"):
     out = {}
     for r in load_done(Path(path)).values():
         if r["method"] == method and r.get("experiment", "main") == experiment:
-            k = (r["task"], r["seed"], r["trial"])
+            k = pair_key(r)
             out[k + (r["category"],) if experiment == "generalisation" else k] = bool(r["success"])
     return out
 
@@ -26,6 +26,11 @@ def diff(x, y, keys):
     """x - y in success points over the keys both ran: 95 % Newcombe interval, exact McNemar p, pairs."""
     d = paired_difference([x[k] for k in keys], [y[k] for k in keys])
     return f"{d['diff']:+.1f} [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}], p = {d['p']:.2g} (n = {d['n']})"
+
+
+def pool_runs(*runs):
+    """Several runs over the same keys as one: (key, run index) -> success."""
+    return {(k, i): x[k] for i, x in enumerate(runs) for k in x}
 
 
 def pct(x, keys):

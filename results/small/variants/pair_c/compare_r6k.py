@@ -17,7 +17,6 @@ from pairing import diff, pct, per_task, rows, task_lines  # noqa: E402
 HERE = Path("results/small/variants/pair_c")
 RERUN = Path("results/small/eval/trials.jsonl")
 
-
 new = {m: rows(HERE / "trials_r6k_dyn4200.jsonl", m) for m in ("lorel", "random")}
 old = {"lorel": rows(HERE / "trials_dyn4200.jsonl", "lorel"), "random": rows(RERUN, "random")}  # pair C's file: lorel
 pixel = rows(RERUN, "pixel")

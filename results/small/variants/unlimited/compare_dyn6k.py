@@ -15,12 +15,10 @@ import sys
 
 sys.path[:0] = [".", "results/small/variants"]
 from lorel.eval.harness import CATEGORIES  # noqa: E402
-from pairing import pct, per_task, rows, task_lines  # noqa: E402
+from pairing import pct, per_task, pool_runs, rows, task_lines  # noqa: E402
 from pairing import diff as fmt  # noqa: E402
 
 HERE = "results/small/variants/unlimited/"
-
-
 
 old = {m: rows(HERE + "trials.jsonl", m) for m in ("random", "pixel", "lorel")}
 old["lorel_ensemble"] = rows(HERE + "trials_ensemble.jsonl", "lorel_ensemble")
@@ -71,7 +69,7 @@ print("== a second dynamics model on the 6,000 episodes (training seed 1), the s
 s1 = {m: rows(HERE + "trials_dyn6k_s1.jsonl", m) for m in ("random", "pixel", "lorel")}
 assert all(sorted(v) == keys for v in s1.values()) and s1["random"] == new["random"]
 for m in ("lorel", "pixel"):
-    both = {(k, s): x[k] for s, x in ((0, new[m]), (1, s1[m])) for k in keys}
+    both = pool_runs(new[m], s1[m])
     print(f"{m:6s} seed 1 {pct(s1[m], keys):5.1f} %  {per_task(s1[m], keys)}; seed 0 {pct(new[m], keys):.1f} %; "
           f"mean of the two {pct(both, list(both)):.1f} %")
     print(f"  {m} seed 1 - seed 0: {fmt(s1[m], new[m], keys)}")

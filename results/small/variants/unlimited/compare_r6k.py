@@ -11,10 +11,9 @@ import sys
 from pathlib import Path
 
 sys.path[:0] = [".", "results/small/variants"]
-from pairing import diff, pct, per_task, rows, task_lines  # noqa: E402
+from pairing import diff, pct, per_task, pool_runs, rows, task_lines  # noqa: E402
 
 HERE = Path("results/small/variants/unlimited")
-
 
 old = {m: rows(HERE / "trials_dyn6k.jsonl", m) for m in ("random", "pixel", "lorel")}
 old["lorel_ensemble"] = rows(HERE / "trials_ensemble_dyn6k.jsonl", "lorel_ensemble")
@@ -47,13 +46,13 @@ d1 = {m: rows(HERE / "trials_r6k_dyn6k_s1.jsonl", m) for m in ("random", "pixel"
 d1_old = rows(HERE / "trials_dyn6k_s1.jsonl", "lorel")  # the rewards of 2,000 episodes with that model
 assert all(sorted(v) == keys for v in list(d1.values()) + [d1_old]) and d1["random"] == new["random"]
 for m in ("lorel", "pixel"):
-    both = {(k, s): x[k] for s, x in ((0, new[m]), (1, d1[m])) for k in keys}
+    both = pool_runs(new[m], d1[m])
     print(f"{m:6s} {pct(d1[m], keys):5.1f} %  {per_task(d1[m], keys)}; with dynamics seed 0 {pct(new[m], keys):.1f} %; "
           f"mean of the two {pct(both, list(both)):.1f} %")
 for a, b in (("lorel", "random"), ("lorel", "pixel")):
     print(f"  {a} - {b}: {diff(d1[a], d1[b], keys)}")
 print(f"  lorel, rewards of 6,000 - rewards of 2,000 (this dynamics model): {diff(d1['lorel'], d1_old, keys)}")
-both = {m: {(k, s): x[k] for s, x in ((0, new[m]), (1, d1[m])) for k in keys} for m in ("lorel", "pixel")}
+both = {m: pool_runs(new[m], d1[m]) for m in ("lorel", "pixel")}
 print("  both dynamics models pooled (1,200 pairs; each start state twice, so the interval is a little narrow):")
 print(f"    lorel - pixel: {diff(both['lorel'], both['pixel'], list(both['lorel']))}")
 ens1 = rows(HERE / "trials_ensemble_r6k_dyn6k_s1.jsonl", "lorel_ensemble")
