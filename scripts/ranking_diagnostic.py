@@ -14,6 +14,15 @@ frame with each reward checkpoint, and reports per task:
     MUJOCO_GL=egl .venv/bin/python scripts/ranking_diagnostic.py --checkpoint RUN_A --label A \
         --checkpoint RUN_B --label B --starts 8 --candidates 200 --out OUT
 
+Two options widen what is ranked:
+
+- ``--pixel`` adds the Pixel baseline's score (minus the mean squared error to the trial's goal image, the image
+  the evaluation gives that method) as one more column, so the reward and the goal image are ranked on the same
+  candidates;
+- ``--dynamics RUN`` also scores every candidate on the final frame a learned dynamics model predicts for the same
+  actions (what the planner with that model ranks), while success still comes from the true simulator. The
+  tables then come twice: on the true frames and on the predicted ones.
+
 Start states are the evaluation's (lorel.eval.runner.trial_rng, seed 0, trials 0..K-1), so they are the main
 table's seed-0 starts. Writes OUT/ranking.md, OUT/ranking.json and OUT/ranking.png.
 """
@@ -34,7 +43,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 _W: dict = {}
 
 
-def _init(checkpoints: list[str], cameras: tuple[str, ...], scene: str):
+def _init(checkpoints: list[str], cameras: tuple[str, ...], scene: str, pixel: bool = False,
+          dynamics: str | None = None):
     import torch
 
     torch.set_num_threads(1)
@@ -43,7 +53,9 @@ def _init(checkpoints: list[str], cameras: tuple[str, ...], scene: str):
 
     _W["env"] = LorelTabletopEnv(cameras=cameras, mug_slides=scene)
     _W["model"] = build_model("simulator", cameras=cameras, mug_slides=scene)
+    _W["learned"] = build_model("learned", dynamics) if dynamics else None
     _W["rewards"] = [load_reward_for_planning(c) for c in checkpoints]
+    _W["pixel"] = pixel
     _W["costs"] = {}  # (reward index, task) -> its LorelRewardCost: the instruction encoded once a worker
 
 
@@ -53,6 +65,7 @@ def _one(job: tuple[str, int, int, int]) -> dict:
     from lorel.eval.methods import _observe
     from lorel.eval.runner import trial_rng
     from lorel.plan.costs import LorelRewardCost
+    from lorel.plan.goal_image import PixelGoalCost
     from lorel.envs import TASKS
 
     task_name, start, candidates, seed = job
@@ -66,14 +79,23 @@ def _one(job: tuple[str, int, int, int]) -> dict:
     actions = torch.rand(candidates, 20, 5, generator=g) * 2 - 1
     roll = _W["model"].bind(obs, need_frames=True, need_states=True)(actions)
     success = np.array([bool(task.success(q0, s.numpy())) for s in roll.states])
-    scores = []
-    with torch.no_grad():
-        for i, r in enumerate(_W["rewards"]):
-            cost = _W["costs"].get((i, task_name))
-            if cost is None:
-                cost = _W["costs"][(i, task_name)] = LorelRewardCost(r.scorer, task.instruction, r.version)
-            scores.append(cost.bind(obs)(roll).numpy().astype(float).tolist())
-    return {"task": task_name, "start": start, "success": success.tolist(), "scores": scores}
+    binds = []
+    for i, r in enumerate(_W["rewards"]):
+        cost = _W["costs"].get((i, task_name))
+        if cost is None:
+            cost = _W["costs"][(i, task_name)] = LorelRewardCost(r.scorer, task.instruction, r.version)
+        binds.append(cost.bind(obs))
+    if _W["pixel"]:  # the goal image the evaluation renders for this trial (the env's state is kept)
+        binds.append(PixelGoalCost(env.render_goal(task)).bind(obs))
+
+    def scores(rollout) -> list[list[float]]:
+        with torch.no_grad():
+            return [b(rollout).numpy().astype(float).tolist() for b in binds]
+
+    out = {"task": task_name, "start": start, "success": success.tolist(), "scores": scores(roll)}
+    if _W["learned"] is not None:  # the same actions through the learned model: the frames the planner ranks
+        out["pred_scores"] = scores(_W["learned"].bind(obs, need_frames=True)(actions))
+    return out
 
 
 def auc(scores: np.ndarray, labels: np.ndarray) -> float | None:
@@ -84,10 +106,56 @@ def auc(scores: np.ndarray, labels: np.ndarray) -> float | None:
     return None if np.isnan(a) else a
 
 
+def summarise(rows: list[dict], labels: list[str], field: str = "scores") -> dict:
+    """task -> base rate, share of starts with any success, and per scorer (in ``labels`` order, the columns of
+    ``field``) its top-1 rate and mean within-start AUC."""
+    from lorel.envs import TASKS
+
+    table = {}
+    for t in TASKS:
+        mine = [r for r in rows if r["task"] == t]
+        per = {}
+        for i, lab in enumerate(labels):
+            top, aucs = [], []
+            for r in mine:
+                s, y = np.asarray(r[field][i]), np.asarray(r["success"], bool)
+                top.append(bool(y[int(np.argmax(s))]))
+                a = auc(s, y)
+                if a is not None:
+                    aucs.append(a)
+            per[lab] = {"top1": float(np.mean(top)), "auc": float(np.mean(aucs)) if aucs else None,
+                        "starts_with_both": len(aucs)}
+        table[t] = {"base": float(np.mean([np.mean(r["success"]) for r in mine])),
+                    "any_success": float(np.mean([any(r["success"]) for r in mine])), "scorers": per}
+    return table
+
+
+def markdown(table: dict, labels: list[str]) -> list[str]:
+    lines = ["| task | candidates succeeding | starts with any success | "
+             + " | ".join(f"{lab} top-1 | {lab} AUC" for lab in labels) + " |",
+             "| --- | --- | --- | " + " | ".join("--- | ---" for _ in labels) + " |"]
+    for t, v in table.items():
+        cells = []
+        for lab in labels:
+            p = v["scorers"][lab]
+            cells.append(f"{100 * p['top1']:.0f} % | " + (f"{p['auc']:.2f} ({p['starts_with_both']})"
+                                                          if p["auc"] is not None else "–"))
+        lines.append(f"| {t} | {100 * v['base']:.0f} % | {100 * v['any_success']:.0f} % | " + " | ".join(cells) + " |")
+    means = []
+    for lab in labels:
+        tops = [v["scorers"][lab]["top1"] for v in table.values()]
+        aucs = [v["scorers"][lab]["auc"] for v in table.values() if v["scorers"][lab]["auc"] is not None]
+        means.append(f"{100 * np.mean(tops):.0f} % | " + (f"{np.mean(aucs):.2f}" if aucs else "–"))
+    lines.append(f"| mean | {100 * np.mean([v['base'] for v in table.values()]):.0f} % | | " + " | ".join(means) + " |")
+    return lines
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", action="append", required=True, help="reward run folder (repeat)")
     ap.add_argument("--label", action="append", help="a name for each checkpoint, same order")
+    ap.add_argument("--pixel", action="store_true", help="rank by the Pixel baseline's goal-image cost too")
+    ap.add_argument("--dynamics", help="dynamics run folder: also rank on the final frames it predicts")
     ap.add_argument("--starts", type=int, default=8, help="start states a task")
     ap.add_argument("--candidates", type=int, default=200, help="random action sequences a start state")
     ap.add_argument("--seed", type=int, default=0, help="seed of the candidates' actions")
@@ -99,9 +167,13 @@ def main() -> int:
     labels = args.label or [Path(c).name for c in args.checkpoint]
     if len(labels) != len(args.checkpoint):
         ap.error("give one --label per --checkpoint")
+    if len(set(labels)) != len(labels) or (args.pixel and "pixel" in labels):
+        ap.error("the labels must differ from each other (and from 'pixel' with --pixel)")
     for c in args.checkpoint:
         if not Path(c).exists():
             ap.error(f"{c}: no such reward checkpoint")
+    if args.dynamics and not Path(args.dynamics).exists():
+        ap.error(f"{args.dynamics}: no such dynamics checkpoint")
     os.environ.setdefault("MUJOCO_GL", "egl")
     from tqdm import tqdm
 
@@ -113,54 +185,41 @@ def main() -> int:
     except ValueError as exc:
         ap.error(str(exc))
     args.mug_slides = scene  # recorded in ranking.json's config
+    if args.dynamics:  # a model that cannot load is named before the workers start
+        from lorel.plan.factory import build_model
+
+        try:
+            build_model("learned", args.dynamics)
+        except ValueError as exc:  # CheckpointError: not a dynamics run, or one of another family
+            ap.error(f"{args.dynamics}: {exc}")
+    scorers = labels + (["pixel"] if args.pixel else [])
 
     from lorel.envs import TASKS
 
     jobs = [(t, k, args.candidates, args.seed) for t in TASKS for k in range(args.starts)]
-    with get_context("spawn").Pool(args.workers, _init, (args.checkpoint, ("lorel_front",), scene)) as pool:
+    init = (args.checkpoint, ("lorel_front",), scene, args.pixel, args.dynamics)
+    with get_context("spawn").Pool(args.workers, _init, init) as pool:
         rows = list(tqdm(pool.imap(_one, jobs), total=len(jobs), desc="start states"))
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    table = {}
-    for t in TASKS:
-        mine = [r for r in rows if r["task"] == t]
-        base = float(np.mean([np.mean(r["success"]) for r in mine]))
-        per = {}
-        for i, lab in enumerate(labels):
-            top, aucs = [], []
-            for r in mine:
-                s, y = np.asarray(r["scores"][i]), np.asarray(r["success"], bool)
-                top.append(bool(y[int(np.argmax(s))]))
-                a = auc(s, y)
-                if a is not None:
-                    aucs.append(a)
-            per[lab] = {"top1": float(np.mean(top)), "auc": float(np.mean(aucs)) if aucs else None,
-                        "starts_with_both": len(aucs)}
-        table[t] = {"base": base, "any_success": float(np.mean([any(r["success"]) for r in mine])), "rewards": per}
-    (out / "ranking.json").write_text(json.dumps({"config": vars(args), "labels": labels, "table": table,
-                                                  "rows": rows}, indent=1))
+    table = summarise(rows, scorers)
+    predicted = summarise(rows, scorers, "pred_scores") if args.dynamics else None
+    (out / "ranking.json").write_text(json.dumps({"config": vars(args), "labels": scorers, "table": table,
+                                                  "table_predicted": predicted, "rows": rows}, indent=1))
     lines = [f"Within-start ranking: {args.candidates} uniform random action sequences from each of {args.starts} "
              f"evaluation start states a task (seed-0 starts), rolled in the true simulator ({scene} mug slides); "
              f"success on the final "
              f"state. top-1: the best-scored candidate succeeds; AUC: within each start state, averaged over the "
-             f"starts with both outcomes (their number in brackets).", "",
-             "| task | candidates succeeding | starts with any success | "
-             + " | ".join(f"{lab} top-1 | {lab} AUC" for lab in labels) + " |",
-             "| --- | --- | --- | " + " | ".join("--- | ---" for _ in labels) + " |"]
-    for t, v in table.items():
-        cells = []
-        for lab in labels:
-            p = v["rewards"][lab]
-            cells.append(f"{100 * p['top1']:.0f} % | " + (f"{p['auc']:.2f} ({p['starts_with_both']})"
-                                                          if p["auc"] is not None else "–"))
-        lines.append(f"| {t} | {100 * v['base']:.0f} % | {100 * v['any_success']:.0f} % | " + " | ".join(cells) + " |")
-    means = []
-    for lab in labels:
-        tops = [v["rewards"][lab]["top1"] for v in table.values()]
-        aucs = [v["rewards"][lab]["auc"] for v in table.values() if v["rewards"][lab]["auc"] is not None]
-        means.append(f"{100 * np.mean(tops):.0f} % | {np.mean(aucs):.2f}")
-    lines.append(f"| mean | {100 * np.mean([v['base'] for v in table.values()]):.0f} % | | " + " | ".join(means) + " |")
+             f"starts with both outcomes (their number in brackets)."
+             + (" pixel: minus the mean squared error to the trial's goal image (the Pixel baseline's cost)."
+                if args.pixel else ""), ""]
+    if predicted is not None:
+        lines += ["Scored on the true simulator's final frames:", ""]
+    lines += markdown(table, scorers)
+    if predicted is not None:
+        lines += ["", f"Scored on the final frames the dynamics model {args.dynamics} predicts for the same actions "
+                  "(success still from the simulator):", ""] + markdown(predicted, scorers)
     (out / "ranking.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
@@ -169,17 +228,19 @@ def main() -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 3.6))
-    x = np.arange(len(table))
-    w = 0.8 / (len(labels) + 1)
-    ax.bar(x - 0.4 + w / 2, [100 * v["base"] for v in table.values()], w, label="base rate", color="0.7")
-    for i, lab in enumerate(labels):
-        ax.bar(x - 0.4 + w * (i + 1.5), [100 * v["rewards"][lab]["top1"] for v in table.values()], w,
-               label=f"{lab} top-1")
-    ax.set_xticks(x, [t.replace("_", " ") for t in table], fontsize=8)
-    ax.set_ylabel("% of start states / candidates")
-    ax.set_title(f"best of {args.candidates} random futures (true simulator) succeeds", fontsize=9)
-    ax.legend(fontsize=7)
+    panels = [("true simulator", table)] + ([("predicted frames", predicted)] if predicted is not None else [])
+    fig, axes = plt.subplots(len(panels), 1, figsize=(9, 3.6 * len(panels)), squeeze=False)
+    w = 0.8 / (len(scorers) + 1)
+    for ax, (name, tab) in zip(axes[:, 0], panels):
+        x = np.arange(len(tab))
+        ax.bar(x - 0.4 + w / 2, [100 * v["base"] for v in tab.values()], w, label="base rate", color="0.7")
+        for i, lab in enumerate(scorers):
+            ax.bar(x - 0.4 + w * (i + 1.5), [100 * v["scorers"][lab]["top1"] for v in tab.values()], w,
+                   label=f"{lab} top-1")
+        ax.set_xticks(x, [t.replace("_", " ") for t in tab], fontsize=8)
+        ax.set_ylabel("% of start states / candidates")
+        ax.set_title(f"best of {args.candidates} random futures succeeds, scored on {name}", fontsize=9)
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "ranking.png", dpi=120)
     return 0

@@ -1,5 +1,6 @@
 """scripts/ranking_diagnostic.py: its AUC against the pairwise definition, and the script end to end on a tiny
-reward run (tables consistent with the rolled candidates it records)."""
+reward run (tables consistent with the rolled candidates it records), with the Pixel column and a dynamics
+model's predicted frames too."""
 
 from __future__ import annotations
 
@@ -52,7 +53,7 @@ def test_end_to_end_tables_follow_the_rows(tiny_reward, tmp_path):
         v = res["table"][t]
         assert v["base"] == pytest.approx(np.mean([np.mean(r["success"]) for r in mine]))
         top = np.mean([r["success"][int(np.argmax(r["scores"][0]))] for r in mine])
-        assert v["rewards"]["a"]["top1"] == pytest.approx(top)
+        assert v["scorers"]["a"]["top1"] == pytest.approx(top)
     assert "| close_drawer |" in (out / "ranking.md").read_text()
     assert res["config"]["mug_slides"] == "limited"  # the scene the reward's training data came from
     # asked for the other scene, the script refuses the reward rather than rank in physics it never saw
@@ -60,6 +61,41 @@ def test_end_to_end_tables_follow_the_rows(tiny_reward, tmp_path):
                         "--mug-slides", "unlimited", "--out", str(tmp_path / "o2")],
                        capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
     assert p.returncode == 2 and "was trained on limited data" in p.stderr, p.stderr[-2000:]
+
+
+def test_pixel_column_and_predicted_frames(tiny_reward, tiny_dynamics_run, tmp_path):
+    ckpt, cache = tiny_reward
+    out = tmp_path / "out"
+    env = {**os.environ, "LOREL_CACHE_DIR": str(cache), "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1",
+           "TRANSFORMERS_OFFLINE": "1"}
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "ranking_diagnostic.py"), "--checkpoint", str(ckpt),
+                        "--label", "a", "--pixel", "--dynamics", str(tiny_dynamics_run), "--starts", "1",
+                        "--candidates", "6", "--workers", "1", "--out", str(out)],
+                       capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = json.loads((out / "ranking.json").read_text())
+    assert res["labels"] == ["a", "pixel"]
+    for r in res["rows"]:
+        assert len(r["scores"]) == 2 and len(r["pred_scores"]) == 2
+        assert all(len(s) == 6 for s in r["scores"] + r["pred_scores"])
+        assert max(r["scores"][1]) <= 0 and max(r["pred_scores"][1]) <= 0  # minus a mean squared error
+        assert len(set(r["scores"][1])) > 1  # different futures, different distances to the goal image
+        # the predicted frames are not the simulator's: the same reward scores them differently
+        assert r["pred_scores"][0] != pytest.approx(r["scores"][0], abs=1e-6)
+    for t in TASKS:
+        mine = [r for r in res["rows"] if r["task"] == t]
+        for field, tab in (("scores", res["table"]), ("pred_scores", res["table_predicted"])):
+            for i, lab in enumerate(res["labels"]):
+                top = np.mean([r["success"][int(np.argmax(r[field][i]))] for r in mine])
+                assert tab[t]["scorers"][lab]["top1"] == pytest.approx(top)
+    md = (out / "ranking.md").read_text()
+    assert "pixel top-1" in md and "predicts for the same actions" in md
+    # a reward run given as the dynamics model is refused with its name, before any rollout
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "ranking_diagnostic.py"), "--checkpoint", str(ckpt),
+                        "--dynamics", str(ckpt), "--out", str(tmp_path / "o2")],
+                       capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+    assert p.returncode == 2 and str(ckpt) in p.stderr, p.stderr[-2000:]
+    assert not (tmp_path / "o2").exists()
 
 
 def test_a_missing_checkpoint_is_named(tmp_path):
