@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 sys.path[:0] = [".", "results/small/variants"]
-from pairing import diff, pct, per_task, pool_runs, rows, task_lines  # noqa: E402
+from pairing import diff, pct, per_task, pool_runs, rows, start_bootstrap, task_lines  # noqa: E402
 
 HERE = Path("results/small/variants/unlimited")
 
@@ -61,3 +61,27 @@ print(f"lorel_ensemble {pct(ens1, keys):5.1f} %  {per_task(ens1, keys)}; with dy
       f"{pct(new['lorel_ensemble'], keys):.1f} %")
 for b, y in (("random", d1["random"]), ("pixel", d1["pixel"]), ("lorel", d1["lorel"])):
     print(f"  lorel_ensemble - {b}: {diff(ens1, y, keys)}")
+
+print()
+print("== the same rewards with a third dynamics model of 6,000 episodes (training seed 2, the same command)")
+d2 = {m: rows(HERE / "trials_r6k_dyn6k_s2.jsonl", m) for m in ("random", "pixel", "lorel")}
+ens2 = rows(HERE / "trials_ensemble_r6k_dyn6k_s2.jsonl", "lorel_ensemble")
+assert all(sorted(v) == keys for v in list(d2.values()) + [ens2]) and d2["random"] == new["random"]
+for m, x in (("lorel", d2["lorel"]), ("pixel", d2["pixel"]), ("lorel_ensemble", ens2)):
+    print(f"{m:15s} {pct(x, keys):5.1f} %  {per_task(x, keys)}")
+for a, x in (("lorel", d2["lorel"]), ("lorel_ensemble", ens2)):
+    for b in ("random", "pixel"):
+        print(f"  {a} - {b}: {diff(x, d2[b], keys)}")
+print("  the three dynamics models pooled (1,800 pairs; each start state three times, so the interval is a little "
+      "narrow):")
+three = {m: pool_runs(new[m], d1[m], d2[m]) for m in ("lorel", "pixel")}
+three["lorel_ensemble"] = pool_runs(new["lorel_ensemble"], ens1, ens2)
+for m in ("lorel", "lorel_ensemble", "pixel"):
+    print(f"    {m:15s} {pct(three[m], list(three[m])):5.1f} %")
+for a in ("lorel", "lorel_ensemble"):
+    print(f"    {a} - pixel: {diff(three[a], three['pixel'], list(three[a]))}")
+runs = {"lorel": [new["lorel"], d1["lorel"], d2["lorel"]], "pixel": [new["pixel"], d1["pixel"], d2["pixel"]],
+        "lorel_ensemble": [new["lorel_ensemble"], ens1, ens2]}
+print("  the same, resampling start states:")
+for a in ("lorel", "lorel_ensemble"):
+    print(f"    {a} - pixel: {start_bootstrap(runs[a], runs['pixel'], keys)}")
