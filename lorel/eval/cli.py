@@ -49,7 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lcrl", help="LCRL policy checkpoint")
     p.add_argument("--lpips-weights", help="folder with alexnet*.pth and alex.pth (LPIPS baseline)")
     p.add_argument("--methods", nargs="+", help="restrict the main table to these methods; lorel_ensemble (the "
-                   "mean of every --reward checkpoint, not the paper's method) runs only when named here")
+                   "mean of every --reward checkpoint, not the paper's method) and pixel_sim (the goal-image cost "
+                   "planned on the true simulator, a diagnostic) run only when named here")
     p.add_argument("--trials", type=int, default=10, help="trials per task per seed")
     p.add_argument("--gen-trials", type=int, help="trials per task, category and seed in the generalisation "
                    "experiment (default: --trials)")

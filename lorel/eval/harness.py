@@ -18,7 +18,8 @@ REPHRASINGS_FILE = Path(__file__).with_name("rephrasings.json")
 # was written by people it recruited; ours were not).
 CATEGORIES = ["original", "unseen_verb", "unseen_noun", "unseen_verb_noun", "project_written"]
 POOLED = "rephrased_pooled"  # the four rephrased categories together (tables and AUC reports)
-MAIN_ORDER = ["lorel", "lorel_ensemble", "lorel_sim", "oracle", "lcbc", "lcrl", "pixel", "lpips", "random"]
+MAIN_ORDER = ["lorel", "lorel_ensemble", "lorel_sim", "oracle", "lcbc", "lcrl", "pixel", "pixel_sim", "lpips",
+              "random"]
 
 
 def rephrasings() -> dict[str, dict[str, list[str]]]:
@@ -189,6 +190,10 @@ def main_methods(ck: Checkpoints, cfg: EvalConfig) -> tuple[dict[str, MethodSpec
                                                   reward_ensemble=tuple(distinct[1:]), dynamics=ck.dynamics, cem=cem)
         else:
             skipped["lorel_ensemble"] = "needs two or more reward checkpoints (--reward A B) and dynamics"
+    if cfg.methods and "pixel_sim" in cfg.methods:  # asked for by name only: a diagnostic, not a paper baseline
+        # Pixel's goal-image cost on the true simulator's frames: what the goal image is worth as a cost
+        # without the dynamics model's errors, beside lorel_sim (docs/protocol.md, "Evaluation")
+        specs["pixel_sim"] = PlannerSpec("pixel_sim", "simulator", "pixel", cem=cem)
     if _exists(ck.dynamics):
         specs["pixel"] = PlannerSpec("pixel", "learned", "pixel", dynamics=ck.dynamics, cem=cem)
         try:

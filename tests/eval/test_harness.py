@@ -92,6 +92,40 @@ def test_oracle_planner_beats_random_on_the_true_simulator(env):
     assert wins["oracle"] == 3 and wins["oracle"] > wins["random"]
 
 
+def test_pixel_sim_plans_the_goal_image_cost_on_true_frames(env):
+    """pixel_sim (a diagnostic, not a paper baseline) scores candidates by the goal-image cost on the true
+    simulator's frames: open-loop in a deterministic simulator, the plan's score is exactly minus the pixel
+    distance of the frame the trial ends on, and that frame is nearer the goal image than random actions'."""
+    px = PlannerMethod(PlannerSpec("pixel_sim", "simulator", "pixel",
+                                   cem=PRESETS["sim"].with_options(samples=30, iterations=2)))
+    rnd = build_method(RandomSpec())
+    task = TASKS["open_drawer"]
+    for trial in range(2):
+        final = {}
+        for name, m in (("pixel_sim", px), ("random", rnd)):
+            layout = task.start(trial_rng("open_drawer", 0, trial))
+            obs, _ = env.reset(options={"layout": layout})
+            goal = render_goal(env, task, layout).astype(np.float32) / 255
+            m.start(env, task, "open drawer", layout, np.random.default_rng(trial))
+            for t in range(20):
+                obs, *_ = env.step(m.act(env, obs, t))
+            final[name] = float(((env.render_images().astype(np.float32) / 255 - goal) ** 2).mean())
+        assert px.trial_info()["plan_score"] == pytest.approx(-final["pixel_sim"], rel=1e-4)
+        assert final["pixel_sim"] < final["random"]
+
+
+def test_pixel_sim_runs_only_when_named_and_needs_no_model(tmp_path):
+    cfg = EvalConfig(out=str(tmp_path), checkpoints=Checkpoints(), trials=10, seeds=2, sim_trials_factor=0.3,
+                     experiments=("main",))
+    assert "pixel_sim" not in {s.method.name for s in plan_experiments(cfg)[0]["main"]}
+    cfg.methods = ("random", "pixel_sim")
+    rows = plan_experiments(cfg)[0]["main"]
+    px = [s for s in rows if s.method.name == "pixel_sim"]
+    # a true-simulator method: --sim-trials-factor applies, and its trials are the first of Random's
+    assert len(px) == 6 * 2 * 3 and {s.trial for s in px} == {0, 1, 2}
+    assert px[0].method.model == "simulator" and px[0].method.cost == "pixel"
+
+
 def test_goal_image_shows_the_goal_and_leaves_the_state_alone(env):
     task = TASKS["open_drawer"]
     layout = task.start(trial_rng("open_drawer", 0, 0))
