@@ -8,6 +8,8 @@ frame with each reward checkpoint, and reports per task:
 
 - base: the share of candidates that succeed (the task's success test on the final state);
 - top-1: how often the best-scored candidate succeeds (what one CEM iteration would execute), against base;
+- elite: the share of the top-scored 10 % (CEM's elites, which the next iteration's sampling is refitted to;
+  ``--elite-frac``) that succeed, averaged over the start states;
 - AUC: the rank AUC of the scores against success within each start state, averaged over the start states
   that have both outcomes.
 
@@ -106,9 +108,17 @@ def auc(scores: np.ndarray, labels: np.ndarray) -> float | None:
     return None if np.isnan(a) else a
 
 
-def summarise(rows: list[dict], labels: list[str], field: str = "scores") -> dict:
+def elite_count(candidates: int, elite_frac: float) -> int:
+    """How many elites CEM keeps of ``candidates`` (lorel.plan.cem.CEMConfig.elites)."""
+    from lorel.plan.cem import CEMConfig
+
+    return CEMConfig(samples=candidates, elite_frac=elite_frac).elites
+
+
+def summarise(rows: list[dict], labels: list[str], field: str = "scores", elite_frac: float = 0.1) -> dict:
     """task -> base rate, share of starts with any success, and per scorer (in ``labels`` order, the columns of
-    ``field``) its top-1 rate and mean within-start AUC."""
+    ``field``) its top-1 rate, the success share of its elites (the top ``elite_frac``, as CEM counts them) and
+    its mean within-start AUC."""
     from lorel.envs import TASKS
 
     table = {}
@@ -116,14 +126,16 @@ def summarise(rows: list[dict], labels: list[str], field: str = "scores") -> dic
         mine = [r for r in rows if r["task"] == t]
         per = {}
         for i, lab in enumerate(labels):
-            top, aucs = [], []
+            top, elite, aucs = [], [], []
             for r in mine:
                 s, y = np.asarray(r[field][i]), np.asarray(r["success"], bool)
                 top.append(bool(y[int(np.argmax(s))]))
+                elite.append(float(y[np.argsort(-s, kind="stable")[:elite_count(len(s), elite_frac)]].mean()))
                 a = auc(s, y)
                 if a is not None:
                     aucs.append(a)
-            per[lab] = {"top1": float(np.mean(top)), "auc": float(np.mean(aucs)) if aucs else None,
+            per[lab] = {"top1": float(np.mean(top)), "elite": float(np.mean(elite)),
+                        "auc": float(np.mean(aucs)) if aucs else None,
                         "starts_with_both": len(aucs)}
         table[t] = {"base": float(np.mean([np.mean(r["success"]) for r in mine])),
                     "any_success": float(np.mean([any(r["success"]) for r in mine])), "scorers": per}
@@ -132,20 +144,23 @@ def summarise(rows: list[dict], labels: list[str], field: str = "scores") -> dic
 
 def markdown(table: dict, labels: list[str]) -> list[str]:
     lines = ["| task | candidates succeeding | starts with any success | "
-             + " | ".join(f"{lab} top-1 | {lab} AUC" for lab in labels) + " |",
-             "| --- | --- | --- | " + " | ".join("--- | ---" for _ in labels) + " |"]
+             + " | ".join(f"{lab} top-1 | {lab} elite | {lab} AUC" for lab in labels) + " |",
+             "| --- | --- | --- | " + " | ".join("--- | --- | ---" for _ in labels) + " |"]
     for t, v in table.items():
         cells = []
         for lab in labels:
             p = v["scorers"][lab]
-            cells.append(f"{100 * p['top1']:.0f} % | " + (f"{p['auc']:.2f} ({p['starts_with_both']})"
+            cells.append(f"{100 * p['top1']:.0f} % | {100 * p['elite']:.0f} % | "
+                         + (f"{p['auc']:.2f} ({p['starts_with_both']})"
                                                           if p["auc"] is not None else "–"))
         lines.append(f"| {t} | {100 * v['base']:.0f} % | {100 * v['any_success']:.0f} % | " + " | ".join(cells) + " |")
     means = []
     for lab in labels:
         tops = [v["scorers"][lab]["top1"] for v in table.values()]
+        elites = [v["scorers"][lab]["elite"] for v in table.values()]
         aucs = [v["scorers"][lab]["auc"] for v in table.values() if v["scorers"][lab]["auc"] is not None]
-        means.append(f"{100 * np.mean(tops):.0f} % | " + (f"{np.mean(aucs):.2f}" if aucs else "–"))
+        means.append(f"{100 * np.mean(tops):.0f} % | {100 * np.mean(elites):.0f} % | "
+                     + (f"{np.mean(aucs):.2f}" if aucs else "–"))
     lines.append(f"| mean | {100 * np.mean([v['base'] for v in table.values()]):.0f} % | | " + " | ".join(means) + " |")
     return lines
 
@@ -159,6 +174,8 @@ def main() -> int:
     ap.add_argument("--starts", type=int, default=8, help="start states a task")
     ap.add_argument("--candidates", type=int, default=200, help="random action sequences a start state")
     ap.add_argument("--seed", type=int, default=0, help="seed of the candidates' actions")
+    ap.add_argument("--elite-frac", type=float, default=0.1, help="the top share of candidates counted as CEM's "
+                    "elites in the elite column (the planner's default: 0.1)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", required=True)
     ap.add_argument("--mug-slides", choices=["limited", "unlimited"], help="scene variant (docs/scene.md); default: "
@@ -172,6 +189,8 @@ def main() -> int:
     for c in args.checkpoint:
         if not Path(c).exists():
             ap.error(f"{c}: no such reward checkpoint")
+    if not 0.0 < args.elite_frac <= 1.0:
+        ap.error(f"--elite-frac must be in (0, 1], got {args.elite_frac}")
     if args.dynamics and not Path(args.dynamics).exists():
         ap.error(f"{args.dynamics}: no such dynamics checkpoint")
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -203,15 +222,16 @@ def main() -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    table = summarise(rows, scorers)
-    predicted = summarise(rows, scorers, "pred_scores") if args.dynamics else None
+    table = summarise(rows, scorers, elite_frac=args.elite_frac)
+    predicted = summarise(rows, scorers, "pred_scores", args.elite_frac) if args.dynamics else None
     (out / "ranking.json").write_text(json.dumps({"config": vars(args), "labels": scorers, "table": table,
                                                   "table_predicted": predicted, "rows": rows}, indent=1))
     lines = [f"Within-start ranking: {args.candidates} uniform random action sequences from each of {args.starts} "
              f"evaluation start states a task (seed-0 starts), rolled in the true simulator ({scene} mug slides); "
              f"success on the final "
-             f"state. top-1: the best-scored candidate succeeds; AUC: within each start state, averaged over the "
-             f"starts with both outcomes (their number in brackets)."
+             f"state. top-1: the best-scored candidate succeeds; elite: the share of the top-scored "
+             f"{elite_count(args.candidates, args.elite_frac)} (CEM's elites) that succeed; AUC: within each start "
+             f"state, averaged over the starts with both outcomes (their number in brackets)."
              + (" pixel: minus the mean squared error to the trial's goal image (the Pixel baseline's cost)."
                 if args.pixel else ""), ""]
     if predicted is not None:

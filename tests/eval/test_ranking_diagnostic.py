@@ -30,6 +30,22 @@ def test_auc_is_the_pairwise_auc_and_none_for_one_class():
     assert rd.auc(np.array([0.9, 0.1]), np.array([True, False])) == 1.0
 
 
+def test_elite_column_is_the_success_share_of_cems_elites():
+    """elite: of the top-scored candidates CEM would keep (10 %, at least 2), the share that succeed."""
+    y = [False] * 16 + [True] * 4  # 20 candidates: 2 elites
+    rows = [{"task": t, "success": y, "scores": [list(range(20)), list(range(20))[::-1]]} for t in TASKS]
+    tab = rd.summarise(rows, ["right", "wrong"])
+    assert rd.elite_count(20, 0.1) == 2 and rd.elite_count(200, 0.1) == 20
+    for t in TASKS:
+        assert tab[t]["scorers"]["right"]["elite"] == 1.0 and tab[t]["scorers"]["wrong"]["elite"] == 0.0
+        assert tab[t]["scorers"]["right"]["top1"] == 1.0
+    half = rd.summarise(rows, ["right", "wrong"], elite_frac=0.4)  # 8 elites, 4 of them successes
+    assert half["close_drawer"]["scorers"]["right"]["elite"] == 0.5
+    # a tie is broken by candidate order, as argmax breaks it for top-1
+    tied = [{"task": t, "success": [True, False, False], "scores": [[1.0, 1.0, 1.0]]} for t in TASKS]
+    assert rd.summarise(tied, ["s"])["open_drawer"]["scorers"]["s"]["elite"] == 0.5
+
+
 def test_end_to_end_tables_follow_the_rows(tiny_reward, tmp_path):
     ckpt, cache = tiny_reward
     out = tmp_path / "out"
@@ -54,7 +70,10 @@ def test_end_to_end_tables_follow_the_rows(tiny_reward, tmp_path):
         assert v["base"] == pytest.approx(np.mean([np.mean(r["success"]) for r in mine]))
         top = np.mean([r["success"][int(np.argmax(r["scores"][0]))] for r in mine])
         assert v["scorers"]["a"]["top1"] == pytest.approx(top)
-    assert "| close_drawer |" in (out / "ranking.md").read_text()
+        elite = np.mean([np.asarray(r["success"])[np.argsort(-np.asarray(r["scores"][0]), kind="stable")[:2]].mean()
+                         for r in mine])  # 5 candidates: CEM keeps 2
+        assert v["scorers"]["a"]["elite"] == pytest.approx(elite)
+    assert "| close_drawer |" in (out / "ranking.md").read_text() and "a elite" in (out / "ranking.md").read_text()
     assert res["config"]["mug_slides"] == "limited"  # the scene the reward's training data came from
     # asked for the other scene, the script refuses the reward rather than rank in physics it never saw
     p = subprocess.run([sys.executable, str(ROOT / "scripts" / "ranking_diagnostic.py"), "--checkpoint", str(ckpt),
