@@ -5,7 +5,8 @@ far better than Pixel's goal-image cost (AUC +0.17 to +0.25), and that on the dy
 the gap shrinks. This asks the same in planning: pixel_sim is Pixel's cost with the true simulator as its model,
 lorel_sim the reward's (trials.jsonl, the two 2,000-episode rewards, one a seed), on the same 180 start states
 (15 a task and evaluation seed, 2 seeds: --sim-trials-factor 0.3 of 50). Pixel with each of the four learned
-dynamics models and Random ran on the same starts. It also measures, on each of those starts, how far the start
+dynamics models and Random ran on the same starts, and the oracle (true task progress on the true simulator,
+trials_oracle.jsonl: the planner's ceiling at this budget). It also measures, on each of those starts, how far the start
 frame already is from the goal image (the goal image keeps the hand at its start, as in the original code), against
 the distance of the frame pixel_sim's best plan ends on (its plan score).
 Run from the repository root; it prints compare_pixel_sim.txt:
@@ -31,16 +32,17 @@ px_sim = rows(HERE / "trials_pixel_sim.jsonl", "pixel_sim")
 keys = sorted(px_sim)
 lorel_sim = rows(HERE / "trials.jsonl", "lorel_sim")
 random = rows(HERE / "trials.jsonl", "random")
+oracle = rows(HERE / "trials_oracle.jsonl", "oracle")
 lorel = rows(HERE / "trials.jsonl", "lorel")
 pixel = {"2,000-episode dynamics": rows(HERE / "trials.jsonl", "pixel"),
          "6,000-episode dynamics, seed 0": rows(HERE / "trials_dyn6k.jsonl", "pixel"),
          "6,000-episode dynamics, seed 1": rows(HERE / "trials_dyn6k_s1.jsonl", "pixel"),
          "6,000-episode dynamics, seed 2": rows(HERE / "trials_r6k_dyn6k_s2.jsonl", "pixel")}
-assert sorted(lorel_sim) == keys and len(keys) == 180
+assert sorted(lorel_sim) == keys == sorted(oracle) and len(keys) == 180
 assert rows(HERE / "trials_pixel_sim.jsonl", "random") == random  # the same Random rows, so the same starts
 
 print("== 180 paired trials a row (15 a task and evaluation seed, 2 seeds); per task in TASKS order")
-for name, x in [("pixel_sim", px_sim), ("lorel_sim", lorel_sim), ("lorel (2,000-episode dynamics)", lorel),
+for name, x in [("oracle", oracle), ("pixel_sim", px_sim), ("lorel_sim", lorel_sim), ("lorel (2,000-episode dynamics)", lorel),
                 ("random", random)] + [(f"pixel ({d})", v) for d, v in pixel.items()]:
     print(f"{name:42s} {pct(x, keys):5.1f} %  {per_task(x, keys)}")
 print()
