@@ -150,8 +150,11 @@ def comparison_note(references, training_seeds: int = 1) -> str:
         seeds = (f"± is the standard error over seeds. LOReL's reward was trained {training_seeds} times: its seed s "
                  "plans with reward training seed s, so for lorel and lorel_sim (and lorel's rephrasings) ± spans "
                  "trainings; every other model was trained once, and its seeds are start-state streams only.")
-    else:
+    elif training_seeds == 1:
         seeds = "± is the standard error over evaluation seeds of one trained model, not over trainings."
+    else:  # no LOReL reward in the run (Random, the oracle, pixel_sim, a policy trained once)
+        seeds = ("± is the standard error over evaluation seeds, start-state streams only: no model here was "
+                 "trained more than once.")
     return (f"Δ vs {names}: paired difference in success points over the trials both ran from the same start "
             f"states (task, seed, trial), 95 % Newcombe score interval, exact McNemar p; n = pairs. {seeds}")
 

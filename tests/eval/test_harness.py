@@ -296,6 +296,8 @@ def test_the_seed_note_says_when_seeds_are_trainings():
     one = report.comparison_note(("random",), training_seeds=1)
     two = report.comparison_note(("random",), training_seeds=2)
     assert "one trained model" in one and "trained 2 times" in two and "start-state streams" in two
+    none = report.comparison_note(("random",), training_seeds=0)  # e.g. random and pixel_sim: nothing trained
+    assert "trained model" not in none and "start-state streams only" in none
 
 
 def test_a_reward_ensemble_is_asked_for_by_name_and_has_its_own_identity(tmp_path):
