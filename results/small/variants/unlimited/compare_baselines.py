@@ -12,15 +12,14 @@ Run from the repository root; it prints compare_baselines.txt:
 import sys
 from pathlib import Path
 
-sys.path[:0] = [".", "results/small/variants"]
+sys.path[:0] = [".", "results/small/variants", "results/small/variants/unlimited"]
+from draws import r6k_lorel  # noqa: E402
 from pairing import diff, pct, per_task, rows, task_lines  # noqa: E402
 
 HERE = Path("results/small/variants/unlimited")
 
 bl = {m: rows(HERE / "trials_baselines.jsonl", m) for m in ("random", "lcbc", "lcrl")}
-lorel = {"dynamics seed 0": rows(HERE / "trials_r6k.jsonl", "lorel"),
-         "dynamics seed 1": rows(HERE / "trials_r6k_dyn6k_s1.jsonl", "lorel"),
-         "dynamics seed 2": rows(HERE / "trials_r6k_dyn6k_s2.jsonl", "lorel")}
+lorel = r6k_lorel()
 ens = {"dynamics seed 0": rows(HERE / "trials_ensemble_r6k.jsonl", "lorel_ensemble"),
        "dynamics seed 1": rows(HERE / "trials_ensemble_r6k_dyn6k_s1.jsonl", "lorel_ensemble"),
        "dynamics seed 2": rows(HERE / "trials_ensemble_r6k_dyn6k_s2.jsonl", "lorel_ensemble")}

@@ -18,7 +18,8 @@ trials_pixel_sim.jsonl's, reused). Run from the repository root; it prints compa
 import sys
 from pathlib import Path
 
-sys.path[:0] = [".", "results/small/variants"]
+sys.path[:0] = [".", "results/small/variants", "results/small/variants/unlimited"]
+from draws import r6k_lorel  # noqa: E402
 from pairing import diff, pct, per_task, rows, start_bootstrap, task_lines  # noqa: E402
 
 HERE = Path("results/small/variants/unlimited")
@@ -29,9 +30,7 @@ px_sim = rows(TRIALS, "pixel_sim")
 random = rows(TRIALS, "random")
 keys = sorted(r6k_sim)
 # the lost fp32 6,000-episode rewards with each 6,000-episode dynamics model (the same recipe, other draws)
-learned = {"dynamics seed 0": rows(HERE / "trials_r6k.jsonl", "lorel"),
-           "dynamics seed 1": rows(HERE / "trials_r6k_dyn6k_s1.jsonl", "lorel"),
-           "dynamics seed 2": rows(HERE / "trials_r6k_dyn6k_s2.jsonl", "lorel")}
+learned = r6k_lorel()
 pixel = {"dynamics seed 0": rows(HERE / "trials_r6k.jsonl", "pixel"),
          "dynamics seed 1": rows(HERE / "trials_dyn6k_s1.jsonl", "pixel"),
          "dynamics seed 2": rows(HERE / "trials_r6k_dyn6k_s2.jsonl", "pixel")}
