@@ -115,6 +115,12 @@ def elite_count(candidates: int, elite_frac: float) -> int:
     return CEMConfig(samples=candidates, elite_frac=elite_frac).elites
 
 
+def elite_share(scores: np.ndarray, success: np.ndarray, elite_frac: float = 0.1) -> float:
+    """The success share of one start's top-scored candidates as CEM keeps them (ties in candidate order, as
+    argmax breaks them for top-1)."""
+    return float(success[np.argsort(-scores, kind="stable")[:elite_count(len(scores), elite_frac)]].mean())
+
+
 def summarise(rows: list[dict], labels: list[str], field: str = "scores", elite_frac: float = 0.1) -> dict:
     """task -> base rate, share of starts with any success, and per scorer (in ``labels`` order, the columns of
     ``field``) its top-1 rate, the success share of its elites (the top ``elite_frac``, as CEM counts them) and
@@ -130,7 +136,7 @@ def summarise(rows: list[dict], labels: list[str], field: str = "scores", elite_
             for r in mine:
                 s, y = np.asarray(r[field][i]), np.asarray(r["success"], bool)
                 top.append(bool(y[int(np.argmax(s))]))
-                elite.append(float(y[np.argsort(-s, kind="stable")[:elite_count(len(s), elite_frac)]].mean()))
+                elite.append(elite_share(s, y, elite_frac))
                 a = auc(s, y)
                 if a is not None:
                     aucs.append(a)

@@ -29,14 +29,15 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-sys.path[:0] = [".", "results/small/variants"]
+sys.path[:0] = [".", "results/small/variants", "scripts"]
+import ranking_diagnostic as rd  # noqa: E402
 from pairing import diff, rows  # noqa: E402
 
 from lorel.envs import TASKS  # noqa: E402
 
 HERE = Path("results/small/variants/unlimited")
 CSV = HERE / "ranking_elite_per_start.csv"
-ELITES = 20  # of 200 candidates: lorel.plan.cem.CEMConfig(samples=200).elites
+ELITES = rd.elite_count(200, 0.1)  # CEM keeps 20 of the 200 candidates
 
 
 def reduce(path: Path) -> None:
@@ -48,7 +49,7 @@ def reduce(path: Path) -> None:
             s = np.asarray(s)
             out.append({"task": r["task"], "start": r["start"], "scorer": lab, "base": f"{y.mean():.3f}",
                         "top1": int(y[int(np.argmax(s))]),
-                        "elite": f"{y[np.argsort(-s, kind='stable')[:ELITES]].mean():.3f}"})
+                        "elite": f"{rd.elite_share(s, y):.3f}"})
     with open(CSV, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(out[0]))
         w.writeheader()
