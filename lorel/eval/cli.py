@@ -40,7 +40,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="results folder (trials.jsonl there makes reruns resume)")
     p.add_argument("--reward", nargs="+", help="LOReL reward checkpoint, or one per training seed (evaluation "
                    "seed s plans with the s-th; their number must equal --seeds, except when --methods names "
-                   "lorel_ensemble without lorel and lorel_sim: then any number, all averaged at every seed)")
+                   "lorel_ensemble or lorel_ensemble_sim without lorel and lorel_sim: then any number, all averaged at "
+                   "every seed)")
     p.add_argument("--reward-pm", help="reward checkpoint trained without the pretrained LM (-PM)")
     p.add_argument("--reward-no-flipped", help="reward checkpoint trained without flipped negatives")
     p.add_argument("--reward-no-diff", help="reward checkpoint trained without different-instruction negatives")
@@ -49,8 +50,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lcrl", help="LCRL policy checkpoint")
     p.add_argument("--lpips-weights", help="folder with alexnet*.pth and alex.pth (LPIPS baseline)")
     p.add_argument("--methods", nargs="+", help="restrict the main table to these methods; lorel_ensemble (the "
-                   "mean of every --reward checkpoint, not the paper's method) and pixel_sim (the goal-image cost "
-                   "planned on the true simulator, a diagnostic) run only when named here")
+                   "mean of every --reward checkpoint, not the paper's method), lorel_ensemble_sim (that mean "
+                   "planned on the true simulator) and pixel_sim (the goal-image cost planned on the true simulator, a "
+                   "diagnostic) run only when named here")
     p.add_argument("--trials", type=int, default=10, help="trials per task per seed")
     p.add_argument("--gen-trials", type=int, help="trials per task, category and seed in the generalisation "
                    "experiment (default: --trials)")

@@ -18,8 +18,8 @@ REPHRASINGS_FILE = Path(__file__).with_name("rephrasings.json")
 # was written by people it recruited; ours were not).
 CATEGORIES = ["original", "unseen_verb", "unseen_noun", "unseen_verb_noun", "project_written"]
 POOLED = "rephrased_pooled"  # the four rephrased categories together (tables and AUC reports)
-MAIN_ORDER = ["lorel", "lorel_ensemble", "lorel_sim", "oracle", "lcbc", "lcrl", "pixel", "pixel_sim", "lpips",
-              "random"]
+MAIN_ORDER = ["lorel", "lorel_ensemble", "lorel_sim", "lorel_ensemble_sim", "oracle", "lcbc", "lcrl", "pixel",
+              "pixel_sim", "lpips", "random"]
 
 
 def rephrasings() -> dict[str, dict[str, list[str]]]:
@@ -72,17 +72,19 @@ def reward_seeds(ck: Checkpoints, seeds: int) -> list[str | None]:
     if len(r) != seeds:
         raise ValueError(f"{len(r)} reward checkpoints (one per training seed) but {seeds} evaluation seeds; "
                          "give one reward per seed or set --seeds to the number of rewards (or, for an ensemble "
-                         "of all of them, --experiment main --methods lorel_ensemble without lorel and lorel_sim)")
+                         "of all of them, --experiment main --methods lorel_ensemble or lorel_ensemble_sim without lorel "
+                         "and lorel_sim)")
     return r
 
 
 PER_SEED_REWARD = ("lorel", "lorel_sim")  # main-table methods whose seed s plans with reward training seed s
+ENSEMBLE_METHODS = ("lorel_ensemble", "lorel_ensemble_sim")  # every seed plans with the mean of all the rewards
 
 
 def ensemble_only(cfg: EvalConfig) -> bool:
     """Whether the run asks for no method that pairs rewards with seeds (only the main table, and --methods
     without lorel and lorel_sim): then any number of rewards may be given, all of them members of
-    lorel_ensemble, which plans every seed with their mean."""
+    lorel_ensemble and lorel_ensemble_sim, which plan every seed with their mean."""
     return (set(cfg.experiments) == {"main"} and bool(cfg.methods)
             and not any(m in cfg.methods for m in PER_SEED_REWARD))
 
@@ -183,13 +185,19 @@ def main_methods(ck: Checkpoints, cfg: EvalConfig) -> tuple[dict[str, MethodSpec
                                                          cem=cem), rewards)
     else:
         skipped["lorel"] = "needs reward and dynamics checkpoints"
-    if cfg.methods and "lorel_ensemble" in cfg.methods:  # asked for by name only: not the paper's method
-        distinct = list(dict.fromkeys(str(r) for r in rewards if r))
-        if len(distinct) >= 2 and _exists(ck.dynamics):
-            specs["lorel_ensemble"] = PlannerSpec("lorel_ensemble", "learned", "lorel", reward=distinct[0],
-                                                  reward_ensemble=tuple(distinct[1:]), dynamics=ck.dynamics, cem=cem)
+    # Reward ensembles, asked for by name only (not the paper's method): every seed plans with the mean of all
+    # the rewards, through the dynamics model (lorel_ensemble) or on the true simulator's frames (_sim)
+    distinct = list(dict.fromkeys(str(r) for r in rewards if r))
+    for name in ENSEMBLE_METHODS:
+        if not (cfg.methods and name in cfg.methods):
+            continue
+        sim = name.endswith("_sim")
+        if len(distinct) >= 2 and (sim or _exists(ck.dynamics)):
+            specs[name] = PlannerSpec(name, "simulator" if sim else "learned", "lorel", reward=distinct[0],
+                                      reward_ensemble=tuple(distinct[1:]), dynamics=None if sim else ck.dynamics,
+                                      cem=cem)
         else:
-            skipped["lorel_ensemble"] = "needs two or more reward checkpoints (--reward A B) and dynamics"
+            skipped[name] = "needs two or more reward checkpoints (--reward A B)" + ("" if sim else " and dynamics")
     if cfg.methods and "pixel_sim" in cfg.methods:  # asked for by name only: a diagnostic, not a paper baseline
         # Pixel's goal-image cost on the true simulator's frames: what the goal image is worth as a cost
         # without the dynamics model's errors, beside lorel_sim (docs/protocol.md, "Evaluation")
@@ -298,7 +306,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
                                              "reward_per_seed": rewards,
                                              "training_seeds": len(set(rewards)) if any(rewards) else 0,
                                              "ensemble_rewards": [str(r) for r in all_rewards(cfg.checkpoints)]
-                                             if "lorel_ensemble" in (cfg.methods or ()) else [],
+                                             if set(ENSEMBLE_METHODS) & set(cfg.methods or ()) else [],
                                              "cem": cfg.cem, "replan_every": cfg.replan_every,
                                              # the scene every planned trial runs in (resolve_scene)
                                              "mug_slides": all_specs[0].scene if all_specs else resolve_scene(cfg)}}

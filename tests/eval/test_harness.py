@@ -352,6 +352,52 @@ def test_an_ensemble_alone_takes_more_rewards_than_seeds(tmp_path):
                                     experiments=("main", "ablations"), methods=("lorel_ensemble",)))
 
 
+def test_an_ensemble_on_the_true_simulator_needs_no_dynamics_and_has_its_own_identity(tmp_path):
+    """lorel_ensemble_sim plans the mean of every reward on the true simulator's frames: only when named, one
+    spec for all seeds (any number of rewards when no per-seed method is named), no dynamics model needed, the
+    slow methods' trial count, and an identity apart from lorel_ensemble's over the same rewards."""
+    from lorel.eval.specs import method_fingerprint
+
+    rewards = [_model_folder(tmp_path, f"r{i}", f"seed {i}".encode()) for i in range(3)]
+    cfg = EvalConfig(out=str(tmp_path), checkpoints=Checkpoints(reward=rewards), trials=10, seeds=2,
+                     sim_trials_factor=0.3, experiments=("main",), methods=("random", "pixel_sim"))
+    assert "lorel_ensemble_sim" not in {s.method.name for s in plan_experiments(cfg)[0]["main"]}
+    cfg.methods = ("random", "pixel_sim", "lorel_ensemble_sim")
+    exps, skipped = plan_experiments(cfg)
+    ens = [s for s in exps["main"] if s.method.name == "lorel_ensemble_sim"]
+    assert len(ens) == 6 * 2 * 3 and {s.trial for s in ens} == {0, 1, 2} and {s.seed for s in ens} == {0, 1}
+    assert {(s.method.model, s.method.dynamics, s.method.reward, s.method.reward_ensemble) for s in ens} == {
+        ("simulator", None, rewards[0], tuple(rewards[1:]))}
+    assert "lorel_ensemble_sim" not in skipped
+    cfg.checkpoints = Checkpoints(reward=rewards, dynamics=_model_folder(tmp_path, "dyn", b"d"))
+    cfg.methods = ("lorel_ensemble", "lorel_ensemble_sim")
+    by_name = {s.method.name: s.method for s in plan_experiments(cfg)[0]["main"]}
+    assert method_fingerprint(by_name["lorel_ensemble"]) != method_fingerprint(by_name["lorel_ensemble_sim"])
+    cfg.checkpoints = Checkpoints(reward=rewards[:1])
+    _, skipped = plan_experiments(cfg)
+    assert skipped["lorel_ensemble_sim"] == "needs two or more reward checkpoints (--reward A B)"
+
+
+def test_an_ensemble_of_one_reward_twice_plans_as_that_reward_on_the_true_simulator(tiny_reward, tmp_path, env):
+    """On the true simulator (deterministic) with the same random stream, the mean of a reward and its copy is
+    that reward: lorel_ensemble_sim's plan and score are lorel_sim's, so the members are loaded and averaged."""
+    import shutil
+
+    ckpt, cache = tiny_reward
+    copy = tmp_path / "copy"
+    shutil.copytree(ckpt, copy)
+    cem = PRESETS["sim"].with_options(samples=12, iterations=1, precision="fp32")
+    single = PlannerMethod(PlannerSpec("lorel_sim", "simulator", "lorel", reward=str(ckpt), cem=cem))
+    ens = PlannerMethod(PlannerSpec("lorel_ensemble_sim", "simulator", "lorel", reward=str(ckpt),
+                                    reward_ensemble=(str(copy),), cem=cem))
+    assert isinstance(ens.reward, list) and len(ens.reward) == 2
+    rows = [run_trial(TrialSpec("main", m.spec, "open_drawer", 0, 1, "open drawer"), env=env, method=m)
+            for m in (single, ens)]
+    assert rows[0]["plan_score"] == pytest.approx(rows[1]["plan_score"], rel=1e-5)
+    assert 0 <= rows[0]["plan_score"] <= 1
+    assert rows[0]["success"] == rows[1]["success"] and rows[0]["best_progress"] == rows[1]["best_progress"]
+
+
 def _trained_on(tmp_path, name: str, scene) -> str:
     """A checkpoint folder whose config.json records the scene variant of its training snapshot."""
     d = tmp_path / name
