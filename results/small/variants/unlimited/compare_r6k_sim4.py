@@ -22,7 +22,8 @@ paper's method: the four rewards with a 6,000-episode dynamics model retrained w
         --trials 25 --seeds 4 --workers 2 --mug-slides unlimited --cem '{"precision": "fp32"}' --out DIR2
 
 trials_r6k_sim4.jsonl holds the new true-simulator rows (Random, lorel_sim and pixel_sim at seeds 2 and 3;
-lorel_ensemble_sim at every seed), trials_r6k4_dyn.jsonl the learned-dynamics run's 1,800. Run from the
+lorel_ensemble_sim at every seed), trials_r6k4_dyn.jsonl the learned-dynamics runs' 2,400 (the second adding the
+four rewards' ensemble through that model, `--methods random pixel lorel_ensemble`, 600 starts). Run from the
 repository root; it prints compare_r6k_sim4.txt and draws r6k_sim4_trainings.png:
 
     python results/small/variants/unlimited/compare_r6k_sim4.py
@@ -129,6 +130,21 @@ for s in range(SEEDS):
           f"{pct(pixel, ks):.1f} %; ensemble - pixel_sim {diff(ens, pixel, ks)}")
 print("  per task, lorel_ensemble_sim - pixel_sim:")
 task_lines(ens, pixel, ekeys, rates=True)
+print()
+
+dyn_ens = rows(DYN, "lorel_ensemble")
+assert sorted(dyn_ens) == keys
+print(f"== the ensemble of the four through the same learned dynamics model, on the {len(keys)} start states")
+for name, x in [("lorel_ensemble (learned dynamics)", dyn_ens), ("lorel (one training a seed)", dyn_lorel),
+                ("pixel (the same dynamics)", dyn_pixel)]:
+    print(f"{name:44s} {pct(x, keys):5.1f} %  {per_task(x, keys)}")
+print(f"  lorel_ensemble - pixel: {diff(dyn_ens, dyn_pixel, keys)}")
+print(f"  lorel_ensemble - lorel: {diff(dyn_ens, dyn_lorel, keys)}")
+print(f"  lorel_ensemble - random: {diff(dyn_ens, random, keys)}")
+print(f"  the true simulator against the learned model, the ensemble ({len(ekeys)} starts): lorel_ensemble_sim - "
+      f"lorel_ensemble {diff(ens, dyn_ens, ekeys)}")
+print("  per task, lorel_ensemble - pixel:")
+task_lines(dyn_ens, dyn_pixel, keys, rates=True)
 
 
 def draw(path):
@@ -141,7 +157,8 @@ def draw(path):
 
     lines = [(f"training {s}", [k for k in keys if k[1] == s], lorel, pixel) for s in range(SEEDS)]
     lines += [("four trainings, pooled", keys, lorel, pixel), ("ensemble of the four", ekeys, ens, pixel),
-              ("learned dynamics: four, pooled", keys, dyn_lorel, dyn_pixel)]
+              ("learned dynamics: four, pooled", keys, dyn_lorel, dyn_pixel),
+              ("learned dynamics: ensemble", keys, dyn_ens, dyn_pixel)]
     fig, ax = plt.subplots(figsize=(9.5, 3.8))
     for i, (label, ks, x, y) in enumerate(lines):
         d = paired_difference([x[k] for k in ks], [y[k] for k in ks])
