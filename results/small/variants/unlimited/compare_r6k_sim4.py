@@ -166,7 +166,7 @@ def draw(path):
                     color="C1" if "ensemble" in label else "C2" if "learned" in label else "C0", capsize=3)
     ax.axvline(0, color="grey", lw=0.8)
     ax.set_yticks([-i for i in range(len(lines))], [f"{a} (n = {len(ks)})" for a, ks, *_ in lines])
-    ax.set_xlabel("points above the goal image's cost (pixel_sim; pixel in the learned row), "
+    ax.set_xlabel("points above the goal image's cost (pixel_sim; pixel in the learned rows), "
                   "paired 95 % CI", fontsize=9)
     ax.set_title("6,000-episode rewards against the goal image, \"unlimited\" scene", fontsize=10)
     fig.tight_layout()
