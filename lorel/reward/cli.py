@@ -36,15 +36,17 @@ def _report(args) -> int:
     from ..cli import CLIError, print_json
     from ..text import TextEncoderError
     from .checkpoint import CheckpointError
+    from .predicted import PredictedFramesError
     from .report import reward_report
     from .sampler import RewardDataError
 
     try:
         rep = reward_report(args.checkpoint, args.out, snapshot=args.snapshot, fresh_episodes=args.fresh_episodes,
-                            fresh_seed=args.fresh_seed, top=args.top, device=args.device, progress=not args.quiet)
-    except (RewardDataError, TextEncoderError, CheckpointError) as exc:
+                            fresh_seed=args.fresh_seed, top=args.top, device=args.device, progress=not args.quiet,
+                            predicted_frames=args.predicted_frames)
+    except (RewardDataError, TextEncoderError, CheckpointError, PredictedFramesError) as exc:
         raise CLIError(str(exc)) from exc
-    print_json({k: rep[k] for k in ("held_out", "rankings", "fresh") if k in rep})
+    print_json({k: rep[k] for k in ("held_out", "rankings", "fresh", "predicted_frames") if k in rep})
     return 0
 
 
@@ -67,5 +69,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--fresh-seed", type=int, default=900_000_000)
     r.add_argument("--top", type=int, default=6, help="transitions per row in the ranking grids")
     r.add_argument("--device", default="cpu")
+    r.add_argument("--predicted-frames", metavar="DYNAMICS",
+                   help="a dynamics checkpoint: also score held-out pairs and rankings on its predicted last frames")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=_report)

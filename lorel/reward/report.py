@@ -6,7 +6,10 @@
   ranked by R(s0, sT, l): top and bottom as an image grid (the paper's ranking
   figures), with AUC against the simulator's success check where states exist;
 * fresh random episodes: how often R(s0, sT, l) > 0.5 agrees with the procedural
-  label of the episode, and with the success check of each evaluation task.
+  label of the episode, and with the success check of each evaluation task;
+* with ``predicted_frames`` (a dynamics checkpoint): the held-out pairs and the six rankings again with each
+  episode's last frame replaced by the model's prediction of it (lorel.reward.predicted), the frames a planner
+  shows the reward; the gap to the real-frame figures is what planning through that model costs the reward.
 """
 
 from __future__ import annotations
@@ -38,11 +41,18 @@ def roc_curve(scores: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.nd
     return fpr, tpr
 
 
-def _score_pairs(scorer: RewardScorer, frames, batch, emb_table: torch.Tensor, chunk: int = 256) -> np.ndarray:
+def _score_pairs(scorer: RewardScorer, frames, batch, emb_table: torch.Tensor, chunk: int = 256,
+                 predicted: np.ndarray | None = None) -> np.ndarray:
+    """R of each pair; ``predicted`` (N, V, H, W, 3): every episode's last frame is taken from it instead."""
     out = []
+    last = frames.shape[2] - 1
     for i in range(0, len(batch), chunk):
         b = batch.subset(slice(i, i + chunk))
         s0, s = gather_frames(frames, b)
+        if predicted is not None:
+            for x, t in ((s0, b.t_first), (s, b.t_second)):
+                k = np.flatnonzero(t == last)
+                x[k] = predicted[b.episode[k]]
         out.append(scorer.score(s0, s, emb_table[torch.from_numpy(b.instruction)]).cpu().numpy())
     return np.concatenate(out) if out else np.zeros(0)
 
@@ -127,9 +137,15 @@ def _fresh_episodes(n: int, seed: int, cameras, image_size: int, steps: int, pro
     return np.stack(s0), np.stack(sT), np.stack(st0), np.stack(stT), labels
 
 
+def _held_out_figures(scores: np.ndarray, ev) -> dict:
+    m = binary_metrics(torch.logit(torch.from_numpy(scores).clamp(1e-6, 1 - 1e-6)), torch.from_numpy(ev.label),
+                       torch.from_numpy(ev.kind))
+    return {"pairs": len(ev), **{k: _safe(v) for k, v in m.items()}, "roc_auc": _safe(roc_auc(scores, ev.label))}
+
+
 def reward_report(checkpoint: str | os.PathLike, out: str | os.PathLike, *, snapshot: str | None = None,
                   fresh_episodes: int = 200, fresh_seed: int = 900_000_000, top: int = 6, device: str = "cpu",
-                  progress: bool = True) -> dict:
+                  progress: bool = True, predicted_frames: str | os.PathLike | None = None) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scorer = load_reward(checkpoint, device=device)
@@ -142,6 +158,11 @@ def reward_report(checkpoint: str | os.PathLike, out: str | os.PathLike, *, snap
                          f"checkpoint was trained on ({cfg['snapshot']['content_hash'][:12]})")
     data = RewardData(snap, filter_do_nothing=hp["filter_do_nothing"], split=recorded_split(cfg["split"], len(snap)))
     emb = scorer.encode(data.instructions)
+    predicted = None
+    if predicted_frames is not None:  # before any scoring: a bad checkpoint fails fast (PredictedFramesError)
+        from .predicted import predicted_finals
+
+        predicted, dyn_hash = predicted_finals(snap, predicted_frames, out, progress=progress)
     report: dict = {"checkpoint": str(checkpoint), "step": cfg["step"], "snapshot": str(data.snapshot.path),
                     "content_hash": data.snapshot.content_hash, "text_encoder": cfg["text_encoder"]["name"],
                     "hyperparameters": hp, "data": data.summary()}
@@ -151,10 +172,12 @@ def reward_report(checkpoint: str | os.PathLike, out: str | os.PathLike, *, snap
     report["held_out_split"] = held
     ev = eval_pairs(data, held, seed=hp["split_seed"] + (3 if held == "test" else 2))
     scores = _score_pairs(scorer, data.frames, ev, emb)
-    m = binary_metrics(torch.logit(torch.from_numpy(scores).clamp(1e-6, 1 - 1e-6)), torch.from_numpy(ev.label),
-                       torch.from_numpy(ev.kind))
+    report["held_out"] = _held_out_figures(scores, ev)
     auc = roc_auc(scores, ev.label)
-    report["held_out"] = {"pairs": len(ev), **{k: _safe(v) for k, v in m.items()}, "roc_auc": _safe(auc)}
+    if predicted is not None:
+        pred_scores = _score_pairs(scorer, data.frames, ev, emb, predicted=predicted)
+        report["predicted_frames"] = {"dynamics": str(predicted_frames), "dynamics_hash": dyn_hash,
+                                      "held_out": _held_out_figures(pred_scores, ev), "rankings": {}}
     with open(out / "heldout_scores.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["episode", "t_first", "t_second", "kind", "instruction", "label", "score"])
@@ -168,6 +191,7 @@ def reward_report(checkpoint: str | os.PathLike, out: str | os.PathLike, *, snap
     last = data.num_frames - 1
     s0 = np.asarray(data.frames[test_eps, :, 0])
     sT = np.asarray(data.frames[test_eps, :, last])
+    sT_pred = None if predicted is None else np.asarray(predicted[test_eps])
     states = np.asarray(data.snapshot.states[test_eps][:, [0, last]])
     label_of = {}
     for r in data.snapshot.labels:
@@ -188,6 +212,12 @@ def reward_report(checkpoint: str | os.PathLike, out: str | os.PathLike, *, snap
             f"success_rate_bottom{n_top}": _safe(success[order[::-1][:n_top]].mean()),
             "grid": f"ranking_{name}.png"}
         ranking_grid(out / f"ranking_{name}.png", task.instruction, s0, sT, sc, captions, top)
+        if sT_pred is not None:
+            sp = scorer.score(s0, sT_pred, task_emb[k]).cpu().numpy()
+            order_p = np.argsort(-sp, kind="stable")
+            report["predicted_frames"]["rankings"][task.instruction] = {
+                "auc_vs_success": _safe(roc_auc(sp, success)),
+                f"success_rate_top{n_top}": _safe(success[order_p[:n_top]].mean())}
         for pos, e in enumerate(order):
             rows.append([task.instruction, pos + 1, int(test_eps[e]), f"{sc[e]:.4f}", int(success[e]), captions[e]])
     with open(out / "rankings.csv", "w", newline="") as f:

@@ -33,10 +33,13 @@ from ..core.loop import RunConfig, RunContext, StepRNG, TrainingError, run_train
 from ..text import ScratchTextEncoder, TextEncoder
 from .augment import PairAugment
 from .model import RewardClassifier
+from .predicted import PredictedFramesError, predicted_finals
 from .sampler import DIFFERENT, FLIPPED, POSITIVE, PairBatch, PairSampler, RewardData, RewardDataError, eval_pairs, \
     gather_frames
 
-SELECT = {"bal_acc": "max", "acc": "max", "auc": "max", "loss": "min"}
+SELECT = {"bal_acc": "max", "acc": "max", "auc": "max", "loss": "min", "pred_bal_acc": "max", "pred_auc": "max"}
+# The validation figures on predicted last frames (with --predicted-frames), logged with a val_pred_ prefix.
+PRED_FIELDS = ("loss", "acc", "bal_acc", "auc", "acc_positive", "acc_different", "acc_flipped")
 
 
 @dataclass
@@ -68,6 +71,10 @@ class TrainConfig(RunConfig):
     eval_rows: int = 400  # label rows per split in the fixed evaluation sets (x3 pairs)
     text_cache: bool = True  # False re-encodes each batch's text (the original's way; for the benchmark)
     cache_dir: str | None = None
+    # Toward the planner's inputs (lorel.reward.predicted; not the paper's): a dynamics checkpoint whose predicted
+    # last frame replaces an episode's real one in this share of training pairs, alike for every kind of pair
+    predicted_frames: str | None = None
+    predicted_share: float = 0.5
 
     CHOICES: ClassVar[dict] = {**RunConfig.CHOICES, "filter_do_nothing": FILTER_MODES, "select": tuple(SELECT),
                                "pooling": ("mean", "cls", "last_token")}
@@ -158,6 +165,9 @@ class RewardFamily:
         seeds = {"train": cfg.split_seed + 1, "val": cfg.split_seed + 2, "test": cfg.split_seed + 3}
         self.eval_sets = {s: eval_pairs(self.data, s, max_rows=cfg.eval_rows, seed=seeds[s])
                           for s in ("train", "val", "test") if len(self.data.split_rows[s])}
+        self.predicted, self.predicted_hash = self._predicted_frames(ctx)
+        if self.predicted is not None:
+            self.val_fields = self.val_fields + [f"pred_{k}" for k in PRED_FIELDS]
 
         # Text: a frozen encoder whose embeddings of every instruction are computed once, or the -PM encoder.
         self.encoder, scratch = None, None
@@ -183,6 +193,40 @@ class RewardFamily:
         self.augment = PairAugment(cfg.jitter, cfg.translate, tuple(cfg.scale), cfg.rotate) if cfg.augment else None
         self.best_val: dict = {}
 
+    def _predicted_frames(self, ctx: RunContext):
+        cfg, info = self.cfg, ctx.info
+        if not cfg.predicted_frames:
+            if cfg.select.startswith("pred_"):
+                raise TrainingError(f"--select {cfg.select} scores predicted frames; it needs --predicted-frames")
+            return None, ""
+        if not 0.0 < cfg.predicted_share <= 1.0:
+            raise TrainingError(f"predicted_share must be in (0, 1], got {cfg.predicted_share}")
+        if self.data.num_frames - 1 != ctx.snapshot.actions.shape[1]:
+            raise TrainingError(f"{ctx.snapshot.path}: {self.data.num_frames} frames but "
+                                f"{ctx.snapshot.actions.shape[1]} actions an episode")
+        try:
+            if info.is_main:
+                frames, digest = predicted_finals(ctx.snapshot, cfg.predicted_frames, cfg.out, progress=cfg.progress)
+            if info.distributed:
+                dist.barrier()  # rank 0 wrote the cache; the others read it
+                if not info.is_main:
+                    frames, digest = predicted_finals(ctx.snapshot, cfg.predicted_frames, cfg.out)
+        except PredictedFramesError as exc:
+            raise TrainingError(str(exc)) from exc
+        return frames, digest
+
+    def _substitute(self, batch: PairBatch, s0: np.ndarray, s: np.ndarray, share: float,
+                    rng: np.random.Generator | None) -> None:
+        """In place: the real last frame of a pair's episode becomes its predicted one, in ``share`` of the pairs
+        (all when ``rng`` is None), wherever it sits (s for positives and different-instruction negatives, s0 for
+        flipped ones), so that blur says nothing about the label."""
+        last = self.data.num_frames - 1
+        pick = np.ones(len(batch), bool) if rng is None else rng.random(len(batch)) < share
+        for frames, t in ((s0, batch.t_first), (s, batch.t_second)):
+            k = np.flatnonzero(pick & (t == last))
+            if len(k):
+                frames[k] = self.predicted[batch.episode[k]]
+
     # -- one step -----------------------------------------------------------------------------------------------
     def text_inputs(self, batch: PairBatch) -> dict:
         if self.encoder is None:
@@ -194,13 +238,20 @@ class RewardFamily:
         return {"text_emb": self.encoder.encode_uncached([self.data.instructions[i] for i in batch.instruction]
                                                          ).to(self.device)}
 
-    def batch_inputs(self, batch: PairBatch, train: bool, generator: torch.Generator | None = None):
-        s0, s = self.images(*self.frames_to_device(batch), train, generator)
+    def batch_inputs(self, batch: PairBatch, train: bool, generator: torch.Generator | None = None,
+                     predicted: str | None = None):
+        s0, s = self.images(*self.frames_to_device(batch, predicted), train, generator)
         return s0, s, self.text_inputs(batch)
 
-    def frames_to_device(self, batch: PairBatch) -> tuple[torch.Tensor, torch.Tensor]:
-        """The batch's uint8 frames (B, V, H, W, 3) on the device (pinned first on CUDA, so the copy overlaps)."""
-        s0, s = (torch.from_numpy(x) for x in gather_frames(self.data.frames, batch))
+    def frames_to_device(self, batch: PairBatch, predicted: str | None = None,
+                         rng: np.random.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The batch's uint8 frames (B, V, H, W, 3) on the device (pinned first on CUDA, so the copy overlaps).
+        ``predicted``: "share" puts predicted last frames in cfg.predicted_share of the pairs (drawn from ``rng``),
+        "all" in every pair (``_substitute``)."""
+        s0, s = gather_frames(self.data.frames, batch)
+        if predicted is not None and self.predicted is not None:
+            self._substitute(batch, s0, s, self.cfg.predicted_share, rng if predicted == "share" else None)
+        s0, s = torch.from_numpy(s0), torch.from_numpy(s)
         if self.device.type == "cuda":
             s0, s = s0.pin_memory(), s.pin_memory()
         return s0.to(self.device, non_blocking=True), s.to(self.device, non_blocking=True)
@@ -216,7 +267,7 @@ class RewardFamily:
         """What the next step needs that does not touch the model: indices, frames, labels, text (may run in the
         loop's prefetch thread; only ``rng``'s numpy stream is used)."""
         batch = self.sampler.sample(rng.numpy)
-        s0, s = self.frames_to_device(batch)
+        s0, s = self.frames_to_device(batch, "share", rng.numpy)
         return s0, s, self.text_inputs(batch), torch.from_numpy(batch.label).to(self.device)
 
     def train_step(self, net, step: int, rng: StepRNG, fetched=None) -> dict:
@@ -237,11 +288,17 @@ class RewardFamily:
             return {}
         self.model.eval()
         ev = self.eval_sets[split]
-        logits = []
-        for i in range(0, len(ev), chunk):
-            s0, s, kw = self.batch_inputs(ev.subset(slice(i, i + chunk)), train=False)
-            logits.append(self.model(s0, s, **kw).float().cpu())
-        return binary_metrics(torch.cat(logits), torch.from_numpy(ev.label), torch.from_numpy(ev.kind))
+        out = {}
+        for predicted, prefix in ((None, ""), ("all", "pred_")):
+            if predicted and self.predicted is None:
+                continue
+            logits = []
+            for i in range(0, len(ev), chunk):
+                s0, s, kw = self.batch_inputs(ev.subset(slice(i, i + chunk)), train=False, predicted=predicted)
+                logits.append(self.model(s0, s, **kw).float().cpu())
+            m = binary_metrics(torch.cat(logits), torch.from_numpy(ev.label), torch.from_numpy(ev.kind))
+            out.update(m if not prefix else {prefix + k: m[k] for k in PRED_FIELDS})
+        return out
 
     def extra_eval(self) -> dict:
         """The fixed training-set pairs, unaugmented: logged beside validation to show over-fitting."""
@@ -250,7 +307,7 @@ class RewardFamily:
 
     # -- what the loop saves ------------------------------------------------------------------------------------
     def checkpoint_config(self) -> dict:
-        return {"model": self.model.hparams, "text_encoder": self.text_desc, "data": self.data.summary()}
+        return {"model": self.model.hparams, "text_encoder": self.text_desc, "data": self.summary()["data"]}
 
     def extra_state(self) -> dict:
         return {}
@@ -259,7 +316,10 @@ class RewardFamily:
         pass
 
     def summary(self) -> dict:
-        return {"data": self.data.summary()}
+        data = self.data.summary()
+        if self.predicted is not None:
+            data["predicted_frames"] = {"dynamics_hash": self.predicted_hash, "share": self.cfg.predicted_share}
+        return {"data": data}
 
 
 def train(cfg: TrainConfig, resume: bool | None = None) -> dict:
