@@ -36,7 +36,9 @@ def _held_out(s: dict) -> str:
     if "auc" in t:
         prior = s.get("left_prior", t.get("left_prior"))
         left = "" if prior is None else f", left the prior {'yes' if prior else 'NO'}"
-        return f"{at} acc {100 * t['acc']:.1f} %, balanced {100 * t['bal_acc']:.1f} %, AUC {t['auc']:.3f}{left}"
+        pred = (f"; on predicted last frames balanced {100 * t['pred_bal_acc']:.1f} %, AUC {t['pred_auc']:.3f}"
+                if "pred_bal_acc" in t else "")
+        return f"{at} acc {100 * t['acc']:.1f} %, balanced {100 * t['bal_acc']:.1f} %, AUC {t['auc']:.3f}{left}{pred}"
     if "psnr" in t:
         copy = f" (copying the first frame {t['copy_psnr']:.2f})" if "copy_psnr" in t else ""
         return f"{at} PSNR {t['psnr']:.2f} dB{copy}"

@@ -60,3 +60,39 @@ def start_bootstrap(xs, ys, keys, reps=10_000, seed=0):
     idx = np.random.default_rng(seed).integers(0, len(d), (reps, len(d)))
     lo, hi = np.percentile(d[idx].mean(1), [2.5, 97.5])
     return f"{100 * d.mean():+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] (bootstrap over {len(d)} start states)"
+
+
+def t_mean_interval(d):
+    """(mean, low, high): the mean of d with its 95 % t interval (d: per-unit differences, e.g. per start state)."""
+    import numpy as np
+    from scipy import stats
+
+    d = np.asarray(d, float)
+    half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))
+    return d.mean(), d.mean() - half, d.mean() + half
+
+
+def write_csv(path, table):
+    """A list of dicts (all with the first one's keys) as a CSV file with a header line."""
+    import csv
+
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(table[0]))
+        w.writeheader()
+        w.writerows(table)
+    print(f"wrote {path} ({len(table)} rows)")
+
+
+def reduce_or_report(doc, target, reduce, *reports):
+    """The command line of a comparison that reads a reduced ranking.json: `--from RANKING_JSON` writes ``target``
+    with ``reduce``, no argument prints each of ``reports`` in turn."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=doc.split("\n")[0])
+    ap.add_argument("--from", dest="src", help=f"reduce this ranking.json to {target}")
+    a = ap.parse_args()
+    if a.src:
+        reduce(Path(a.src))
+    else:
+        for report in reports:
+            report()

@@ -20,7 +20,6 @@ committed). Without it the script prints compare_elite.txt from that file and tr
   each start's elite share can be set beside whether that cost's plan succeeded from it.
 """
 
-import argparse
 import csv
 import json
 import sys
@@ -31,7 +30,7 @@ from scipy import stats
 
 sys.path[:0] = [".", "results/small/variants", "scripts"]
 import ranking_diagnostic as rd  # noqa: E402
-from pairing import diff, rows  # noqa: E402
+from pairing import diff, reduce_or_report, rows, t_mean_interval, write_csv  # noqa: E402
 
 from lorel.envs import TASKS  # noqa: E402
 
@@ -50,17 +49,12 @@ def reduce(path: Path) -> None:
             out.append({"task": r["task"], "start": r["start"], "scorer": lab, "base": f"{y.mean():.3f}",
                         "top1": int(y[int(np.argmax(s))]),
                         "elite": f"{rd.elite_share(s, y):.3f}"})
-    with open(CSV, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(out[0]))
-        w.writeheader()
-        w.writerows(out)
-    print(f"wrote {CSV} ({len(out)} rows)")
+    write_csv(CSV, out)
 
 
 def t_interval(d) -> str:
-    d = np.asarray(d, float)
-    half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))
-    return f"{100 * d.mean():+.1f} [{100 * (d.mean() - half):+.1f}, {100 * (d.mean() + half):+.1f}] points (n = {len(d)})"
+    m, lo, hi = t_mean_interval(d)
+    return f"{100 * m:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] points (n = {len(d)})"
 
 
 def report() -> None:
@@ -99,10 +93,4 @@ def report() -> None:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--from", dest="src", help="reduce this ranking.json to ranking_elite_per_start.csv")
-    a = ap.parse_args()
-    if a.src:
-        reduce(Path(a.src))
-    else:
-        report()
+    reduce_or_report(__doc__, CSV.name, reduce, report)
