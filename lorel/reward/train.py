@@ -283,14 +283,16 @@ class RewardFamily:
         return {"batch_loss": loss.item(), "batch_acc": acc}
 
     @torch.no_grad()
-    def validate(self, split: str, chunk: int = 256) -> dict:
+    def validate(self, split: str, chunk: int = 256, predicted_too: bool = True) -> dict:
+        """The split's fixed pairs on real frames and, with --predicted-frames (unless ``predicted_too`` is off),
+        again with every last frame predicted (``pred_`` keys)."""
         if split not in self.eval_sets:
             return {}
         self.model.eval()
         ev = self.eval_sets[split]
         out = {}
         for predicted, prefix in ((None, ""), ("all", "pred_")):
-            if predicted and self.predicted is None:
+            if predicted and (self.predicted is None or not predicted_too):
                 continue
             logits = []
             for i in range(0, len(ev), chunk):
@@ -302,7 +304,7 @@ class RewardFamily:
 
     def extra_eval(self) -> dict:
         """The fixed training-set pairs, unaugmented: logged beside validation to show over-fitting."""
-        m = self.validate("train")
+        m = self.validate("train", predicted_too=False)
         return {f"train_{k}": m[k] for k in ("loss", "acc", "bal_acc")}
 
     # -- what the loop saves ------------------------------------------------------------------------------------
