@@ -72,6 +72,17 @@ def predict_finals(snapshot: Snapshot, dynamics: str | os.PathLike, device: str 
     return out
 
 
+def put_predicted(s0: np.ndarray, s: np.ndarray, batch, predicted: np.ndarray, last: int,
+                  pick: np.ndarray | None = None) -> None:
+    """In place: in the pairs ``pick`` marks (all when None), the real last frame (index ``last``) of the pair's
+    episode becomes its predicted one, wherever it sits (s for positives and different-instruction negatives, s0
+    for flipped ones). ``batch``: a lorel.reward.sampler.PairBatch whose frames s0 and s were gathered."""
+    for frames, t in ((s0, batch.t_first), (s, batch.t_second)):
+        k = np.flatnonzero((t == last) if pick is None else pick & (t == last))
+        if len(k):
+            frames[k] = predicted[batch.episode[k]]
+
+
 def predicted_finals(snapshot: Snapshot, dynamics: str | os.PathLike, folder: str | os.PathLike,
                      device: str | torch.device = "cpu", progress: bool = False) -> tuple[np.ndarray, str]:
     """(the predicted last frames, the dynamics checkpoint's content hash), from ``folder``'s cache when it was
@@ -103,4 +114,4 @@ def predicted_finals(snapshot: Snapshot, dynamics: str | os.PathLike, folder: st
     return frames, digest
 
 
-__all__ = ["CACHE", "CACHE_META", "PredictedFramesError", "predict_finals", "predicted_finals"]
+__all__ = ["CACHE", "CACHE_META", "PredictedFramesError", "predict_finals", "predicted_finals", "put_predicted"]

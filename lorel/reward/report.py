@@ -28,6 +28,7 @@ from ..core.atomic import atomic_write_text, save_figure
 from ..core.checkpoint import trained_scene
 from ..core.split import recorded_split
 from ..envs import TASKS
+from .predicted import predicted_finals, put_predicted
 from .sampler import KIND_NAMES, RewardData, eval_pairs, gather_frames, open_snapshot
 from .scorer import RewardScorer, load_reward
 from .train import binary_metrics, roc_auc
@@ -50,9 +51,7 @@ def _score_pairs(scorer: RewardScorer, frames, batch, emb_table: torch.Tensor, c
         b = batch.subset(slice(i, i + chunk))
         s0, s = gather_frames(frames, b)
         if predicted is not None:
-            for x, t in ((s0, b.t_first), (s, b.t_second)):
-                k = np.flatnonzero(t == last)
-                x[k] = predicted[b.episode[k]]
+            put_predicted(s0, s, b, predicted, last)
         out.append(scorer.score(s0, s, emb_table[torch.from_numpy(b.instruction)]).cpu().numpy())
     return np.concatenate(out) if out else np.zeros(0)
 
@@ -160,8 +159,6 @@ def reward_report(checkpoint: str | os.PathLike, out: str | os.PathLike, *, snap
     emb = scorer.encode(data.instructions)
     predicted = None
     if predicted_frames is not None:  # before any scoring: a bad checkpoint fails fast (PredictedFramesError)
-        from .predicted import predicted_finals
-
         predicted, dyn_hash = predicted_finals(snap, predicted_frames, out, progress=progress)
     report: dict = {"checkpoint": str(checkpoint), "step": cfg["step"], "snapshot": str(data.snapshot.path),
                     "content_hash": data.snapshot.content_hash, "text_encoder": cfg["text_encoder"]["name"],

@@ -33,7 +33,7 @@ from ..core.loop import RunConfig, RunContext, StepRNG, TrainingError, run_train
 from ..text import ScratchTextEncoder, TextEncoder
 from .augment import PairAugment
 from .model import RewardClassifier
-from .predicted import PredictedFramesError, predicted_finals
+from .predicted import PredictedFramesError, predicted_finals, put_predicted
 from .sampler import DIFFERENT, FLIPPED, POSITIVE, PairBatch, PairSampler, RewardData, RewardDataError, eval_pairs, \
     gather_frames
 
@@ -201,9 +201,6 @@ class RewardFamily:
             return None, ""
         if not 0.0 < cfg.predicted_share <= 1.0:
             raise TrainingError(f"predicted_share must be in (0, 1], got {cfg.predicted_share}")
-        if self.data.num_frames - 1 != ctx.snapshot.actions.shape[1]:
-            raise TrainingError(f"{ctx.snapshot.path}: {self.data.num_frames} frames but "
-                                f"{ctx.snapshot.actions.shape[1]} actions an episode")
         try:
             if info.is_main:
                 frames, digest = predicted_finals(ctx.snapshot, cfg.predicted_frames, cfg.out, progress=cfg.progress)
@@ -218,14 +215,9 @@ class RewardFamily:
     def _substitute(self, batch: PairBatch, s0: np.ndarray, s: np.ndarray, share: float,
                     rng: np.random.Generator | None) -> None:
         """In place: the real last frame of a pair's episode becomes its predicted one, in ``share`` of the pairs
-        (all when ``rng`` is None), wherever it sits (s for positives and different-instruction negatives, s0 for
-        flipped ones), so that blur says nothing about the label."""
-        last = self.data.num_frames - 1
-        pick = np.ones(len(batch), bool) if rng is None else rng.random(len(batch)) < share
-        for frames, t in ((s0, batch.t_first), (s, batch.t_second)):
-            k = np.flatnonzero(pick & (t == last))
-            if len(k):
-                frames[k] = self.predicted[batch.episode[k]]
+        (all when ``rng`` is None), alike for every kind of pair, so that blur says nothing about the label."""
+        pick = None if rng is None else rng.random(len(batch)) < share
+        put_predicted(s0, s, batch, self.predicted, self.data.num_frames - 1, pick)
 
     # -- one step -----------------------------------------------------------------------------------------------
     def text_inputs(self, batch: PairBatch) -> dict:
