@@ -72,6 +72,30 @@ def t_mean_interval(d):
     return d.mean(), d.mean() - half, d.mean() + half
 
 
+def t_line(d):
+    """'mean [low, high] (t over n)' of per-unit differences d, in d's units, with t_mean_interval's interval."""
+    m, lo, hi = t_mean_interval(d)
+    return f"{m:+.1f} [{lo:+.1f}, {hi:+.1f}] (t over {len(d)})"
+
+
+def write_elite_csv(ranking_json, path):
+    """A ranking.json of scripts/ranking_diagnostic.py run with --dynamics as one CSV line a start state and scorer:
+    the candidates' base rate and the scorer's elite share on true and on predicted frames (scripts/ on sys.path)."""
+    import json
+
+    import numpy as np
+    import ranking_diagnostic as rd
+
+    res = json.loads(Path(ranking_json).read_text())
+
+    def elite(r, key, i):
+        return f"{rd.elite_share(np.asarray(r[key][i]), np.asarray(r['success'], bool)):.3f}"
+
+    write_csv(path, [dict(task=r["task"], start=r["start"], scorer=lab, base=f"{np.mean(r['success']):.3f}",
+                          elite_true=elite(r, "scores", i), elite_pred=elite(r, "pred_scores", i))
+                     for r in res["rows"] for i, lab in enumerate(res["labels"])])
+
+
 def write_csv(path, table):
     """A list of dicts (all with the first one's keys) as a CSV file with a header line."""
     import csv

@@ -51,7 +51,8 @@ import numpy as np
 
 sys.path[:0] = [".", "results/small/variants", "scripts"]
 import ranking_diagnostic as rd  # noqa: E402
-from pairing import diff, pct, per_task, reduce_or_report, rows, t_mean_interval, task_lines, write_csv  # noqa: E402
+from pairing import (diff, pct, per_task, reduce_or_report, rows, t_line, t_mean_interval, task_lines,  # noqa: E402
+                     write_elite_csv)
 
 from lorel.envs import TASKS  # noqa: E402
 
@@ -65,20 +66,7 @@ MODELS = [("dyn6k_bf16_s0", "6,000 episodes, 4,200 steps"), ("dynsteps12k", "6,0
 
 
 def reduce(path: Path) -> None:
-    """One line a start state and scorer: the base rate and the elite share on true and on predicted frames."""
-    res = json.loads(path.read_text())
-
-    def elite(r, key, i):
-        return f"{rd.elite_share(np.asarray(r[key][i]), np.asarray(r['success'], bool)):.3f}"
-
-    write_csv(CSV, [dict(task=r["task"], start=r["start"], scorer=lab, base=f"{np.mean(r['success']):.3f}",
-                         elite_true=elite(r, "scores", i), elite_pred=elite(r, "pred_scores", i))
-                    for r in res["rows"] for i, lab in enumerate(res["labels"])])
-
-
-def t_interval(d) -> str:
-    m, lo, hi = t_mean_interval(d)
-    return f"{m:+.1f} [{lo:+.1f}, {hi:+.1f}] (t over {len(d)})"
+    write_elite_csv(path, CSV)
 
 
 def dynamics() -> None:
@@ -140,15 +128,15 @@ def ranking() -> None:
         po = [old[(lab, *k, "pred")] for k in starts]
         pn = [new[(lab, *k, "pred")] for k in starts]
         print(f"   {lab:6s}   {np.mean(t):5.1f} %       {np.mean(po):5.1f} %                   {np.mean(pn):5.1f} %"
-              f"                {t_interval(np.subtract(pn, po))}")
+              f"                {t_line(np.subtract(pn, po))}")
     d = [np.mean([new[(r, *k, "pred")] - old[(r, *k, "pred")] for r in REWARDS]) for k in starts]
-    print(f"  the four rewards' mean, new - old model: {t_interval(d)}")
+    print(f"  the four rewards' mean, new - old model: {t_line(d)}")
     for name, m in (("dyn6k_bf16_s0", old), ("dyndata12k", new)):
         gap = [np.mean([m[(r, *k, "pred")] - m[(r, *k, "true")] for r in REWARDS]) for k in starts]
         px = [m[("pixel", *k, "pred")] - m[("pixel", *k, "true")] for k in starts]
         lead = [np.mean([m[(r, *k, "pred")] for r in REWARDS]) - m[("pixel", *k, "pred")] for k in starts]
-        print(f"  {name}: what its frames cost the four rewards' mean {t_interval(gap)}, pixel {t_interval(px)};")
-        print(f"    the four rewards' mean - pixel on its frames {t_interval(lead)}")
+        print(f"  {name}: what its frames cost the four rewards' mean {t_line(gap)}, pixel {t_line(px)};")
+        print(f"    the four rewards' mean - pixel on its frames {t_line(lead)}")
     print("  by task, the four rewards' mean elite share: true / old / new model; pixel: old / new")
     for task in TASKS:
         ks = [k for k in starts if k[0] == task]

@@ -41,7 +41,8 @@ import numpy as np
 
 sys.path[:0] = [".", "results/small/variants", "scripts"]
 import ranking_diagnostic as rd  # noqa: E402
-from pairing import diff, pct, per_task, reduce_or_report, rows, t_mean_interval, task_lines, write_csv  # noqa: E402
+from pairing import (diff, pct, per_task, reduce_or_report, rows, t_line, t_mean_interval, task_lines,  # noqa: E402
+                     write_elite_csv)
 
 from lorel.envs import TASKS  # noqa: E402
 
@@ -52,20 +53,7 @@ OLD, NEW = [f"R{s}" for s in range(4)], [f"P{s}" for s in range(4)]
 
 
 def reduce(path: Path) -> None:
-    """One line a start state and scorer: the base rate and the elite share on true and on predicted frames."""
-    res = json.loads(path.read_text())
-
-    def elite(r, key, i):
-        return f"{rd.elite_share(np.asarray(r[key][i]), np.asarray(r['success'], bool)):.3f}"
-
-    write_csv(CSV, [dict(task=r["task"], start=r["start"], scorer=lab, base=f"{np.mean(r['success']):.3f}",
-                         elite_true=elite(r, "scores", i), elite_pred=elite(r, "pred_scores", i))
-                    for r in res["rows"] for i, lab in enumerate(res["labels"])])
-
-
-def t_interval(d) -> str:
-    m, lo, hi = t_mean_interval(d)
-    return f"{m:+.1f} [{lo:+.1f}, {hi:+.1f}] (t over {len(d)})"
+    write_elite_csv(path, CSV)
 
 
 def held_out() -> None:
@@ -112,13 +100,13 @@ def ranking() -> None:
     for lab in OLD + NEW + ["pixel"]:
         t = [e[(lab, *k, "true")] for k in starts]
         p = [e[(lab, *k, "pred")] for k in starts]
-        print(f"   {lab:6s}   {np.mean(t):5.1f} %      {np.mean(p):5.1f} %    {t_interval(np.subtract(p, t))}")
+        print(f"   {lab:6s}   {np.mean(t):5.1f} %      {np.mean(p):5.1f} %    {t_line(np.subtract(p, t))}")
     for kind in ("pred", "true"):
         d = [np.mean([e[(n, *k, kind)] - e[(o, *k, kind)] for n, o in zip(NEW, OLD)]) for k in starts]
-        print(f"  the four P's mean - the four R's, on {kind} frames, paired by start: {t_interval(d)}")
+        print(f"  the four P's mean - the four R's, on {kind} frames, paired by start: {t_line(d)}")
     gap_old = [np.mean([e[(o, *k, "pred")] - e[(o, *k, "true")] for o in OLD]) for k in starts]
     gap_new = [np.mean([e[(n, *k, "pred")] - e[(n, *k, "true")] for n in NEW]) for k in starts]
-    print(f"  what predicted frames cost: the R's {t_interval(gap_old)}, the P's {t_interval(gap_new)}")
+    print(f"  what predicted frames cost: the R's {t_line(gap_old)}, the P's {t_line(gap_new)}")
     print("  by task, predicted frames, R's / P's / pixel elite share:")
     for task in TASKS:
         ks = [k for k in starts if k[0] == task]
