@@ -46,7 +46,7 @@ _W: dict = {}
 
 
 def _init(checkpoints: list[str], cameras: tuple[str, ...], scene: str, pixel: bool = False,
-          dynamics: str | None = None):
+          dynamics: str | None = None, latent_samples: int = 1):
     import torch
 
     torch.set_num_threads(1)
@@ -58,6 +58,7 @@ def _init(checkpoints: list[str], cameras: tuple[str, ...], scene: str, pixel: b
     _W["learned"] = build_model("learned", dynamics) if dynamics else None
     _W["rewards"] = [load_reward_for_planning(c) for c in checkpoints]
     _W["pixel"] = pixel
+    _W["latent_samples"] = latent_samples
     _W["costs"] = {}  # (reward index, task) -> its LorelRewardCost: the instruction encoded once a worker
 
 
@@ -96,7 +97,9 @@ def _one(job: tuple[str, int, int, int]) -> dict:
 
     out = {"task": task_name, "start": start, "success": success.tolist(), "scores": scores(roll)}
     if _W["learned"] is not None:  # the same actions through the learned model: the frames the planner ranks
-        out["pred_scores"] = scores(_W["learned"].bind(obs, need_frames=True)(actions))
+        k = _W["latent_samples"]  # a stochastic model: each candidate's mean score over k draws of z, as the planner
+        roll = _W["learned"].bind(obs, need_frames=True, **({"latent_samples": k} if k > 1 else {}))(actions)
+        out["pred_scores"] = [np.asarray(s).reshape(-1, k).mean(1).tolist() for s in scores(roll)]
     return out
 
 
@@ -177,6 +180,8 @@ def main() -> int:
     ap.add_argument("--label", action="append", help="a name for each checkpoint, same order")
     ap.add_argument("--pixel", action="store_true", help="rank by the Pixel baseline's goal-image cost too")
     ap.add_argument("--dynamics", help="dynamics run folder: also rank on the final frames it predicts")
+    ap.add_argument("--latent-samples", type=int, default=1, help="a stochastic dynamics model: draws of z a "
+                    "candidate, its predicted-frame score their mean (the planner's latent_samples)")
     ap.add_argument("--starts", type=int, default=8, help="start states a task")
     ap.add_argument("--candidates", type=int, default=200, help="random action sequences a start state")
     ap.add_argument("--seed", type=int, default=0, help="seed of the candidates' actions")
@@ -199,6 +204,8 @@ def main() -> int:
         ap.error(f"--elite-frac must be in (0, 1], got {args.elite_frac}")
     if args.dynamics and not Path(args.dynamics).exists():
         ap.error(f"{args.dynamics}: no such dynamics checkpoint")
+    if args.latent_samples < 1 or (args.latent_samples > 1 and not args.dynamics):
+        ap.error("--latent-samples must be >= 1, and above 1 only with --dynamics")
     os.environ.setdefault("MUJOCO_GL", "egl")
     from tqdm import tqdm
 
@@ -214,15 +221,17 @@ def main() -> int:
         from lorel.plan.factory import build_model
 
         try:
-            build_model("learned", args.dynamics)
+            learned = build_model("learned", args.dynamics)
         except ValueError as exc:  # CheckpointError: not a dynamics run, or one of another family
             ap.error(f"{args.dynamics}: {exc}")
+        if args.latent_samples > 1 and not learned.latent_dim:
+            ap.error(f"--latent-samples {args.latent_samples}: {args.dynamics} is a deterministic model (no latent)")
     scorers = labels + (["pixel"] if args.pixel else [])
 
     from lorel.envs import TASKS
 
     jobs = [(t, k, args.candidates, args.seed) for t in TASKS for k in range(args.starts)]
-    init = (args.checkpoint, ("lorel_front",), scene, args.pixel, args.dynamics)
+    init = (args.checkpoint, ("lorel_front",), scene, args.pixel, args.dynamics, args.latent_samples)
     with get_context("spawn").Pool(args.workers, _init, init) as pool:
         rows = list(tqdm(pool.imap(_one, jobs), total=len(jobs), desc="start states"))
 

@@ -6,7 +6,7 @@ Train with ``lorel dynamics train --snapshot S --out RUN`` (TrainConfig in train
 
 from ..core.checkpoint import CheckpointError, save_checkpoint
 from .checkpoint import LoadedDynamics, load_dynamics
-from .model import Context, DynamicsConfig, LatentRecurrentPredictor
+from .model import Context, DynamicsConfig, LatentRecurrentPredictor, StochasticLatentPredictor
 
 __all__ = ["CheckpointError", "Context", "DynamicsConfig", "LatentRecurrentPredictor", "LoadedDynamics",
-           "load_dynamics", "save_checkpoint"]
+           "StochasticLatentPredictor", "load_dynamics", "save_checkpoint"]

@@ -26,17 +26,27 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, window: int = 11) -> torch.Te
 
 @torch.no_grad()
 def evaluate_horizons(model, data: EpisodeTensors, batch_size: int = 32, device: str | torch.device = "cpu",
-                      with_ssim: bool = True) -> dict:
-    """Mean PSNR/SSIM per predicted step for the model and the copy baseline (lists of length T)."""
+                      with_ssim: bool = True, posterior: bool = False) -> dict:
+    """Mean PSNR/SSIM per predicted step for the model and the copy baseline (lists of length T).
+
+    A stochastic model (StochasticLatentPredictor) predicts from one draw of z from its prior (torch's global
+    stream); with ``posterior`` from its posterior mean given the true last frame instead, and the result
+    also holds ``kl``, the mean KL(q || prior) in nats per sequence."""
     model.eval()
+    if posterior and not getattr(model, "latent_dim", 0):
+        raise ValueError("posterior metrics need a stochastic dynamics model")
     sums = {k: torch.zeros(data.steps, dtype=torch.float64) for k in
             ("psnr", "ssim", "copy_psnr", "copy_ssim", "mse", "copy_mse")}
-    n = 0
+    n, kl = 0, 0.0
     for start in range(0, len(data), batch_size):
         rows = torch.arange(start, min(start + batch_size, len(data)))
         ctx, actions, targets = data.batch(rows, device)
-        pred = model(ctx, actions)  # (B, T, V, 3, H, W)
         tgt = to_float_frames(targets)
+        if posterior:
+            pred, kls = model(ctx, actions, final=tgt[:, -1])
+            kl += float(kls.sum())
+        else:
+            pred = model(ctx, actions)  # (B, T, V, 3, H, W)
         copy = ctx.unsqueeze(1).expand_as(tgt)
         # metrics per view, then averaged over views: (B, T)
         sums["psnr"] += psnr(pred, tgt).mean(-1).sum(0).double().cpu()
@@ -51,6 +61,8 @@ def evaluate_horizons(model, data: EpisodeTensors, batch_size: int = 32, device:
     if not with_ssim:
         out.pop("ssim"), out.pop("copy_ssim")
     out["episodes"] = n
+    if posterior:
+        out["kl"] = kl / max(n, 1)
     out["horizon"] = list(range(1, data.steps + 1))
     return out
 

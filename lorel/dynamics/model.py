@@ -10,6 +10,15 @@ is encoded once and its feature maps are added into the decoder (U-Net style
 skips), and the output is a learnt mask blend of a generated image with the
 context frame, so static scenery is copied exactly and the model spends its
 capacity on what moved.
+
+StochasticLatentPredictor is the same network with a latent code z, one per
+sequence (SV2P's time-invariant latent): at training z comes from a posterior
+that sees the context and the last frame, at planning from the prior N(0, I),
+so a prediction is one sharp future among those the context cannot tell apart
+rather than their pixel mean (docs/protocol.md, "Dynamics model"). Why it is
+here despite the above: a 64x64 frame pins the future down only as far as the
+model can read it, and the deterministic model trained by MSE smears the arm
+and mugs by step 10 of 20 (results/small/variants/unlimited/dyn_more/).
 """
 
 from __future__ import annotations
@@ -23,6 +32,9 @@ from torch import Tensor, nn
 from ..core.nets import ConvTranspose2d
 
 
+ACTION_SUM_SCALE = 0.1  # 20 actions in [-1, 1] sum to at most 20: scaled to the embedding's range
+
+
 @dataclass
 class DynamicsConfig:
     views: int = 1
@@ -33,6 +45,12 @@ class DynamicsConfig:
     hidden: int = 256
     action_embed: int = 64
     mask_bias: float = -2.0  # start close to "copy the context frame"
+    # the running sum of the actions so far (x ACTION_SUM_SCALE) read by the recurrent cell beside each action's
+    # embedding: the hand's displacement, which the cell otherwise has to integrate itself
+    action_sums: bool = False
+    # StochasticLatentPredictor only: size of z (0 for the deterministic model) and its posterior's conv widths
+    latent_dim: int = 0
+    posterior_channels: list[int] = field(default_factory=lambda: [32, 64, 64, 64])
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -85,7 +103,7 @@ class LatentRecurrentPredictor(nn.Module):
         self.skip = nn.ModuleList([nn.Conv2d(ec[2 - i], dc[i + 1], 1) for i in range(3)])
         self.act = nn.Sequential(nn.Linear(cfg.action_dim, cfg.action_embed), nn.ELU(),
                                  nn.Linear(cfg.action_embed, cfg.action_embed), nn.ELU())
-        self.cell = nn.GRUCell(cfg.action_embed, cfg.hidden)
+        self.cell = nn.GRUCell(self.cell_input_size(), cfg.hidden)
         self.post = nn.Sequential(nn.Linear(cfg.hidden, cfg.hidden), nn.ELU())
         self.dec_fc = nn.Linear(cfg.hidden, dc[0] * self.base * self.base)
         # stride-2 transposed convs: 4 taps per output pixel, cheaper than upsample + 3x3 conv
@@ -114,11 +132,27 @@ class LatentRecurrentPredictor(nn.Module):
         skips = [proj(feats[2 - i]) for i, proj in enumerate(self.skip)]
         return Context(x, h0, skips)
 
-    def transition(self, h0: Tensor, actions: Tensor) -> Tensor:
-        """Recurrent states after each action: (B, T, hidden)."""
+    def cell_input_size(self) -> int:
+        return self.cfg.action_embed + (self.cfg.action_dim if self.cfg.action_sums else 0)
+
+    def action_inputs(self, actions: Tensor) -> Tensor:
+        """The actions as the recurrent cell reads them: (B, T, cell_input_size())."""
         if actions.dim() != 3 or actions.shape[-1] != self.cfg.action_dim:
             raise ValueError(f"actions must be (B, T, {self.cfg.action_dim}), got {tuple(actions.shape)}")
         emb = self.act(actions)
+        if self.cfg.action_sums:
+            emb = torch.cat([emb, (actions.cumsum(1) * ACTION_SUM_SCALE).to(emb.dtype)], -1)
+        return emb
+
+    def cell_inputs(self, actions: Tensor, z: Tensor | None = None) -> Tensor:
+        """What the recurrent cell reads at each step: (B, T, input size)."""
+        if z is not None:
+            raise ValueError("the deterministic dynamics model takes no latent code z")
+        return self.action_inputs(actions)
+
+    def transition(self, h0: Tensor, actions: Tensor, z: Tensor | None = None) -> Tensor:
+        """Recurrent states after each action: (B, T, hidden)."""
+        emb = self.cell_inputs(actions, z)
         h, out = h0, []
         for t in range(actions.shape[1]):
             h = self.cell(emb[:, t], h)
@@ -150,33 +184,34 @@ class LatentRecurrentPredictor(nn.Module):
         return torch.lerp(frame, rgb, mask)  # mask * rgb + (1 - mask) * frame: (b, K, V, 3, H, W)
 
     # -- use -----------------------------------------------------------------
-    def forward(self, frame: Tensor, actions: Tensor, steps: Tensor | list[int] | None = None) -> Tensor:
+    def forward(self, frame: Tensor, actions: Tensor, steps: Tensor | list[int] | None = None, **latent):
         """Predicted frames after the given steps (1-based; default all): (B, K, V, 3, H, W)."""
-        return self.forward_with(self.decode, frame, actions, steps)
+        return self.forward_with(self.decode, frame, actions, steps, **latent)
 
-    def forward_with(self, decode, frame: Tensor, actions: Tensor, steps=None) -> Tensor:
+    def forward_with(self, decode, frame: Tensor, actions: Tensor, steps=None, z: Tensor | None = None):
         """``forward`` with ``decode`` as the decoder (DecoderCompiled passes its compiled one)."""
         ctx = self.encode(frame)
-        hs = self.transition(ctx.h0, actions)
+        return self._decode_steps(decode, ctx, self.transition(ctx.h0, actions, z), steps)
+
+    @staticmethod
+    def _decode_steps(decode, ctx: Context, hs: Tensor, steps) -> Tensor:
         if steps is not None:
             idx = torch.as_tensor(steps, dtype=torch.long, device=hs.device) - 1
             hs = hs.index_select(1, idx)
         return decode(ctx, hs)
 
     @torch.no_grad()
-    def predict_final(self, ctx: Context, actions: Tensor) -> Tensor:
+    def predict_final(self, ctx: Context, actions: Tensor, z: Tensor | None = None) -> Tensor:
         """Only the last frame of each candidate: (B, V, 3, H, W) float32; ctx may have batch 1.
 
         The planner's path (the same function as ``forward(...)[:, -1]``, written for speed): only the
         last recurrent state is kept, a batch-1 context is broadcast rather than copied per candidate, and
         the output head runs as three passes (cast, sigmoid, lerp) instead of eight, which under bf16
         autocast took longer than the transposed convolutions (docs/protocol.md, "Planner")."""
-        if actions.dim() != 3 or actions.shape[-1] != self.cfg.action_dim:
-            raise ValueError(f"actions must be (B, T, {self.cfg.action_dim}), got {tuple(actions.shape)}")
         n, cb = actions.shape[0], ctx.h0.shape[0]
         if cb not in (1, n):
             raise ValueError(f"context of batch {cb} cannot serve {n} candidates")
-        emb = self.act(actions)
+        emb = self.cell_inputs(actions, z)
         h = ctx.h0.expand(n, -1)
         for t in range(actions.shape[1]):
             h = self.cell(emb[:, t], h)
@@ -205,8 +240,87 @@ class DecoderCompiled(nn.Module):
         self.model = model
         self.compiled_decode = torch.compile(model.decode, dynamic=False)
 
-    def forward(self, frame: Tensor, actions: Tensor, steps: Tensor | list[int] | None = None) -> Tensor:
-        return self.model.forward_with(self.compiled_decode, frame, actions, steps)
+    def forward(self, frame: Tensor, actions: Tensor, steps: Tensor | list[int] | None = None, **latent):
+        return self.model.forward_with(self.compiled_decode, frame, actions, steps, **latent)
 
 
-MODEL_CLASSES = {"LatentRecurrentPredictor": LatentRecurrentPredictor}
+class StochasticLatentPredictor(LatentRecurrentPredictor):
+    """LatentRecurrentPredictor with a latent code z (cfg.latent_dim), one per sequence, read by the
+    recurrent cell at every step beside the action (SV2P's time-invariant latent).
+
+    Training: z ~ q(z | context frame, last frame) = N(mu, sigma) by reparameterisation, with KL(q || N(0, I))
+    in the loss (lorel.dynamics.train). Use: z ~ N(0, I), drawn by the caller or here. The posterior reads the
+    last frame because that is the one the planner's costs score; it sees no actions (the decoder has them)."""
+
+    def __init__(self, cfg: DynamicsConfig):
+        if cfg.latent_dim < 1:
+            raise ValueError(f"StochasticLatentPredictor needs latent_dim >= 1, got {cfg.latent_dim}")
+        if len(cfg.posterior_channels) != 4:
+            raise ValueError("posterior_channels needs 4 entries")
+        super().__init__(cfg)
+        cin, layers = 6 * cfg.views, []
+        for c in cfg.posterior_channels:
+            layers += [nn.Conv2d(cin, c, 4, 2, 1), nn.ReLU()]
+            cin = c
+        self.post_enc = nn.Sequential(*layers, nn.Flatten(),
+                                      nn.Linear(cin * self.base * self.base, 2 * cfg.latent_dim))
+        with torch.no_grad():  # start at the prior (mu ~ 0, log variance ~ 0): KL ~ 0, z noise to learn to read
+            self.post_enc[-1].weight.mul_(0.1)
+            self.post_enc[-1].bias.zero_()
+        self.to(memory_format=torch.channels_last)
+
+    @property
+    def latent_dim(self) -> int:
+        return self.cfg.latent_dim
+
+    def cell_input_size(self) -> int:
+        return super().cell_input_size() + self.cfg.latent_dim
+
+    def cell_inputs(self, actions: Tensor, z: Tensor | None = None) -> Tensor:
+        emb = self.action_inputs(actions)
+        b, t = actions.shape[:2]
+        if z is None:
+            z = self.sample_prior(b, device=actions.device)
+        if z.dim() != 2 or z.shape[1] != self.cfg.latent_dim or z.shape[0] not in (1, b):
+            raise ValueError(f"z must be ({b}, {self.cfg.latent_dim}), got {tuple(z.shape)}")
+        return torch.cat([emb, z.to(emb.dtype)[:, None].expand(b, t, -1)], -1)
+
+    def sample_prior(self, n: int, generator: torch.Generator | None = None, device=None) -> Tensor:
+        """z ~ N(0, I): (n, latent_dim), from ``generator`` (on the CPU) or torch's global stream."""
+        z = torch.randn(n, self.cfg.latent_dim, generator=generator)
+        return z.to(device) if device is not None else z
+
+    def posterior(self, frame: Tensor, final: Tensor) -> tuple[Tensor, Tensor]:
+        """q(z | frame, final): frames (B, V, 3, H, W) in [0, 1] -> (mu, log variance), each (B, latent_dim)."""
+        if frame.shape != final.shape:
+            raise ValueError(f"posterior frames differ in shape: {tuple(frame.shape)} vs {tuple(final.shape)}")
+        b, v, _, h, w = frame.shape
+        x = torch.cat([frame.reshape(b, v * 3, h, w), final.reshape(b, v * 3, h, w)], 1) * 2 - 1
+        out = self.post_enc(x.contiguous(memory_format=torch.channels_last)).float()
+        mu, logvar = out.chunk(2, -1)
+        return mu, logvar.clamp(-10.0, 4.0)
+
+    def forward_with(self, decode, frame: Tensor, actions: Tensor, steps=None, z: Tensor | None = None,
+                     final: Tensor | None = None, eps: Tensor | None = None):
+        """As the base class; with ``final`` (the true last frame, (B, V, 3, H, W)) z is drawn from the
+        posterior as mu + sigma * eps (``eps`` (B, latent_dim), default zeros: the posterior mean) and the
+        result is (frames, KL per sequence (B,)). Without it z is ``z`` or a draw from the prior."""
+        if final is None:
+            return super().forward_with(decode, frame, actions, steps, z)
+        if z is not None:
+            raise ValueError("give either z or final, not both")
+        mu, logvar = self.posterior(frame, final)
+        std = torch.exp(0.5 * logvar)
+        z = mu + std * (eps.to(mu) if eps is not None else torch.zeros_like(mu))
+        kl = 0.5 * (mu.pow(2) + std.pow(2) - logvar - 1).sum(-1)
+        ctx = self.encode(frame)
+        return self._decode_steps(decode, ctx, self.transition(ctx.h0, actions, z), steps), kl
+
+
+MODEL_CLASSES = {"LatentRecurrentPredictor": LatentRecurrentPredictor,
+                 "StochasticLatentPredictor": StochasticLatentPredictor}
+
+
+def model_for(cfg: DynamicsConfig) -> LatentRecurrentPredictor:
+    """The class a config asks for: a latent code makes it stochastic."""
+    return StochasticLatentPredictor(cfg) if cfg.latent_dim else LatentRecurrentPredictor(cfg)

@@ -80,7 +80,13 @@ def run_report(checkpoint: str, out: str, snapshot: str | None = None, max_episo
     idx, which = held_out_indices(cfg, snap)
     idx = idx[:max_episodes]
     data = EpisodeTensors(snap, idx)
-    m = evaluate_horizons(loaded.model, data, batch_size=32, device=device)
+    stochastic = getattr(loaded.model, "latent_dim", 0) > 0
+    with torch.random.fork_rng(devices=[]):  # a stochastic model's prior draws: the same report every run
+        torch.manual_seed(0)
+        m = evaluate_horizons(loaded.model, data, batch_size=32, device=device)
+        if stochastic:
+            post = evaluate_horizons(loaded.model, data, batch_size=32, device=device, with_ssim=False,
+                                     posterior=True)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = [{"horizon": h, "psnr": m["psnr"][i], "copy_psnr": m["copy_psnr"][i], "ssim": m["ssim"][i],
@@ -93,6 +99,13 @@ def run_report(checkpoint: str, out: str, snapshot: str | None = None, max_episo
         "beats_copy_psnr_at_every_horizon": bool(all(r["psnr"] > r["copy_psnr"] for r in rows)),
         "per_horizon": rows, "summary": summary_line(m),
     }
+    if stochastic:  # the figures above are of one draw of z from the prior, as the planner sees it
+        report["latent"] = {"dim": loaded.model.latent_dim, "metrics_above": "one prior draw per episode",
+                            "posterior_mean_psnr_mean": float(np.mean(post["psnr"])),
+                            "posterior_mean_psnr": [round(x, 3) for x in post["psnr"]],
+                            "kl_mean": post["kl"]}
+        report["summary"] += (f"; z from the posterior mean (which saw the last frame): "
+                              f"{report['latent']['posterior_mean_psnr_mean']:.2f} dB, KL {post['kl']:.2f} nats")
     lines = ["| horizon | PSNR model | PSNR copy | SSIM model | SSIM copy |", "|---|---|---|---|---|"]
     lines += [f"| {r['horizon']} | {r['psnr']:.2f} | {r['copy_psnr']:.2f} | {r['ssim']:.4f} | {r['copy_ssim']:.4f} |"
               for r in rows]
@@ -101,6 +114,8 @@ def run_report(checkpoint: str, out: str, snapshot: str | None = None, max_episo
     table = "\n".join(lines) + "\n"
     for name, text in (("report.json", json.dumps(report, indent=2)), ("table.md", table)):
         atomic_write_text(out / name, text)
-    save_strip(loaded.model, data, out / "strip.png", episodes=strip_episodes, device=device)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        save_strip(loaded.model, data, out / "strip.png", episodes=strip_episodes, device=device)
     report["table"] = table
     return report

@@ -4,6 +4,13 @@ The loop, checkpoints, resume, DDP and the split are lorel.core.loop's; this
 module is the family: a step decodes ``decode_steps`` frames of each sequence
 (the last one always) and regresses them by MSE, with a warm-up then cosine
 learning rate. Under ``torchrun`` each process takes its share of the batch.
+
+A model with a latent code (``--model '{"latent_dim": 8}'`` or ``--preset
+stochastic``: StochasticLatentPredictor) draws z from its posterior given the
+sequence's last frame and adds ``kl_weight`` x KL(q || N(0, I)) to the MSE, the
+weight ramped up from 0 over the first ``kl_warmup`` of the run; validation
+scores one prior draw (what the planner sees) and the posterior mean, and best/
+is chosen on the validation loss at the full weight.
 """
 
 from __future__ import annotations
@@ -19,20 +26,24 @@ from ..core.images import to_float_images
 from ..core.loop import RunConfig, RunContext, StepRNG, TrainingError, run_training
 from .data import EpisodeTensors
 from .metrics import evaluate_horizons
-from .model import DecoderCompiled, DynamicsConfig, LatentRecurrentPredictor
+from .model import DecoderCompiled, DynamicsConfig, LatentRecurrentPredictor, model_for
 
 PRESETS = {
     # what the project trains on CPU
     "small": {},
     # for tests: seconds per hundred steps
     "tiny": {"enc_channels": [8, 16, 16, 32], "dec_channels": [32, 16, 8, 8], "hidden": 64, "action_embed": 16},
+    # small with an 8-d latent code per sequence (SV2P's kind of model)
+    "stochastic": {"latent_dim": 8},
+    # small with the running sum of the actions beside each action (DynamicsConfig.action_sums)
+    "sums": {"action_sums": True},
 }
 
 
 @dataclass
 class TrainConfig(RunConfig):
     steps: int = 3000
-    preset: str = "small"  # model size: small or tiny
+    preset: str = "small"  # small, tiny, stochastic (small with a latent code) or sums (small, action sums)
     model: dict = field(default_factory=dict)  # JSON overrides of the preset's DynamicsConfig
     batch_size: int = 32  # global, split across processes
     lr: float = 1e-3
@@ -44,6 +55,8 @@ class TrainConfig(RunConfig):
     eval_every: int = 200
     log_every: int = 25
     ckpt_every: int = 200
+    kl_weight: float = 1e-4  # stochastic models: weight of KL (nats per sequence) against the per-pixel MSE
+    kl_warmup: float = 0.25  # ... ramped linearly from 0 over this fraction of the steps
 
     def model_config(self, views: int, image_size: int, action_dim: int) -> DynamicsConfig:
         if self.preset not in PRESETS:
@@ -53,6 +66,11 @@ class TrainConfig(RunConfig):
 
     def warmup_steps(self) -> int:
         return min(self.warmup, max(1, self.steps // 10)) if self.warmup else 0
+
+
+def kl_weight_at(cfg: TrainConfig, step: int) -> float:
+    ramp = cfg.kl_warmup * cfg.steps
+    return cfg.kl_weight * (min(1.0, (step + 1) / ramp) if ramp >= 1 else 1.0)
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -92,7 +110,20 @@ class DynamicsFamily:
         self.data = EpisodeTensors(snap, ctx.split.train)
         self.held = {s: EpisodeTensors(snap, ctx.split[s][: cfg.val_episodes]) if len(ctx.split[s]) else None
                      for s in ("val", "test")}
-        self.model = LatentRecurrentPredictor(cfg.model_config(views, h, snap.actions.shape[2])).to(ctx.device)
+        if cfg.kl_weight < 0 or not 0 <= cfg.kl_warmup <= 1:
+            raise TrainingError("kl_weight must be >= 0 and kl_warmup in [0, 1]")
+        try:
+            self.model = model_for(cfg.model_config(views, h, snap.actions.shape[2])).to(ctx.device)
+        except ValueError as exc:
+            raise TrainingError(f"dynamics model settings: {exc}") from exc
+        self.latent = getattr(self.model, "latent_dim", 0)
+        if self.latent:  # what this run logs and selects on beyond the deterministic model's
+            self.train_fields = self.train_fields + ["train_kl", "kl_weight"]
+            self.val_fields = self.val_fields + ["post_mse", "kl", "loss"]
+            self.panels = [("MSE (val: one prior draw of z; post: the posterior mean)",
+                            ["train_mse", "val_mse", "val_post_mse"]),
+                           self.panels[1], ("KL(q || prior), nats per sequence", ["train_kl", "val_kl"])]
+            self.select = "loss"
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.last_horizons: dict = {}
 
@@ -113,32 +144,53 @@ class DynamicsFamily:
         fr = self.data.frames_at(rows, torch.cat([torch.zeros(1, dtype=decode.dtype), decode]), self.device, cuda)
         actions = self.data.actions[rows]
         actions = (actions.pin_memory() if cuda else actions).to(self.device, non_blocking=True)
+        if self.latent:  # the posterior's noise, from the same stream (a deterministic model draws none)
+            eps = torch.randn(self.local_batch, self.latent, generator=g).to(self.device)
+            return fr[:, 0], actions, fr[:, 1:], decode.to(self.device), eps
         return fr[:, 0], actions, fr[:, 1:], decode.to(self.device)
 
     def train_step(self, net, step: int, rng: StepRNG, fetched=None) -> dict:
         cfg = self.cfg
-        first, actions, targets, decode = fetched if fetched is not None else self.fetch(step, rng)
+        first, actions, targets, decode, *eps = fetched if fetched is not None else self.fetch(step, rng)
         ctx, tgt = to_float_images(first), to_float_images(targets)
         lr = lr_at(cfg, step)
         for grp in self.opt.param_groups:
             grp["lr"] = lr
         with self.amp():
-            loss = F.mse_loss(net(ctx, actions, decode).float(), tgt)
+            if self.latent:
+                pred, kl = net(ctx, actions, decode, final=tgt[:, -1], eps=eps[0])
+                mse, kl = F.mse_loss(pred.float(), tgt), kl.float().mean()
+                w = kl_weight_at(cfg, step)
+                loss = mse + w * kl
+            else:
+                loss = mse = F.mse_loss(net(ctx, actions, decode).float(), tgt)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
         self.opt.step()
-        return {"train_mse": loss.item(), "lr": lr}
+        out = {"train_mse": mse.item(), "lr": lr}
+        if self.latent:
+            out.update(train_kl=kl.item(), kl_weight=w)
+        return out
 
     def validate(self, split: str) -> dict:
         data = self.held[split]
         if data is None:
             return {}
-        m = evaluate_horizons(self.model, data, batch_size=32, device=self.device, with_ssim=False)
+        with torch.random.fork_rng(devices=[]):  # a stochastic model's prior draws: the same at every validation
+            torch.manual_seed(0)
+            m = evaluate_horizons(self.model, data, batch_size=32, device=self.device, with_ssim=False)
         self.last_horizons = {"episodes": m["episodes"], "psnr": [round(x, 3) for x in m["psnr"]],
                               "copy_psnr": [round(x, 3) for x in m["copy_psnr"]]}
-        return {"mse": float(np.mean(m["mse"])), "psnr": float(np.mean(m["psnr"])),
-                "copy_psnr": float(np.mean(m["copy_psnr"]))}
+        out = {"mse": float(np.mean(m["mse"])), "psnr": float(np.mean(m["psnr"])),
+               "copy_psnr": float(np.mean(m["copy_psnr"]))}
+        if self.latent:
+            p = evaluate_horizons(self.model, data, batch_size=32, device=self.device, with_ssim=False,
+                                  posterior=True)
+            # the training loss at its full KL weight, z at the posterior mean: what best/ is chosen on
+            out.update(post_mse=float(np.mean(p["mse"])), kl=p["kl"],
+                       loss=float(np.mean(p["mse"])) + self.cfg.kl_weight * p["kl"])
+        return out
 
     def checkpoint_config(self) -> dict:
         return {"model": self.model.cfg.to_dict(), "horizons": self.last_horizons}

@@ -93,6 +93,8 @@ def _cem_identity(spec: PlannerSpec, cem: CEMConfig) -> dict:
     from ..core.precision import resolve_precision
 
     d = asdict(cem)
+    if d["latent_samples"] == 1:  # one draw (the only choice before the field existed): fingerprints as before
+        d.pop("latent_samples")
     precision = resolve_precision(d.pop("precision"), spec.device)
     networks = spec.model == "learned" or spec.cost in ("lorel", "lpips")
     if networks and precision != "fp32":

@@ -35,6 +35,9 @@ class CEMConfig:
     # arithmetic of the rollouts and the cost's networks (lorel.core.precision): "auto" is bf16 autocast
     # where the hardware has bf16 matrix units, fp32 elsewhere; scores are returned as fp32 either way
     precision: str = "auto"
+    # a stochastic dynamics model (latent code z): prior draws of z per candidate, their scores averaged, so CEM
+    # ranks the expected cost over the futures the model cannot tell apart (1: one draw)
+    latent_samples: int = 1
 
     @property
     def elites(self) -> int:
@@ -54,6 +57,8 @@ class CEMConfig:
             problems.append(f"replan_every must be in 1..horizon ({self.horizon}), got {self.replan_every}")
         if self.low >= self.high:
             problems.append("low must be below high")
+        if not 1 <= self.latent_samples <= 64:
+            problems.append(f"latent_samples must be in 1..64, got {self.latent_samples}")
         if self.precision not in PRECISIONS:
             problems.append(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if problems:

@@ -8,6 +8,7 @@ images.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass
 from typing import Callable, Protocol
@@ -80,6 +81,23 @@ class LearnedDynamics:
         self.compiled = compile
         self._predict = torch.compile(self.model.predict_final, options={"freezing": True}) if compile \
             else self.model.predict_final
+        self.latent_dim = getattr(self.model, "latent_dim", 0)
+
+    @staticmethod
+    def latent_for(actions: Tensor, dim: int, draws: int = 1) -> Tensor:
+        """A stochastic model's z for each candidate: ``draws`` draws from N(0, I) seeded by a hash of the
+        candidate's actions and the draw's index, (M * draws, dim), a candidate's draws adjacent (draw 0 is
+        the one-draw z). Why a hash: the same candidate gets the same future however the planner splits the
+        batch across threads, and in the winner's final rollout; yet z is no smooth function of the actions
+        that CEM could steer toward a lucky draw (a new candidate is a new draw)."""
+        rows = actions.detach().to("cpu", torch.float32).contiguous().numpy()
+        z = np.empty((rows.shape[0] * draws, dim), np.float32)
+        for i, row in enumerate(rows):
+            key = row.tobytes()
+            for j in range(draws):
+                digest = hashlib.blake2b(key + (j.to_bytes(4, "little") if j else b""), digest_size=8).digest()
+                z[i * draws + j] = np.random.default_rng(int.from_bytes(digest, "little")).standard_normal(dim)
+        return torch.from_numpy(z)
 
     @property
     def thread_safe(self) -> bool:
@@ -95,10 +113,15 @@ class LearnedDynamics:
         loaded = load_dynamics(path, device)
         return cls(loaded, device, content_hash=checkpoint_hash(getattr(loaded, "path", path)), compile=compile)
 
-    def bind(self, obs: Observation, need_frames: bool = True, need_states: bool = False) -> RolloutFn:
+    def bind(self, obs: Observation, need_frames: bool = True, need_states: bool = False,
+             latent_samples: int = 1) -> RolloutFn:
+        """``latent_samples`` > 1 (a stochastic model only): that many frames per candidate, one per draw of z,
+        a candidate's adjacent (M * latent_samples frames)."""
         if need_states:
             raise ValueError("the learned dynamics model predicts images only; this cost needs simulator states "
                              "(use the simulator model)")
+        if latent_samples > 1 and not self.latent_dim:
+            raise ValueError("latent_samples > 1 needs a stochastic dynamics model")
         x = images_to_tensor(obs.images, self.device)
         if x.shape[1:] != (self.views, 3, self.image_size, self.image_size):
             raise ValueError(f"dynamics model expects {self.views} view(s) of {self.image_size}x{self.image_size}, "
@@ -110,6 +133,14 @@ class LearnedDynamics:
             actions = actions.to(self.device)
             # one candidate (the winner's frame) runs eagerly: compiling that shape too costs more than it saves
             predict = self._predict if actions.shape[0] > 1 else self.model.predict_final
+            if self.latent_dim:
+                z = self.latent_for(actions, self.latent_dim, latent_samples).to(self.device)
+                if latent_samples > 1:
+                    actions = actions.repeat_interleave(latent_samples, 0)
+                with torch.no_grad():
+                    frames = torch.cat([predict(ctx, actions[i:i + self.chunk], z[i:i + self.chunk])
+                                        for i in range(0, actions.shape[0], self.chunk)])
+                return Rollout(frames=frames)
             with torch.no_grad():
                 frames = torch.cat([predict(ctx, actions[i:i + self.chunk])
                                     for i in range(0, actions.shape[0], self.chunk)])

@@ -115,15 +115,23 @@ class Planner:
         precision = resolve_precision(cfg.precision, self.compute_device)
         t0 = time.perf_counter()
         spent = {"model": 0.0, "cost": 0.0}
+        draws = cfg.latent_samples
+        if draws > 1 and not getattr(self.model, "latent_dim", 0):
+            raise ValueError(f"latent_samples {draws} needs a stochastic dynamics model (one with a latent code); "
+                             f"the {self.model.name} model has none")
         with torch.inference_mode(), autocast(self.compute_device, precision):
-            roll = self.model.bind(current, need_frames=self.cost.needs_frames, need_states=self.cost.needs_states)
+            extra = {"latent_samples": draws} if draws > 1 else {}
+            roll = self.model.bind(current, need_frames=self.cost.needs_frames, need_states=self.cost.needs_states,
+                                   **extra)
             score_of = self.cost.bind(s0 if s0 is not None else current)
 
             def timed(actions):
                 t0 = time.perf_counter()
-                r = roll(actions)
+                r = roll(actions)  # with several draws of z: (M * draws) frames, a candidate's draws adjacent
                 t1 = time.perf_counter()
                 s = score_of(r).float()
+                if draws > 1:
+                    s = s.view(-1, draws).mean(1)
                 return s, t1 - t0, time.perf_counter() - t1
 
             def in_worker(actions):  # inference mode and autocast are per thread: enter them again

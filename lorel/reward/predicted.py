@@ -61,12 +61,15 @@ def predict_finals(snapshot: Snapshot, dynamics: str | os.PathLike, device: str 
         raise PredictedFramesError(f"--predicted-frames {dynamics}: the model takes {cfg.action_dim}-d actions, the "
                                    f"snapshot {snapshot.path} holds actions {tuple(actions.shape)} for {t} frames")
     out = np.empty((n, v, h, w, 3), np.uint8)
+    latent = getattr(model, "latent_dim", 0)
+    g = torch.Generator().manual_seed(0)  # a stochastic model: one prior draw of z per episode, the same every run
     with _progress(n, progress) as bar:
         for i in range(0, n, batch):
             sl = slice(i, min(i + batch, n))
             first = to_float_images(np.asarray(snapshot.frames[sl, :, 0]), device)
             act = torch.from_numpy(np.array(actions[sl], np.float32)).to(device)
-            final = model.predict_final(model.encode(first), act)  # (b, V, 3, H, W) in [0, 1]
+            z = model.sample_prior(act.shape[0], generator=g, device=device) if latent else None
+            final = model.predict_final(model.encode(first), act, z)  # (b, V, 3, H, W) in [0, 1]
             out[sl] = final.clamp(0, 1).mul(255).round().to(torch.uint8).movedim(-3, -1).cpu().numpy()
             bar.update(sl.stop - sl.start)
     return out

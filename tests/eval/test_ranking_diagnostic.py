@@ -115,6 +115,11 @@ def test_pixel_column_and_predicted_frames(tiny_reward, tiny_dynamics_run, tmp_p
                        capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
     assert p.returncode == 2 and str(ckpt) in p.stderr, p.stderr[-2000:]
     assert not (tmp_path / "o2").exists()
+    # draws of z need a model that has one
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "ranking_diagnostic.py"), "--checkpoint", str(ckpt),
+                        "--dynamics", str(tiny_dynamics_run), "--latent-samples", "2", "--out", str(tmp_path / "o3")],
+                       capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+    assert p.returncode == 2 and "deterministic model" in p.stderr, p.stderr[-2000:]
 
 
 def test_a_missing_checkpoint_is_named(tmp_path):
