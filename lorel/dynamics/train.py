@@ -120,7 +120,7 @@ class DynamicsFamily:
         if self.latent:  # what this run logs and selects on beyond the deterministic model's
             self.train_fields = self.train_fields + ["train_kl", "kl_weight"]
             self.val_fields = self.val_fields + ["post_mse", "kl", "loss"]
-            self.panels = [("MSE (val: one prior draw of z; post: the posterior mean)",
+            self.panels = [("MSE (val_mse: one prior draw of z)",
                             ["train_mse", "val_mse", "val_post_mse"]),
                            self.panels[1], ("KL(q || prior), nats per sequence", ["train_kl", "val_kl"])]
             self.select = "loss"
