@@ -96,6 +96,18 @@ def write_elite_csv(ranking_json, path):
                      for r in res["rows"] for i, lab in enumerate(res["labels"])])
 
 
+def load_elite_csv(path, scorers):
+    """A CSV of write_elite_csv, the given scorers' rows: ((scorer, task, start, 'true' | 'pred') -> elite share in
+    points, (task, start) -> the candidates' base rate)."""
+    import csv
+
+    with open(path) as f:
+        table = [r for r in csv.DictReader(f) if r["scorer"] in scorers]
+    return ({(r["scorer"], r["task"], int(r["start"]), kind): 100 * float(r[f"elite_{kind}"])
+             for r in table for kind in ("true", "pred")},
+            {(r["task"], int(r["start"])): float(r["base"]) for r in table})
+
+
 def write_csv(path, table):
     """A list of dicts (all with the first one's keys) as a CSV file with a header line."""
     import csv

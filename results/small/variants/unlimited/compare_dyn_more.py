@@ -51,8 +51,8 @@ import numpy as np
 
 sys.path[:0] = [".", "results/small/variants", "scripts"]
 import ranking_diagnostic as rd  # noqa: E402
-from pairing import (diff, pct, per_task, reduce_or_report, rows, t_line, t_mean_interval, task_lines,  # noqa: E402
-                     write_elite_csv)
+from pairing import (diff, load_elite_csv, pct, per_task, reduce_or_report, rows, t_line, t_mean_interval,  # noqa: E402
+                     task_lines, write_elite_csv)
 
 from lorel.envs import TASKS  # noqa: E402
 
@@ -107,15 +107,8 @@ def ranking() -> None:
         print(f"(no {CSV}: the ranking diagnostic has not been reduced)\n")
         return
 
-    def load(path):
-        with open(path) as f:
-            table = [r for r in csv.DictReader(f) if r["scorer"] in SCORERS]
-        return ({(r["scorer"], r["task"], int(r["start"]), kind): 100 * float(r[f"elite_{kind}"])
-                 for r in table for kind in ("true", "pred")},
-                {(r["task"], int(r["start"])): float(r["base"]) for r in table})
-
-    old, base = load(OLD_DIR / "ranking_per_start.csv")
-    new, base_new = load(CSV)
+    old, base = load_elite_csv(OLD_DIR / "ranking_per_start.csv", SCORERS)
+    new, base_new = load_elite_csv(CSV, SCORERS)
     assert base == base_new, "the two runs did not roll the same candidates"
     starts = sorted(base)
     for lab in SCORERS:  # true frames: the same candidates and the same scorer, so the same elite share
