@@ -133,16 +133,12 @@ class LearnedDynamics:
             actions = actions.to(self.device)
             # one candidate (the winner's frame) runs eagerly: compiling that shape too costs more than it saves
             predict = self._predict if actions.shape[0] > 1 else self.model.predict_final
-            if self.latent_dim:
+            z = None
+            if self.latent_dim:  # a stochastic model: each candidate's draws of z, a candidate's rows adjacent
                 z = self.latent_for(actions, self.latent_dim, latent_samples).to(self.device)
-                if latent_samples > 1:
-                    actions = actions.repeat_interleave(latent_samples, 0)
-                with torch.no_grad():
-                    frames = torch.cat([predict(ctx, actions[i:i + self.chunk], z[i:i + self.chunk])
-                                        for i in range(0, actions.shape[0], self.chunk)])
-                return Rollout(frames=frames)
+                actions = actions.repeat_interleave(latent_samples, 0) if latent_samples > 1 else actions
             with torch.no_grad():
-                frames = torch.cat([predict(ctx, actions[i:i + self.chunk])
+                frames = torch.cat([predict(ctx, actions[i:i + self.chunk], None if z is None else z[i:i + self.chunk])
                                     for i in range(0, actions.shape[0], self.chunk)])
             return Rollout(frames=frames)
 

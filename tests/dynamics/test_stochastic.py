@@ -13,7 +13,7 @@ from lorel.dynamics import StochasticLatentPredictor, load_dynamics
 from lorel.dynamics.model import DynamicsConfig, LatentRecurrentPredictor, model_for
 from lorel.dynamics.report import run_report
 from lorel.dynamics.train import PRESETS, TrainConfig, kl_weight_at, train
-from lorel.plan.models import LearnedDynamics, Observation
+from lorel.plan.models import LearnedDynamics, Observation, images_to_tensor
 
 
 def tiny(latent=4):
@@ -135,14 +135,8 @@ def test_planner_rollouts_draw_z_per_candidate_the_same_way_however_split(tiny_s
     assert torch.equal(z, LearnedDynamics.latent_for(acts.clone(), 4))
     assert not torch.equal(z[0], z[1])
     with torch.no_grad():
-        direct = dyn.model.predict_final(dyn.model.encode(dyn_input(img)), acts, z)
+        direct = dyn.model.predict_final(dyn.model.encode(images_to_tensor(img)), acts, z)
     assert torch.allclose(whole, direct, atol=1e-6)
-
-
-def dyn_input(img):
-    from lorel.plan.models import images_to_tensor
-
-    return images_to_tensor(img)
 
 
 def test_several_draws_a_candidate_average_their_scores(tiny_stochastic, sim_snapshot_path):
