@@ -197,7 +197,7 @@ def _planner_process(conn, settings, cancel) -> None:
             return
         if msg is None:
             return
-        job_id, instruction, current, first, cfg, seed = msg
+        job_id, instruction, current, first, cfg, seed, hand = msg
         try:
             cost = costs.get(instruction)
             if cost is None:
@@ -209,7 +209,7 @@ def _planner_process(conn, settings, cancel) -> None:
             planner = Planner(pm.dynamics, Cancellable(cost, lambda: cancel.value == job_id), cfg,
                               device=pm.dynamics.device)
             # one step of lorel.plan's MPC loop: the robot client executes the actions and asks again
-            res = planner.plan(Observation(current), Observation(first), seed=seed, config=cfg)
+            res = planner.plan(Observation(current, hand=hand), Observation(first), seed=seed, config=cfg)
             res.config["compiled"] = pm.dynamics.compiled
             conn.send(("done", job_id, res))
         except PlanCancelled:
@@ -225,6 +225,7 @@ class PlanJob:
     first: np.ndarray
     config: object  # lorel.plan.CEMConfig
     seed: int
+    hand: np.ndarray | None = None  # the hand's measured position (3,) in metres, if the client sent it
     future: concurrent.futures.Future = field(default_factory=concurrent.futures.Future)
     cancelled: threading.Event = field(default_factory=threading.Event)
 
@@ -398,7 +399,7 @@ class PlanService:
     def _run(self, job: PlanJob):
         self._next_id += 1
         job_id = self._next_id
-        msg = (job_id, job.instruction, job.current, job.first, job.config, job.seed)
+        msg = (job_id, job.instruction, job.current, job.first, job.config, job.seed, job.hand)
         self._ensure_planner()
         try:
             self._conn.send(msg)

@@ -46,7 +46,7 @@ _W: dict = {}
 
 
 def _init(checkpoints: list[str], cameras: tuple[str, ...], scene: str, pixel: bool = False,
-          dynamics: str | None = None, latent_samples: int = 1):
+          dynamics: str | None = None, latent_samples: int = 1, hand_from: str = "observation"):
     import torch
 
     torch.set_num_threads(1)
@@ -59,6 +59,7 @@ def _init(checkpoints: list[str], cameras: tuple[str, ...], scene: str, pixel: b
     _W["rewards"] = [load_reward_for_planning(c) for c in checkpoints]
     _W["pixel"] = pixel
     _W["latent_samples"] = latent_samples
+    _W["hand_from"] = hand_from
     _W["costs"] = {}  # (reward index, task) -> its LorelRewardCost: the instruction encoded once a worker
 
 
@@ -98,7 +99,10 @@ def _one(job: tuple[str, int, int, int]) -> dict:
     out = {"task": task_name, "start": start, "success": success.tolist(), "scores": scores(roll)}
     if _W["learned"] is not None:  # the same actions through the learned model: the frames the planner ranks
         k = _W["latent_samples"]  # a stochastic model: each candidate's mean score over k draws of z, as the planner
-        roll = _W["learned"].bind(obs, need_frames=True, **({"latent_samples": k} if k > 1 else {}))(actions)
+        extra = {"latent_samples": k} if k > 1 else {}
+        if _W["hand_from"] != "observation":
+            extra["hand_from"] = _W["hand_from"]
+        roll = _W["learned"].bind(obs, need_frames=True, **extra)(actions)
         out["pred_scores"] = [np.asarray(s).reshape(-1, k).mean(1).tolist() for s in scores(roll)]
     return out
 
@@ -182,6 +186,9 @@ def main() -> int:
     ap.add_argument("--dynamics", help="dynamics run folder: also rank on the final frames it predicts")
     ap.add_argument("--latent-samples", type=int, default=1, help="a stochastic dynamics model: draws of z a "
                     "candidate, its predicted-frame score their mean (the planner's latent_samples)")
+    ap.add_argument("--hand-from", choices=["observation", "image"], default="observation",
+                    help="a hand_walk dynamics model: start its walk at the simulator's measured hand (observation) "
+                    "or at its estimate from the image (the planner's hand_from)")
     ap.add_argument("--starts", type=int, default=8, help="start states a task")
     ap.add_argument("--candidates", type=int, default=200, help="random action sequences a start state")
     ap.add_argument("--seed", type=int, default=0, help="seed of the candidates' actions")
@@ -226,12 +233,16 @@ def main() -> int:
             ap.error(f"{args.dynamics}: {exc}")
         if args.latent_samples > 1 and not learned.latent_dim:
             ap.error(f"--latent-samples {args.latent_samples}: {args.dynamics} is a deterministic model (no latent)")
+        if args.hand_from != "observation" and not learned.hand_walk:
+            ap.error(f"--hand-from {args.hand_from}: {args.dynamics} has no hand walk")
+    elif args.hand_from != "observation":
+        ap.error("--hand-from is for a hand_walk --dynamics model")
     scorers = labels + (["pixel"] if args.pixel else [])
 
     from lorel.envs import TASKS
 
     jobs = [(t, k, args.candidates, args.seed) for t in TASKS for k in range(args.starts)]
-    init = (args.checkpoint, ("lorel_front",), scene, args.pixel, args.dynamics, args.latent_samples)
+    init = (args.checkpoint, ("lorel_front",), scene, args.pixel, args.dynamics, args.latent_samples, args.hand_from)
     with get_context("spawn").Pool(args.workers, _init, init) as pool:
         rows = list(tqdm(pool.imap(_one, jobs), total=len(jobs), desc="start states"))
 

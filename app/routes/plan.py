@@ -17,13 +17,14 @@ import binascii
 import io
 import json
 import logging
+import math
 import time
 from contextlib import asynccontextmanager
 from typing import Literal
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Request, Response
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from starlette.concurrency import run_in_threadpool
 
 from ..deps import PlannerDep
@@ -56,7 +57,19 @@ class PlanIn(BaseModel):
                               description="current view, one base64 PNG/JPEG per camera (data: URLs accepted)")
     initial_images: list[str] | None = Field(None, min_length=1, max_length=MAX_IMAGES,
                                              description="the episode's first view for s0; default: images")
+    hand: list[float] | None = Field(None, min_length=3, max_length=3,
+                                     description="the hand's measured position (x, y, z in metres, the simulator's "
+                                     "world frame), if the robot knows it: a hand-walk dynamics model (`lorel "
+                                     "dynamics train --preset walk`) starts its walk there rather than at its "
+                                     "estimate from the image; other models ignore it")
     options: PlanOptions = Field(default_factory=PlanOptions)
+
+    @field_validator("hand")
+    @classmethod
+    def _finite(cls, v):
+        if v is not None and not all(math.isfinite(x) for x in v):
+            raise ValueError("must be 3 finite numbers (metres)")
+        return v
 
 
 class PlanOut(BaseModel):
@@ -149,11 +162,12 @@ async def _parse(request: Request) -> tuple[PlanIn, list[bytes], list[bytes] | N
         raw["images"] = ["-"] * len(files["images"])
         if files["initial_images"]:
             raw["initial_images"] = ["-"] * len(files["initial_images"])
-        if form.get("options"):
-            try:
-                raw["options"] = json.loads(form.get("options"))
-            except ValueError as exc:
-                raise HTTPException(422, f"options: not JSON ({exc})") from exc
+        for key in ("options", "hand"):  # JSON-valued form fields
+            if form.get(key):
+                try:
+                    raw[key] = json.loads(form.get(key))
+                except ValueError as exc:
+                    raise HTTPException(422, f"{key}: not JSON ({exc})") from exc
         raw = {k: v for k, v in raw.items() if v is not None}
         body = _validate(raw)
         return body, files["images"], files["initial_images"] or None
@@ -194,6 +208,7 @@ _PLAN_BODY = {
                 "images": {"type": "array", "items": {"type": "string", "format": "binary"}},
                 "initial_images": {"type": "array", "items": {"type": "string", "format": "binary"}},
                 "options": {"type": "string", "description": "PlanOptions as JSON"},
+                "hand": {"type": "string", "description": "the hand's measured position as a JSON list [x, y, z]"},
             }}},
     },
 }
@@ -241,7 +256,8 @@ async def plan(request: Request, caller: PlannerDep) -> PlanOut:
         first = _views(init, "initial_images", views, size) if init else current
         opts = body.options
         cfg = _bounded_config(opts, svc.settings)
-        job = PlanJob(body.instruction.strip(), current, first, cfg, opts.seed)
+        job = PlanJob(body.instruction.strip(), current, first, cfg, opts.seed,
+                      hand=None if body.hand is None else np.asarray(body.hand, np.float32))
         decode_s = time.perf_counter() - t0
     except BaseException:
         svc.release()

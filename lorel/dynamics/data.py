@@ -23,6 +23,7 @@ class EpisodeTensors:
             raise ValueError(f"{snapshot.path}: {self.frames.shape[2]} frames but {self.actions.shape[1]} actions "
                              "per episode (expected one more frame than actions)")
         self.indices = idx
+        self.hand: torch.Tensor | None = None  # hand_walk training: each episode's measured hand start (N, 3)
 
     def __len__(self) -> int:
         return self.frames.shape[0]

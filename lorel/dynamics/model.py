@@ -19,6 +19,10 @@ rather than their pixel mean (docs/protocol.md, "Dynamics model"). Why it is
 here despite the above: a 64x64 frame pins the future down only as far as the
 model can read it, and the deterministic model trained by MSE smears the arm
 and mugs by step 10 of 20 (results/small/variants/unlimited/dyn_more/).
+
+Either may read the hand target's clipped walk beside each action (DynamicsConfig.hand_walk, the simulated
+tabletop's rule, its start estimated from the context frame): the simulator's own bookkeeping of what an
+action does, which a cell given the raw actions has to learn to integrate and clip.
 """
 
 from __future__ import annotations
@@ -33,6 +37,11 @@ from ..core.nets import ConvTranspose2d
 
 
 ACTION_SUM_SCALE = 0.1  # 20 actions in [-1, 1] sum to at most 20: scaled to the embedding's range
+# the simulated tabletop's hand target: each action moves it by (action[:3] x step) metres, clipped to the box
+# (lorel.envs.tabletop HAND_LOW, HAND_HIGH, ACTION_SCALE; kept here so a checkpoint says what it assumed)
+WALK_LOW = (-0.3, 0.4, 0.0)
+WALK_HIGH = (0.3, 0.8, 0.15)
+WALK_STEP = 0.2
 
 
 @dataclass
@@ -48,6 +57,13 @@ class DynamicsConfig:
     # the running sum of the actions so far (x ACTION_SUM_SCALE) read by the recurrent cell beside each action's
     # embedding: the hand's displacement, which the cell otherwise has to integrate itself
     action_sums: bool = False
+    # the hand target's clipped walk read by the cell beside each action: the target's start estimated from
+    # the context frame (a head on the encoding, trained toward the hand's measured start), then moved by
+    # each action's first three values x walk_step and clipped to [walk_low, walk_high] as the simulator does
+    hand_walk: bool = False
+    walk_low: list[float] = field(default_factory=lambda: list(WALK_LOW))
+    walk_high: list[float] = field(default_factory=lambda: list(WALK_HIGH))
+    walk_step: float = WALK_STEP
     # StochasticLatentPredictor only: size of z (0 for the deterministic model) and its posterior's conv widths
     latent_dim: int = 0
     posterior_channels: list[int] = field(default_factory=lambda: [32, 64, 64, 64])
@@ -71,6 +87,7 @@ class Context:
     frame: Tensor  # (B or 1, V*3, H, W) in [0, 1]
     h0: Tensor  # (B or 1, hidden)
     skips: list[Tensor]  # projected feature maps, coarse to fine
+    hand: Tensor | None = None  # hand_walk models: the target's estimated start, (B or 1, 3) in [0, 1] of the box
 
     def expand(self, n: int) -> "Context":
         if self.h0.shape[0] == n:
@@ -78,7 +95,8 @@ class Context:
         if self.h0.shape[0] != 1:
             raise ValueError(f"context of batch {self.h0.shape[0]} cannot serve {n} candidates")
         return Context(self.frame.expand(n, -1, -1, -1), self.h0.expand(n, -1),
-                       [s.expand(n, -1, -1, -1) for s in self.skips])
+                       [s.expand(n, -1, -1, -1) for s in self.skips],
+                       None if self.hand is None else self.hand.expand(n, -1))
 
 
 class LatentRecurrentPredictor(nn.Module):
@@ -104,6 +122,15 @@ class LatentRecurrentPredictor(nn.Module):
         self.act = nn.Sequential(nn.Linear(cfg.action_dim, cfg.action_embed), nn.ELU(),
                                  nn.Linear(cfg.action_embed, cfg.action_embed), nn.ELU())
         self.cell = nn.GRUCell(self.cell_input_size(), cfg.hidden)
+        if cfg.hand_walk:
+            if cfg.action_dim < 3:
+                raise ValueError(f"hand_walk reads the first 3 action values; action_dim is {cfg.action_dim}")
+            low, high = torch.tensor(cfg.walk_low, dtype=torch.float32), torch.tensor(cfg.walk_high)
+            if low.shape != (3,) or high.shape != (3,) or not bool((high > low).all()) or cfg.walk_step <= 0:
+                raise ValueError("hand_walk needs walk_low < walk_high (3 values each) and walk_step > 0")
+            # an action's move as a fraction of the box, per axis (not a parameter: fixed by the simulator)
+            self.register_buffer("walk_scale", cfg.walk_step / (high - low), persistent=False)
+            self.hand_head = nn.Linear(cfg.hidden, 3)
         self.post = nn.Sequential(nn.Linear(cfg.hidden, cfg.hidden), nn.ELU())
         self.dec_fc = nn.Linear(cfg.hidden, dc[0] * self.base * self.base)
         # stride-2 transposed convs: 4 taps per output pixel, cheaper than upsample + 3x3 conv
@@ -130,30 +157,68 @@ class LatentRecurrentPredictor(nn.Module):
             feats.append(y)
         h0 = torch.tanh(self.enc_fc(y.flatten(1)))
         skips = [proj(feats[2 - i]) for i, proj in enumerate(self.skip)]
-        return Context(x, h0, skips)
+        hand = torch.sigmoid(self.hand_head(h0).float()) if self.cfg.hand_walk else None
+        return Context(x, h0, skips, hand)
 
     def cell_input_size(self) -> int:
-        return self.cfg.action_embed + (self.cfg.action_dim if self.cfg.action_sums else 0)
+        return self.cfg.action_embed + (self.cfg.action_dim if self.cfg.action_sums else 0) + \
+            (3 if self.cfg.hand_walk else 0)
 
-    def action_inputs(self, actions: Tensor) -> Tensor:
-        """The actions as the recurrent cell reads them: (B, T, cell_input_size())."""
+    def hand_walk(self, hand: Tensor, actions: Tensor) -> Tensor:
+        """The hand target after each action, (B, T, 3) in [0, 1] of the box, from its start ``hand`` (B or 1, 3):
+        moved by each action's first three values (clipped to [-1, 1], as the simulator clips them) and clipped
+        to the box at every step. Clipping forgets: once an axis has hit a wall the walk no longer depends on
+        the start's error along it."""
+        moves = actions[..., :3].float().clamp(-1.0, 1.0) * self.walk_scale
+        u, out = hand.float().expand(actions.shape[0], -1), []
+        for t in range(actions.shape[1]):
+            u = (u + moves[:, t]).clamp(0.0, 1.0)
+            out.append(u)
+        return torch.stack(out, 1)
+
+    def action_inputs(self, actions: Tensor, hand: Tensor | None = None) -> Tensor:
+        """The actions as the recurrent cell reads them: (B, T, cell_input_size()); ``hand`` (the context's
+        estimate of the target's start) for a hand_walk model."""
         if actions.dim() != 3 or actions.shape[-1] != self.cfg.action_dim:
             raise ValueError(f"actions must be (B, T, {self.cfg.action_dim}), got {tuple(actions.shape)}")
         emb = self.act(actions)
         if self.cfg.action_sums:
             emb = torch.cat([emb, (actions.cumsum(1) * ACTION_SUM_SCALE).to(emb.dtype)], -1)
+        if self.cfg.hand_walk:
+            if hand is None:
+                raise ValueError("a hand_walk model needs the context's hand estimate (Context.hand)")
+            emb = torch.cat([emb, (self.hand_walk(hand, actions) * 2 - 1).to(emb.dtype)], -1)
         return emb
 
-    def cell_inputs(self, actions: Tensor, z: Tensor | None = None) -> Tensor:
+    def cell_inputs(self, actions: Tensor, z: Tensor | None = None, hand: Tensor | None = None) -> Tensor:
         """What the recurrent cell reads at each step: (B, T, input size)."""
         if z is not None:
             raise ValueError("the deterministic dynamics model takes no latent code z")
-        return self.action_inputs(actions)
+        return self.action_inputs(actions, hand)
 
-    def transition(self, h0: Tensor, actions: Tensor, z: Tensor | None = None) -> Tensor:
+    def to_box(self, positions: Tensor) -> Tensor:
+        """World positions (..., 3) in metres -> [0, 1] of the walk's box, clipped to it."""
+        low, high = (torch.tensor(v, dtype=torch.float32) for v in (self.cfg.walk_low, self.cfg.walk_high))
+        return ((positions.float().cpu() - low) / (high - low)).clamp(0.0, 1.0)
+
+    def from_box(self, u: Tensor) -> Tensor:
+        """[0, 1] of the walk's box (..., 3) -> world positions in metres."""
+        low, high = (torch.tensor(v, dtype=torch.float32) for v in (self.cfg.walk_low, self.cfg.walk_high))
+        return u.float().cpu() * (high - low) + low
+
+    def hand_error(self, ctx: Context, hand_target: Tensor) -> Tensor:
+        """Squared error of the context's hand estimate against the measured start (B, 3), in [0, 1] of the
+        box (clipped to it), mean over the axes: (B,)."""
+        if ctx.hand is None:
+            raise ValueError("hand_target is for a hand_walk model")
+        if hand_target.shape != ctx.hand.shape:
+            raise ValueError(f"hand_target must be {tuple(ctx.hand.shape)}, got {tuple(hand_target.shape)}")
+        return (ctx.hand - hand_target.to(ctx.hand).clamp(0.0, 1.0)).pow(2).mean(-1)
+
+    def transition(self, ctx: Context, actions: Tensor, z: Tensor | None = None) -> Tensor:
         """Recurrent states after each action: (B, T, hidden)."""
-        emb = self.cell_inputs(actions, z)
-        h, out = h0, []
+        emb = self.cell_inputs(actions, z, ctx.hand)
+        h, out = ctx.h0, []
         for t in range(actions.shape[1]):
             h = self.cell(emb[:, t], h)
             out.append(h)
@@ -188,10 +253,15 @@ class LatentRecurrentPredictor(nn.Module):
         """Predicted frames after the given steps (1-based; default all): (B, K, V, 3, H, W)."""
         return self.forward_with(self.decode, frame, actions, steps, **latent)
 
-    def forward_with(self, decode, frame: Tensor, actions: Tensor, steps=None, z: Tensor | None = None):
-        """``forward`` with ``decode`` as the decoder (DecoderCompiled passes its compiled one)."""
+    def forward_with(self, decode, frame: Tensor, actions: Tensor, steps=None, z: Tensor | None = None,
+                     hand_target: Tensor | None = None):
+        """``forward`` with ``decode`` as the decoder (DecoderCompiled passes its compiled one). With
+        ``hand_target`` (a hand_walk model's training: the measured start, (B, 3) in [0, 1] of the box) the result
+        is (frames, the hand estimate's squared error (B,)); the walk itself always starts from the estimate,
+        as it does in planning."""
         ctx = self.encode(frame)
-        return self._decode_steps(decode, ctx, self.transition(ctx.h0, actions, z), steps)
+        frames = self._decode_steps(decode, ctx, self.transition(ctx, actions, z), steps)
+        return frames if hand_target is None else (frames, self.hand_error(ctx, hand_target))
 
     @staticmethod
     def _decode_steps(decode, ctx: Context, hs: Tensor, steps) -> Tensor:
@@ -211,7 +281,7 @@ class LatentRecurrentPredictor(nn.Module):
         n, cb = actions.shape[0], ctx.h0.shape[0]
         if cb not in (1, n):
             raise ValueError(f"context of batch {cb} cannot serve {n} candidates")
-        emb = self.cell_inputs(actions, z)
+        emb = self.cell_inputs(actions, z, ctx.hand)
         h = ctx.h0.expand(n, -1)
         for t in range(actions.shape[1]):
             h = self.cell(emb[:, t], h)
@@ -276,8 +346,8 @@ class StochasticLatentPredictor(LatentRecurrentPredictor):
     def cell_input_size(self) -> int:
         return super().cell_input_size() + self.cfg.latent_dim
 
-    def cell_inputs(self, actions: Tensor, z: Tensor | None = None) -> Tensor:
-        emb = self.action_inputs(actions)
+    def cell_inputs(self, actions: Tensor, z: Tensor | None = None, hand: Tensor | None = None) -> Tensor:
+        emb = self.action_inputs(actions, hand)
         b, t = actions.shape[:2]
         if z is None:
             z = self.sample_prior(b, device=actions.device)
@@ -301,12 +371,13 @@ class StochasticLatentPredictor(LatentRecurrentPredictor):
         return mu, logvar.clamp(-10.0, 4.0)
 
     def forward_with(self, decode, frame: Tensor, actions: Tensor, steps=None, z: Tensor | None = None,
-                     final: Tensor | None = None, eps: Tensor | None = None):
+                     final: Tensor | None = None, eps: Tensor | None = None, hand_target: Tensor | None = None):
         """As the base class; with ``final`` (the true last frame, (B, V, 3, H, W)) z is drawn from the
         posterior as mu + sigma * eps (``eps`` (B, latent_dim), default zeros: the posterior mean) and the
-        result is (frames, KL per sequence (B,)). Without it z is ``z`` or a draw from the prior."""
+        result is (frames, KL per sequence (B,)), with ``hand_target`` (frames, KL, hand error). Without it z is
+        ``z`` or a draw from the prior."""
         if final is None:
-            return super().forward_with(decode, frame, actions, steps, z)
+            return super().forward_with(decode, frame, actions, steps, z, hand_target)
         if z is not None:
             raise ValueError("give either z or final, not both")
         mu, logvar = self.posterior(frame, final)
@@ -314,7 +385,8 @@ class StochasticLatentPredictor(LatentRecurrentPredictor):
         z = mu + std * (eps.to(mu) if eps is not None else torch.zeros_like(mu))
         kl = 0.5 * (mu.pow(2) + std.pow(2) - logvar - 1).sum(-1)
         ctx = self.encode(frame)
-        return self._decode_steps(decode, ctx, self.transition(ctx.h0, actions, z), steps), kl
+        out = self._decode_steps(decode, ctx, self.transition(ctx, actions, z), steps), kl
+        return out if hand_target is None else out + (self.hand_error(ctx, hand_target),)
 
 
 MODEL_CLASSES = {"LatentRecurrentPredictor": LatentRecurrentPredictor,

@@ -72,6 +72,20 @@ def save_strip(model, data: EpisodeTensors, out_png: Path, episodes: int = 4, st
         Image.open(tmp).convert("RGB").quantize(256).save(tmp, optimize=True)  # a third of the size, same look
 
 
+def hand_start_errors(model, data: EpisodeTensors, snap: Snapshot, device="cpu") -> dict:
+    """A hand_walk model's estimate of the hand's start from each context frame against the measured one
+    (forward kinematics of the episode's first state): RMS error per axis in cm."""
+    from ..envs.tabletop import hand_positions
+
+    true = torch.from_numpy(hand_positions(snap.states[data.indices, 0], snap.mug_slides)).float()
+    with torch.no_grad():
+        est = torch.cat([model.encode(data.batch(rows, device)[0]).hand.cpu()
+                         for rows in torch.arange(len(data)).split(32)])
+    err = (model.from_box(est) - true) * 100
+    return {"episodes": len(data), "start_rms_cm": [round(float(x), 3) for x in err.pow(2).mean(0).sqrt()],
+            "start_error": "the estimate from the context frame against forward kinematics of the first state"}
+
+
 def run_report(checkpoint: str, out: str, snapshot: str | None = None, max_episodes: int = 200,
                strip_episodes: int = 4, device: str = "cpu") -> dict:
     loaded = load_dynamics(checkpoint, device)
@@ -106,6 +120,10 @@ def run_report(checkpoint: str, out: str, snapshot: str | None = None, max_episo
                             "kl_mean": post["kl"]}
         report["summary"] += (f"; z from the posterior mean (which saw the last frame): "
                               f"{report['latent']['posterior_mean_psnr_mean']:.2f} dB, KL {post['kl']:.2f} nats")
+    if loaded.model.cfg.hand_walk and isinstance(snap.mug_slides, str):
+        report["hand_walk"] = hand_start_errors(loaded.model, data, snap, device)
+        report["summary"] += ("; hand start estimated within " +
+                              "/".join(f"{x:.1f}" for x in report["hand_walk"]["start_rms_cm"]) + " cm (x/y/z RMS)")
     lines = ["| horizon | PSNR model | PSNR copy | SSIM model | SSIM copy |", "|---|---|---|---|---|"]
     lines += [f"| {r['horizon']} | {r['psnr']:.2f} | {r['copy_psnr']:.2f} | {r['ssim']:.4f} | {r['copy_ssim']:.4f} |"
               for r in rows]

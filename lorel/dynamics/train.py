@@ -37,13 +37,15 @@ PRESETS = {
     "stochastic": {"latent_dim": 8},
     # small with the running sum of the actions beside each action (DynamicsConfig.action_sums)
     "sums": {"action_sums": True},
+    # small with the hand target's clipped walk beside each action (DynamicsConfig.hand_walk; simulated tabletop)
+    "walk": {"hand_walk": True},
 }
 
 
 @dataclass
 class TrainConfig(RunConfig):
     steps: int = 3000
-    preset: str = "small"  # small, tiny, stochastic (small with a latent code) or sums (small, action sums)
+    preset: str = "small"  # small, tiny, stochastic (a latent code), sums (action sums), walk (the hand's walk)
     model: dict = field(default_factory=dict)  # JSON overrides of the preset's DynamicsConfig
     batch_size: int = 32  # global, split across processes
     lr: float = 1e-3
@@ -57,6 +59,7 @@ class TrainConfig(RunConfig):
     ckpt_every: int = 200
     kl_weight: float = 1e-4  # stochastic models: weight of KL (nats per sequence) against the per-pixel MSE
     kl_warmup: float = 0.25  # ... ramped linearly from 0 over this fraction of the steps
+    hand_weight: float = 1.0  # hand_walk models: weight of the start estimate's squared error (box units)
 
     def model_config(self, views: int, image_size: int, action_dim: int) -> DynamicsConfig:
         if self.preset not in PRESETS:
@@ -117,6 +120,18 @@ class DynamicsFamily:
         except ValueError as exc:
             raise TrainingError(f"dynamics model settings: {exc}") from exc
         self.latent = getattr(self.model, "latent_dim", 0)
+        self.walk = self.model.cfg.hand_walk
+        if self.walk:
+            if cfg.hand_weight < 0:
+                raise TrainingError("hand_weight must be >= 0")
+            starts = self.hand_starts(snap)
+            for part in [self.data, *self.held.values()]:
+                if part is not None:
+                    part.hand = starts[torch.as_tensor(part.indices)]
+            self.train_fields = self.train_fields + ["train_hand_pct"]
+            self.val_fields = self.val_fields + ["hand_pct"]
+            self.panels = self.panels + [("hand start estimate, RMS error (% of the box's side)",
+                                          ["train_hand_pct", "val_hand_pct"])]
         if self.latent:  # what this run logs and selects on beyond the deterministic model's
             self.train_fields = self.train_fields + ["train_kl", "kl_weight"]
             self.val_fields = self.val_fields + ["post_mse", "kl", "loss"]
@@ -126,6 +141,21 @@ class DynamicsFamily:
             self.select = "loss"
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.last_horizons: dict = {}
+
+    def hand_starts(self, snap) -> torch.Tensor:
+        """Each episode's measured hand start in [0, 1] of the walk's box, (N, 3): forward kinematics of its
+        first state (a hand_walk model's target for the context's estimate)."""
+        from ..envs.tabletop import STATE_DIM, hand_positions
+
+        if not isinstance(snap.mug_slides, str) or snap.states.shape[2] != STATE_DIM:
+            raise TrainingError(f"{snap.path}: hand_walk needs a snapshot of the simulated tabletop (its states "
+                                "give the hand's start by forward kinematics); this one is not")
+        return self.model.to_box(torch.from_numpy(hand_positions(snap.states[:, 0], snap.mug_slides)))
+
+    @staticmethod
+    def hand_pct(err: torch.Tensor) -> float:
+        """RMS error of a hand estimate in percent of the box's side, from its squared errors in box units (B,)."""
+        return float(err.float().mean().sqrt() * 100)
 
     @staticmethod
     def compile_model(net):
@@ -144,26 +174,33 @@ class DynamicsFamily:
         fr = self.data.frames_at(rows, torch.cat([torch.zeros(1, dtype=decode.dtype), decode]), self.device, cuda)
         actions = self.data.actions[rows]
         actions = (actions.pin_memory() if cuda else actions).to(self.device, non_blocking=True)
+        out = (fr[:, 0], actions, fr[:, 1:], decode.to(self.device))
         if self.latent:  # the posterior's noise, from the same stream (a deterministic model draws none)
-            eps = torch.randn(self.local_batch, self.latent, generator=g).to(self.device)
-            return fr[:, 0], actions, fr[:, 1:], decode.to(self.device), eps
-        return fr[:, 0], actions, fr[:, 1:], decode.to(self.device)
+            out += (torch.randn(self.local_batch, self.latent, generator=g).to(self.device),)
+        if self.walk:  # the measured hand starts (no random numbers drawn)
+            out += (self.data.hand[rows].to(self.device),)
+        return out
 
     def train_step(self, net, step: int, rng: StepRNG, fetched=None) -> dict:
         cfg = self.cfg
-        first, actions, targets, decode, *eps = fetched if fetched is not None else self.fetch(step, rng)
+        first, actions, targets, decode, *rest = fetched if fetched is not None else self.fetch(step, rng)
+        eps = rest.pop(0) if self.latent else None
+        extra = {"hand_target": rest.pop(0)} if self.walk else {}
         ctx, tgt = to_float_images(first), to_float_images(targets)
         lr = lr_at(cfg, step)
         for grp in self.opt.param_groups:
             grp["lr"] = lr
         with self.amp():
             if self.latent:
-                pred, kl = net(ctx, actions, decode, final=tgt[:, -1], eps=eps[0])
+                pred, kl, *hand = net(ctx, actions, decode, final=tgt[:, -1], eps=eps, **extra)
                 mse, kl = F.mse_loss(pred.float(), tgt), kl.float().mean()
                 w = kl_weight_at(cfg, step)
                 loss = mse + w * kl
             else:
-                loss = mse = F.mse_loss(net(ctx, actions, decode).float(), tgt)
+                pred, *hand = net(ctx, actions, decode, **extra) if self.walk else (net(ctx, actions, decode),)
+                loss = mse = F.mse_loss(pred.float(), tgt)
+            if self.walk:
+                loss = loss + cfg.hand_weight * hand[0].float().mean()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
@@ -171,6 +208,8 @@ class DynamicsFamily:
         out = {"train_mse": mse.item(), "lr": lr}
         if self.latent:
             out.update(train_kl=kl.item(), kl_weight=w)
+        if self.walk:
+            out["train_hand_pct"] = self.hand_pct(hand[0].detach())
         return out
 
     def validate(self, split: str) -> dict:
@@ -184,6 +223,12 @@ class DynamicsFamily:
                               "copy_psnr": [round(x, 3) for x in m["copy_psnr"]]}
         out = {"mse": float(np.mean(m["mse"])), "psnr": float(np.mean(m["psnr"])),
                "copy_psnr": float(np.mean(m["copy_psnr"]))}
+        if self.walk:
+            with torch.no_grad():
+                errs = [self.model.hand_error(self.model.encode(data.batch(rows, self.device)[0]),
+                                              data.hand[rows].to(self.device))
+                        for rows in torch.arange(len(data)).split(32)]
+            out["hand_pct"] = self.hand_pct(torch.cat(errs))
         if self.latent:
             p = evaluate_horizons(self.model, data, batch_size=32, device=self.device, with_ssim=False,
                                   posterior=True)

@@ -89,6 +89,25 @@ def random_layout(rng: np.random.Generator) -> SceneLayout:
     )
 
 
+def hand_positions(states, mug_slides: str = DEFAULT_MUG_SLIDES) -> np.ndarray:
+    """The hand's world position, (N, 3), for 15-value states (N, 15) (the paper's qpos layout): forward
+    kinematics of the arm's joints, so episodes that logged only the state still say where the hand was.
+    The hand trails the action's target (lorel.envs.tabletop step): about 2 cm an axis at rest at a reset."""
+    states = np.asarray(states, np.float64)
+    if states.ndim != 2 or states.shape[1] != STATE_DIM:
+        raise ValueError(f"states must be (N, {STATE_DIM}), got {states.shape}")
+    model = load_model(mug_slides=mug_slides)
+    data = mujoco.MjData(model)
+    qadr = np.array([model.jnt_qposadr[model.joint(j).id] for _, j in STATE_JOINTS])
+    hand_id = model.body("hand").id
+    out = np.empty((len(states), 3))
+    for i, s in enumerate(states):
+        data.qpos[qadr] = s
+        mujoco.mj_kinematics(model, data)
+        out[i] = data.xpos[hand_id]
+    return out
+
+
 class RendererError(RuntimeError):
     """MuJoCo could not open an OpenGL context for offscreen rendering."""
 

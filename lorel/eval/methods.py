@@ -40,7 +40,7 @@ def render_goal(env, task, layout) -> np.ndarray:
 def _observe(env):
     from ..plan.models import Observation
 
-    return Observation(images=env.render_images(), sim_state=env.get_state(), qpos=env.qpos_state)
+    return Observation(images=env.render_images(), sim_state=env.get_state(), qpos=env.qpos_state, hand=env.hand)
 
 
 class PlannerMethod(Method):

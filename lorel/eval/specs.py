@@ -85,6 +85,19 @@ _FILES = {"dynamics", "reward", "lpips_weights", "checkpoint"}
 _NOT_IDENTITY = {"device", "name"}
 
 
+def _hand_walk(dynamics: str | None) -> bool:
+    """Whether a dynamics checkpoint reads the hand's walk (DynamicsConfig.hand_walk); False if it cannot be read
+    (loading it later says why)."""
+    from ..core.checkpoint import CheckpointError, find_checkpoint, read_config
+
+    if not dynamics:
+        return False
+    try:
+        return bool(read_config(find_checkpoint(dynamics, "best"))["model"].get("hand_walk"))
+    except (CheckpointError, KeyError, TypeError, OSError):
+        return False
+
+
 def _cem_identity(spec: PlannerSpec, cem: CEMConfig) -> dict:
     """The planner settings as the fingerprint sees them: the precision as it resolves on the spec's device
     ("auto" is bf16 on one machine and fp32 on another), so bf16 and fp32 trials never pass for each other.
@@ -95,6 +108,9 @@ def _cem_identity(spec: PlannerSpec, cem: CEMConfig) -> dict:
     d = asdict(cem)
     if d["latent_samples"] == 1:  # one draw (the only choice before the field existed): fingerprints as before
         d.pop("latent_samples")
+    hand_from = d.pop("hand_from")
+    if spec.model == "learned" and _hand_walk(spec.dynamics):  # the only models it changes; others as before
+        d["hand_from"] = hand_from
     precision = resolve_precision(d.pop("precision"), spec.device)
     networks = spec.model == "learned" or spec.cost in ("lorel", "lpips")
     if networks and precision != "fp32":

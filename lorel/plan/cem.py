@@ -17,6 +17,9 @@ from torch import Tensor
 from ..core.precision import PRECISIONS
 
 
+HAND_FROM = ("observation", "image")  # where a hand_walk dynamics model's walk starts (CEMConfig.hand_from)
+
+
 @dataclass(frozen=True)
 class CEMConfig:
     samples: int = 200  # M
@@ -38,6 +41,9 @@ class CEMConfig:
     # a stochastic dynamics model (latent code z): prior draws of z per candidate, their scores averaged, so CEM
     # ranks the expected cost over the futures the model cannot tell apart (1: one draw)
     latent_samples: int = 1
+    # a hand_walk dynamics model: start the hand's walk at the observation's measured hand position when it has
+    # one ("observation"), or always at the model's estimate from the image ("image")
+    hand_from: str = "observation"
 
     @property
     def elites(self) -> int:
@@ -59,6 +65,8 @@ class CEMConfig:
             problems.append("low must be below high")
         if not 1 <= self.latent_samples <= 64:
             problems.append(f"latent_samples must be in 1..64, got {self.latent_samples}")
+        if self.hand_from not in HAND_FROM:
+            problems.append(f"hand_from must be one of {', '.join(HAND_FROM)}, got {self.hand_from!r}")
         if self.precision not in PRECISIONS:
             problems.append(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if problems:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Protocol
 
 import numpy as np
@@ -18,16 +18,20 @@ import torch
 from torch import Tensor
 
 from ..core.images import to_float_images
+from .cem import HAND_FROM
 
 
 @dataclass
 class Observation:
     """The current view: images (V, H, W, 3) uint8; for the simulator model and the oracle cost also
-    the full simulator state (LorelTabletopEnv.get_state()) and the qpos vector."""
+    the full simulator state (LorelTabletopEnv.get_state()) and the qpos vector; ``hand``, the hand's measured
+    world position (3,) in metres, where known (the simulator's, or a robot's end effector): a hand_walk dynamics
+    model starts its walk there rather than at its estimate from the image."""
 
     images: np.ndarray
     sim_state: np.ndarray | None = None
     qpos: np.ndarray | None = None
+    hand: np.ndarray | None = None
 
 
 @dataclass
@@ -82,6 +86,7 @@ class LearnedDynamics:
         self._predict = torch.compile(self.model.predict_final, options={"freezing": True}) if compile \
             else self.model.predict_final
         self.latent_dim = getattr(self.model, "latent_dim", 0)
+        self.hand_walk = bool(getattr(self.model.cfg, "hand_walk", False))
 
     @staticmethod
     def latent_for(actions: Tensor, dim: int, draws: int = 1) -> Tensor:
@@ -114,9 +119,11 @@ class LearnedDynamics:
         return cls(loaded, device, content_hash=checkpoint_hash(getattr(loaded, "path", path)), compile=compile)
 
     def bind(self, obs: Observation, need_frames: bool = True, need_states: bool = False,
-             latent_samples: int = 1) -> RolloutFn:
+             latent_samples: int = 1, hand_from: str = "observation") -> RolloutFn:
         """``latent_samples`` > 1 (a stochastic model only): that many frames per candidate, one per draw of z,
-        a candidate's adjacent (M * latent_samples frames)."""
+        a candidate's adjacent (M * latent_samples frames). A hand_walk model starts its walk at ``obs.hand``
+        when it is given and ``hand_from`` is "observation", else ("image", or no hand) at its estimate from
+        the image (CEMConfig.hand_from)."""
         if need_states:
             raise ValueError("the learned dynamics model predicts images only; this cost needs simulator states "
                              "(use the simulator model)")
@@ -126,8 +133,15 @@ class LearnedDynamics:
         if x.shape[1:] != (self.views, 3, self.image_size, self.image_size):
             raise ValueError(f"dynamics model expects {self.views} view(s) of {self.image_size}x{self.image_size}, "
                              f"got {x.shape[1]} of {x.shape[3]}x{x.shape[4]}")
+        if hand_from not in HAND_FROM:
+            raise ValueError(f"hand_from must be one of {', '.join(HAND_FROM)}, got {hand_from!r}")
         with torch.no_grad():
             ctx = self.model.encode(x)
+        if self.hand_walk and hand_from == "observation" and obs.hand is not None:
+            hand = torch.as_tensor(np.asarray(obs.hand, np.float32))
+            if hand.shape != (3,) or not bool(torch.isfinite(hand).all()):
+                raise ValueError(f"the observation's hand must be 3 finite numbers (metres), got {obs.hand!r}")
+            ctx = replace(ctx, hand=self.model.to_box(hand[None]).to(self.device))
 
         def rollout(actions: Tensor) -> Rollout:
             actions = actions.to(self.device)

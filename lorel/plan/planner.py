@@ -121,6 +121,11 @@ class Planner:
                              f"the {self.model.name} model has none")
         with torch.inference_mode(), autocast(self.compute_device, precision):
             extra = {"latent_samples": draws} if draws > 1 else {}
+            if cfg.hand_from != "observation":
+                if not getattr(self.model, "hand_walk", False):
+                    raise ValueError(f"hand_from {cfg.hand_from!r} is for a hand_walk dynamics model; the "
+                                     f"{self.model.name} model has no hand walk")
+                extra["hand_from"] = cfg.hand_from
             roll = self.model.bind(current, need_frames=self.cost.needs_frames, need_states=self.cost.needs_states,
                                    **extra)
             score_of = self.cost.bind(s0 if s0 is not None else current)
@@ -236,12 +241,12 @@ def run_task_episode(env, task, planner: Planner, seed: int, stop_on_success: bo
     obs, info = env.reset(seed=seed, options={"layout": task.start(rng)})
     q0 = info["state"].copy()
     mpc = MPC(planner)
-    mpc.start(Observation(obs["image"], env.get_state(), q0), seed=seed)
+    mpc.start(Observation(obs["image"], env.get_state(), q0, env.hand), seed=seed)
     frames = [obs["image"]]
     success_step = None
     step = 0
     while step < cfg.episode_steps:
-        a = mpc.act(step, lambda: Observation(obs["image"], env.get_state(), info["state"].copy()))
+        a = mpc.act(step, lambda: Observation(obs["image"], env.get_state(), info["state"].copy(), info["hand"]))
         obs, _, _, _, info = env.step(a)
         frames.append(obs["image"])
         step += 1

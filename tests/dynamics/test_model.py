@@ -45,9 +45,9 @@ def test_actions_change_the_prediction():
     m = tiny()
     x = torch.rand(1, 1, 3, 64, 64)
     with torch.no_grad():
-        h0 = m.encode(x).h0
-        h1 = m.transition(h0, torch.ones(1, 20, 5))
-        h2 = m.transition(h0, -torch.ones(1, 20, 5))
+        ctx = m.encode(x)
+        h1 = m.transition(ctx, torch.ones(1, 20, 5))
+        h2 = m.transition(ctx, -torch.ones(1, 20, 5))
         p1 = m(x, torch.ones(1, 20, 5))
         p2 = m(x, -torch.ones(1, 20, 5))
     assert (h1 - h2).abs().max() > 1e-2

@@ -30,8 +30,8 @@ def test_z_changes_the_future_and_the_final_frame_path_matches_the_full_rollout(
         full = m(x, a, z=z)
         last = m.predict_final(m.encode(x), a, z)
         other = m(x, a, [20], z=z + 3)
-        h0 = m.encode(x).h0
-        moved = (m.transition(h0, a, z + 3) - m.transition(h0, a, z)).abs().max()
+        ctx = m.encode(x)
+        moved = (m.transition(ctx, a, z + 3) - m.transition(ctx, a, z)).abs().max()
     assert full.shape == (3, 20, 1, 3, 64, 64)
     assert torch.allclose(last, full[:, -1], atol=1e-5)
     # the untrained output is mostly the copied context frame, so z shows in the recurrent state first

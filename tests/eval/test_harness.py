@@ -231,7 +231,7 @@ def test_bf16_and_fp32_planner_trials_have_different_fingerprints_and_fp32_keeps
     from lorel.plan.factory import checkpoint_hash
 
     cem = asdict(PRESETS["sim"])
-    del cem["precision"], cem["latent_samples"]  # neither field existed then
+    del cem["precision"], cem["latent_samples"], cem["hand_from"]  # none of these fields existed then
     ident = {"model": "simulator", "cost": "lorel", "dynamics": None, "reward": checkpoint_hash(ck),
              "lpips_weights": None, "cem": cem, "kind": "planner"}
     assert fp32 == hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]

@@ -94,6 +94,8 @@ def test_robot_preset_and_jpeg(client, start_view, png_b64):
     ({"options": {"samples": 1}}, "samples"),
     ({"options": {"temperature": 2}}, "temperature"),
     ({"initial_images": ["small"]}, "initial_images[0]"),
+    ({"hand": [0.0, 0.5]}, "hand"),
+    ({"hand": [0.0, "x", 0.1]}, "hand"),
 ])
 def test_bad_requests_get_422_with_a_message(client, start_view, png_b64, change, message):
     img = start_view[0][0]
@@ -105,6 +107,46 @@ def test_bad_requests_get_422_with_a_message(client, start_view, png_b64, change
     r = client.post("/api/plan", json=body)
     assert r.status_code == 422, r.text
     assert message in r.json()["detail"]
+
+
+def test_a_hand_walk_model_starts_its_walk_at_the_hand_the_robot_sends(plan_reward_run, sim_snapshot_path,
+                                                                        start_view, png_b64, tmp_path):
+    """A robot that knows its hand's position sends it (JSON or a multipart field); a hand-walk model plans from
+    there; a model without the walk ignores it (the module's client, below)."""
+    from lorel.dynamics.train import TrainConfig, train
+
+    walk = tmp_path / "walk"
+    train(TrainConfig(snapshot=str(sim_snapshot_path), out=str(walk), preset="tiny", model={"hand_walk": True},
+                      steps=40, lr=3e-3, batch_size=4, decode_steps=2, val_fraction=0.1, val_episodes=4,
+                      eval_every=40, log_every=10, ckpt_every=40, warmup=2, device="cpu", threads=1, progress=False))
+    # 40 steps: enough for the start to show in the predicted frame's pixels (at 12 it moved them by 1e-5)
+    app = _app(tmp_path / "svc", dynamics_checkpoint=str(walk), reward_checkpoint=plan_reward_run,
+               plan_precision="fp32")
+    img = start_view[0][0]
+    body = {"instruction": "open drawer", "images": [png_b64(img)], "options": {**SMALL, "seed": 1}}
+    with TestClient(app, headers=_token(app)) as c:
+        plans = [c.post("/api/plan", json={**body, **extra}) for extra in
+                 ({}, {"hand": [0.0, 0.45, 0.1]}, {"hand": [0.25, 0.75, 0.02]})]
+        assert all(r.status_code == 200 for r in plans), [r.text for r in plans]
+        finals = [r.json()["predicted_final_images"][0] for r in plans]
+        assert len(set(finals)) == 3  # the estimate's start and two measured ones: three predicted frames
+        buf = io.BytesIO()
+        Image.fromarray(img).save(buf, format="PNG")
+        form = c.post("/api/plan", files=[("images", ("front.png", buf.getvalue(), "image/png"))],
+                      data={"instruction": "open drawer", "options": json.dumps({**SMALL, "seed": 1}),
+                            "hand": json.dumps([0.0, 0.45, 0.1])})
+        assert form.status_code == 200 and form.json()["predicted_final_images"][0] == finals[1]
+
+
+def test_a_model_without_the_walk_ignores_the_hand(client, start_view, png_b64):
+    body = {"instruction": "open drawer", "images": [png_b64(start_view[0][0])], "options": {**SMALL, "seed": 2}}
+    plain, handed = client.post("/api/plan", json=body), client.post("/api/plan", json={**body, "hand": [0, 0.5, 0]})
+    assert plain.status_code == handed.status_code == 200
+    assert plain.json()["actions"] == handed.json()["actions"]
+    # Python's JSON (and so starlette's) reads NaN and Infinity; a hand of them is refused by name
+    bad = client.post("/api/plan", content=json.dumps({**body, "hand": [0.0, float("nan"), 0.1]}),
+                      headers={"content-type": "application/json"})
+    assert bad.status_code == 422 and "3 finite numbers" in bad.json()["detail"]
 
 
 def test_non_json_body_is_422(client):
