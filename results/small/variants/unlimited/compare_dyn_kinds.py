@@ -1,4 +1,4 @@
-"""The "unlimited" scene: two changes to the kind of dynamics model, each against the deterministic model of
+"""The "unlimited" scene: three changes to the kind of dynamics model, each against the deterministic model of
 compare_dyn_more.txt (dyndata12k) trained on the same 12,000 episodes with every other setting of its command
 kept, and the same four 6,000-episode rewards (R0-R3) ranking and planning through them.
 
@@ -18,6 +18,16 @@ futures it cannot tell apart, and its strip smears the arm and mugs by step 10 o
 - action sums (dynsums12k): the deterministic network whose recurrent cell reads the running sum of the actions
   beside each action's embedding (the hand's displacement until a bound or a contact stops it), the same
   command with `--preset sums`.
+- hand walk (dynwalk12k, 2026-12-25 later): the deterministic network whose cell reads the hand target's clipped
+  walk beside each action (what the simulator does with an action: the target moves by 0.2 m x the action's
+  first three entries, clipped to the workspace box), its start estimated from the context frame by a head
+  trained toward the hand's measured start; the same command with `--preset walk`. Planned twice: from the
+  image's estimate of the start (`--cem '{"hand_from": "image"}'`, what the code did when it was planned;
+  trials_r6k4_dynwalk12k_image.jsonl), and from the simulator's measured hand, which the planner now takes from
+  the observation (trials_r6k4_dynwalk12k.jsonl); the ranking diagnostic likewise (`--hand-from image`, then the
+  default). Why both: the collection reset starts the hand at two places only, and the estimate does not
+  carry to the evaluation's task starts (walk_start_error.py prints it: walk_start_error.txt); how each model
+  predicts from those starts against from collection resets: eval_start_psnr.py, eval_start_psnr.txt.
 
 dyn_kinds/ holds each one's summary.json, metrics.csv and learning curve, and `lorel dynamics report --checkpoint
 DYN --snapshot FRESH --episodes 600` on the 600 fresh episodes of compare_dyn_more.txt (fresh_*.json; for the
@@ -27,12 +37,12 @@ Measured the ways compare_dyn_more.txt measured dyndata12k, paired with it on th
 - the ranking diagnostic on the same 144 start states and 200 candidates each (`scripts/ranking_diagnostic.py
   --checkpoint R0 ... --checkpoint R3 --pixel --dynamics DYN --starts 24 --candidates 200 --workers 2
   --mug-slides unlimited`), reduced with `--from OUT/ranking.json --model NAME` to
-  dyn_kinds/ranking_per_start_NAME.csv (a run through the stochastic model with `--latent-samples 4`, the mean
-  score of four draws, was stopped unfinished);
-- planning through the model the diagnostic ranked higher (action sums), on the same 600 start states (`lorel evaluate
+  dyn_kinds/ranking_per_start_NAME.csv (through the stochastic model also with `--latent-samples 4`, the mean
+  score of four draws: dynstoch12k_k4);
+- planning through the action-sums and hand-walk models, on the same 600 start states (`lorel evaluate
   --experiment main --methods random lorel pixel lorel_ensemble --reward R0 R1 R2 R3 --dynamics DYN --trials 25
   --seeds 4 --workers 2 --mug-slides unlimited --cem '{"precision": "fp32"}'`, Random's rows reused):
-  trials_r6k4_dynsums12k.jsonl (LOReL, Pixel and ensemble rows), main_r6k4_dynsums12k.md and its plot.
+  trials_r6k4_NAME.jsonl (LOReL, Pixel and ensemble rows), main_r6k4_NAME.md and its plot.
 
 Run from the repository root; it prints compare_dyn_kinds.txt:
 
@@ -56,10 +66,18 @@ HERE = Path("results/small/variants/unlimited")
 KINDS, MORE = HERE / "dyn_kinds", HERE / "dyn_more"
 REWARDS = [f"R{s}" for s in range(4)]
 SCORERS = REWARDS + ["pixel"]
-MODELS = [("dynstoch12k", "stochastic"), ("dynsums12k", "action sums")]
+MODELS = [("dynstoch12k", "stochastic"), ("dynsums12k", "action sums"), ("dynwalk12k", "hand walk")]
 # the ranking diagnostic's runs: (name, the model, what)
 RANKINGS = [("dynstoch12k", "dynstoch12k", "stochastic, one draw of z"),
-            ("dynsums12k", "dynsums12k", "action sums")]
+            ("dynstoch12k_k4", "dynstoch12k", "stochastic, the mean score of four draws of z"),
+            ("dynsums12k", "dynsums12k", "action sums"),
+            ("dynwalk12k_image", "dynwalk12k", "hand walk, its start estimated from the image"),
+            ("dynwalk12k", "dynwalk12k", "hand walk, its start the measured hand")]
+# the planning runs: (name of the trials file, what); the hand walk planned twice, from the image's estimate of
+# the hand's start (`--cem '{"hand_from": "image"}'`, what the code did before the observation's hand existed) and
+# from the measured hand
+PLANNED = [("dynsums12k", "action sums"), ("dynwalk12k_image", "hand walk, its start estimated from the image"),
+           ("dynwalk12k", "hand walk, its start the measured hand")]
 BASE = "dyndata12k"  # the deterministic model, 12,000 episodes, 8,000 steps
 
 
@@ -73,6 +91,7 @@ def models() -> None:
         s = json.loads(f.read_text())
         v, t = s["best"]["val"], s["test"]
         extra = (f" (one prior draw; posterior mean {v['post_mse']:.5f}, KL {v['kl']:.2f} nats)" if "kl" in v else "")
+        extra += f" (hand start {v['hand_pct']:.1f} % of the box's side, RMS)" if "hand_pct" in v else ""
         print(f"   {name:12s} {what:13s} best/ at step {s['best']['step']:5d}: validation MSE {v['mse']:.5f}{extra}; "
               f"test PSNR {t['psnr']:.2f} dB; {s['elapsed_s'] / 60:.0f} min")
     print("   on the 600 fresh episodes none of them trained on (mean over the 20 horizons / at the last one):")
@@ -87,6 +106,9 @@ def models() -> None:
             lat = r["latent"]
             line += (f" (one prior draw); posterior mean {lat['posterior_mean_psnr_mean']:.2f} / "
                      f"{lat['posterior_mean_psnr'][-1]:.2f} dB, KL {lat['kl_mean']:.2f} nats")
+        if "hand_walk" in r:
+            line += (", hand start estimated within " + " / ".join(f"{x:.1f}" for x in r["hand_walk"]["start_rms_cm"])
+                     + " cm (x / y / z RMS)")
         print(line)
     print()
 
@@ -136,7 +158,7 @@ def planning() -> None:
     random = rows(HERE / "trials_r6k4_dyn.jsonl", "random")
     keys = sorted(lorel_d)
     print("(not planned through dynstoch12k: the rewards ranked lower on its frames than on dyndata12k's)")
-    for name, what in MODELS[1:]:
+    for name, what in PLANNED:
         planned = HERE / f"trials_r6k4_{name}.jsonl"
         if not planned.exists():
             print(f"(no {planned}: not planned through {name})")
