@@ -8,7 +8,7 @@ and prints each model's PSNR against them, mean over the horizons and at the las
 
 Run from the repository root (it prints eval_start_psnr.txt; the models are compare_dyn_kinds.py's):
 
-    MUJOCO_GL=egl python results/small/variants/unlimited/eval_start_psnr.py --starts 8 --sequences 4 \\
+    MUJOCO_GL=egl python results/small/variants/unlimited/eval_start_psnr.py --starts 24 --sequences 4 \\
         --dynamics dyndata12k=DYN --dynamics dynwalk12k=DYN2 ...
 """
 
