@@ -143,8 +143,9 @@ class LatentRecurrentPredictor(nn.Module):
         self.to(memory_format=torch.channels_last)
 
     # -- pieces --------------------------------------------------------------
-    def encode(self, frame: Tensor) -> Context:
-        """frame: (B, V, 3, H, W) in [0, 1]."""
+    def encode(self, frame: Tensor, hand: Tensor | None = None) -> Context:
+        """frame: (B, V, 3, H, W) in [0, 1]. ``hand``: a hand_walk model's measured start, (B or 1, 3) world
+        position in metres, used instead of the estimate from the frame."""
         b, v, c, h, w = frame.shape
         if v != self.cfg.views or c != 3 or h != self.cfg.image_size or w != self.cfg.image_size:
             raise ValueError(f"dynamics model expects frames (B, {self.cfg.views}, 3, {self.cfg.image_size}, "
@@ -157,8 +158,16 @@ class LatentRecurrentPredictor(nn.Module):
             feats.append(y)
         h0 = torch.tanh(self.enc_fc(y.flatten(1)))
         skips = [proj(feats[2 - i]) for i, proj in enumerate(self.skip)]
-        hand = torch.sigmoid(self.hand_head(h0).float()) if self.cfg.hand_walk else None
-        return Context(x, h0, skips, hand)
+        if hand is not None:
+            if not self.cfg.hand_walk:
+                raise ValueError("a measured hand is for a hand_walk model; this one has no walk")
+            if hand.dim() != 2 or hand.shape[1] != 3 or hand.shape[0] not in (1, b) or \
+                    not bool(torch.isfinite(hand).all()):
+                raise ValueError(f"the measured hand must be 3 finite numbers (metres) a frame, got {hand.tolist()}")
+            start = self.to_box(hand).to(h0.device)
+        else:
+            start = torch.sigmoid(self.hand_head(h0).float()) if self.cfg.hand_walk else None
+        return Context(x, h0, skips, start)
 
     def cell_input_size(self) -> int:
         return self.cfg.action_embed + (self.cfg.action_dim if self.cfg.action_sums else 0) + \
@@ -260,8 +269,14 @@ class LatentRecurrentPredictor(nn.Module):
         is (frames, the hand estimate's squared error (B,)); the walk itself always starts from the estimate,
         as it does in planning."""
         ctx = self.encode(frame)
-        frames = self._decode_steps(decode, ctx, self.transition(ctx, actions, z), steps)
+        frames = self.rollout(ctx, actions, steps, z, decode)
         return frames if hand_target is None else (frames, self.hand_error(ctx, hand_target))
+
+    def rollout(self, ctx: Context, actions: Tensor, steps=None, z: Tensor | None = None, decode=None) -> Tensor:
+        """Predicted frames after the given steps (1-based; default all) from an encoded context, which may have
+        batch 1 for every candidate: (B, K, V, 3, H, W)."""
+        ctx = ctx.expand(actions.shape[0])
+        return self._decode_steps(decode or self.decode, ctx, self.transition(ctx, actions, z), steps)
 
     @staticmethod
     def _decode_steps(decode, ctx: Context, hs: Tensor, steps) -> Tensor:
@@ -385,7 +400,7 @@ class StochasticLatentPredictor(LatentRecurrentPredictor):
         z = mu + std * (eps.to(mu) if eps is not None else torch.zeros_like(mu))
         kl = 0.5 * (mu.pow(2) + std.pow(2) - logvar - 1).sum(-1)
         ctx = self.encode(frame)
-        out = self._decode_steps(decode, ctx, self.transition(ctx, actions, z), steps), kl
+        out = self.rollout(ctx, actions, steps, z, decode), kl
         return out if hand_target is None else out + (self.hand_error(ctx, hand_target),)
 
 

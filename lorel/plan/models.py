@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Callable, Protocol
 
 import numpy as np
@@ -135,13 +135,11 @@ class LearnedDynamics:
                              f"got {x.shape[1]} of {x.shape[3]}x{x.shape[4]}")
         if hand_from not in HAND_FROM:
             raise ValueError(f"hand_from must be one of {', '.join(HAND_FROM)}, got {hand_from!r}")
-        with torch.no_grad():
-            ctx = self.model.encode(x)
+        hand = None
         if self.hand_walk and hand_from == "observation" and obs.hand is not None:
-            hand = torch.as_tensor(np.asarray(obs.hand, np.float32))
-            if hand.shape != (3,) or not bool(torch.isfinite(hand).all()):
-                raise ValueError(f"the observation's hand must be 3 finite numbers (metres), got {obs.hand!r}")
-            ctx = replace(ctx, hand=self.model.to_box(hand[None]).to(self.device))
+            hand = torch.as_tensor(np.asarray(obs.hand, np.float32)).reshape(1, -1)
+        with torch.no_grad():
+            ctx = self.model.encode(x, hand)
 
         def rollout(actions: Tensor) -> Rollout:
             actions = actions.to(self.device)

@@ -74,8 +74,18 @@ def test_clipping_forgets_the_start_and_the_cell_reads_the_walk():
         acts = torch.rand(4, 20, 5) * 2 - 1
         last = m.predict_final(ctx, acts)
         full = torch.cat([m(x, acts[i:i + 1])[:, -1] for i in range(4)])
+        # a measured start replaces the estimate, and rollout from it is the manual path
+        measured = torch.tensor([[0.0, 0.45, 0.1]])
+        given = m.encode(x, measured)
+        assert torch.allclose(given.hand, m.to_box(measured))
+        by_hand = type(ctx)(ctx.frame, ctx.h0, ctx.skips, m.to_box(measured)).expand(4)
+        manual = m.decode(by_hand, m.transition(by_hand, acts)[:, -1:])[:, 0]
+        assert torch.allclose(m.rollout(given, acts)[:, -1], manual, atol=1e-5)
     assert moved.abs().max() > 1e-3
     assert torch.allclose(last, full, atol=1e-5)
+    for bad in (torch.zeros(1, 2), torch.zeros(3, 3), torch.tensor([[0.0, float("inf"), 0.1]])):
+        with pytest.raises(ValueError, match="3 finite numbers"):
+            m.encode(x, bad)
 
 
 def test_configs_refuse_what_does_not_fit():

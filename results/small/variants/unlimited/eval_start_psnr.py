@@ -50,13 +50,10 @@ def score(model, eps, hand_from: str) -> tuple[float, float]:
     means, lasts = [], []
     for ctx, hand, acts, frames in eps:
         x = images_to_tensor(ctx)
-        n = acts.shape[0]
+        measured = torch.tensor(hand, dtype=torch.float32)[None] if model.cfg.hand_walk and hand_from == "observation" \
+            else None
         with torch.no_grad():
-            c = model.encode(x)
-            if model.cfg.hand_walk and hand_from == "observation":
-                c.hand = model.to_box(torch.tensor(hand, dtype=torch.float32)[None])
-            c = c.expand(n)
-            pred = model._decode_steps(model.decode, c, model.transition(c, torch.from_numpy(acts)), None)
+            pred = model.rollout(model.encode(x, measured), torch.from_numpy(acts))
         tgt = images_to_tensor(frames.reshape(-1, *frames.shape[2:])).reshape(pred.shape)
         p = psnr(pred, tgt).mean(-1)  # (S, 20), mean over views
         means.append(p.mean(1))
