@@ -14,7 +14,7 @@ def _collect(args) -> int:
 
     cfg = CollectConfig(out=args.out, episodes=args.episodes, seed=args.seed, workers=args.workers,
                         steps=args.steps, image_size=args.image_size, cameras=tuple(args.cameras),
-                        mug_slides=args.mug_slides)
+                        mug_slides=args.mug_slides, eval_starts=args.eval_starts)
     summary = collect(cfg)  # a CollectError is a CLIError: one line, exit status 2
     print_json(summary)
     return 0
@@ -122,6 +122,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cameras", nargs="+", default=["lorel_front"])
     p.add_argument("--mug-slides", choices=["limited", "unlimited"], default=None,
                    help="scene variant (docs/scene.md); default: the scene's default")
+    p.add_argument("--eval-starts", type=float, default=0.0, metavar="SHARE",
+                   help="share of episodes started at an evaluation task's start state instead of the collection "
+                        "reset, a change of the paper's protocol recorded in each episode (docs/scene.md, "
+                        "'Data protocol'); default 0: the protocol")
     p.set_defaults(func=_collect)
 
     p = sub.add_parser("snapshot", help="an immutable dataset snapshot from a folder of episodes")

@@ -42,6 +42,13 @@ class CollectConfig:
     image_size: int = 64
     cameras: tuple[str, ...] = ("lorel_front",)
     mug_slides: str | None = None  # None: the scene's default (lorel.envs.DEFAULT_MUG_SLIDES)
+    # share of episodes started at an evaluation task's start state instead of the collection reset (a change of
+    # the paper's protocol, recorded in each episode; docs/scene.md, "Data protocol"); 0 keeps the protocol
+    eval_starts: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.eval_starts <= 1.0:
+            raise CollectError(f"--eval-starts must be a share between 0 and 1, got {self.eval_starts}")
 
 
 _ENV = None
@@ -75,12 +82,29 @@ def episode_streams(seed: int) -> tuple[np.random.Generator, np.random.Generator
     return np.random.default_rng(reset_ss), np.random.default_rng(action_ss)
 
 
-def rollout_random(env, seed: int, steps: int) -> Episode:
-    """One uniform-random-policy episode; the same seed gives the same episode."""
+def episode_start(seed: int, eval_starts: float) -> str | None:
+    """Which start an episode of a collection with ``eval_starts`` > 0 gets: "collection" or an evaluation task's
+    name, drawn from the third child of ``SeedSequence(seed)`` (the first two are :func:`episode_streams`'s, so
+    an episode that keeps the collection reset is the one the protocol's collection has under its seed)."""
+    if eval_starts <= 0:
+        return None
+    from ..envs.tasks import TASKS
+
+    g = np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[2])
+    draw, pick = g.random(), int(g.integers(len(TASKS)))
+    return list(TASKS)[pick] if draw < eval_starts else "collection"
+
+
+def rollout_random(env, seed: int, steps: int, eval_starts: float = 0.0) -> Episode:
+    """One uniform-random-policy episode; the same seed gives the same episode. With ``eval_starts`` > 0 that
+    share of episodes starts from an evaluation task's start chain (its reset, start values and hand start)."""
     from ..envs.tabletop import random_layout
+    from ..envs.tasks import TASKS
 
     reset_rng, action_rng = episode_streams(seed)
-    obs, _ = env.reset(options={"layout": random_layout(reset_rng)})
+    start = episode_start(seed, eval_starts)
+    layout = TASKS[start].start(reset_rng) if start not in (None, "collection") else random_layout(reset_rng)
+    obs, _ = env.reset(options={"layout": layout})
     images, states, actions = [obs["image"]], [obs["state"]], []
     for _ in range(steps):
         a = action_rng.uniform(-1.0, 1.0, 5).astype(np.float32)
@@ -96,7 +120,8 @@ def rollout_random(env, seed: int, steps: int) -> Episode:
         states=states,
         metadata={"source": "sim", "env_id": ENV_ID, "seed": seed, "policy": "uniform_random",
                   "seed_protocol": SEED_PROTOCOL, "mug_slides": env.mug_slides,
-                  "state_names": _state_names(), "procedural_label": procedural_label(states[0], states[-1], seed)},
+                  "state_names": _state_names(), "procedural_label": procedural_label(states[0], states[-1], seed),
+                  **({} if start is None else {"eval_starts": float(eval_starts), "start": start})},
     )
 
 
@@ -113,12 +138,12 @@ def _worker_failed(detail: str) -> CollectError:
 def _collect_one(seed: int) -> tuple[int, str]:
     if _INIT_ERROR is not None:
         raise _worker_failed(_INIT_ERROR)
-    ep = rollout_random(_ENV, seed, _CFG.steps)
+    ep = rollout_random(_ENV, seed, _CFG.steps, _CFG.eval_starts)
     write_episode(Path(_CFG.out) / episode_name(seed), ep)
     return seed, ep.metadata["procedural_label"]
 
 
-def existing_label(path: Path, mug_slides: str | None = None) -> str | None:
+def existing_label(path: Path, mug_slides: str | None = None, eval_starts: float = 0.0) -> str | None:
     """The label of a complete episode file, or None if it must be (re)collected.
 
     A complete file made under another seed protocol or scene variant is refused:
@@ -130,7 +155,8 @@ def existing_label(path: Path, mug_slides: str | None = None) -> str | None:
             meta = r.metadata
     except EpisodeFileError:
         return None
-    want = {"seed_protocol": SEED_PROTOCOL, "mug_slides": mug_slides or DEFAULT_MUG_SLIDES}
+    want = {"seed_protocol": SEED_PROTOCOL, "mug_slides": mug_slides or DEFAULT_MUG_SLIDES,
+            "eval_starts": float(eval_starts) if eval_starts > 0 else None}
     for key, value in want.items():
         if meta.get(key) != value:
             raise CollectError(f"{path}: collected with {key}={meta.get(key)!r}, this collection uses {value!r}; "
@@ -145,7 +171,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
     labels: dict[int, str] = {}
     todo = []
     for s in seeds:
-        lab = existing_label(out / episode_name(s), cfg.mug_slides) if (out / episode_name(s)).exists() else None
+        path = out / episode_name(s)
+        lab = existing_label(path, cfg.mug_slides, cfg.eval_starts) if path.exists() else None
         if lab is None:
             todo.append(s)
         else:

@@ -19,6 +19,7 @@ tell the leftovers of a killed one (lock free) from a live one and removes them.
 
 from __future__ import annotations
 
+import collections
 import csv
 import datetime as dt
 import fcntl
@@ -178,7 +179,7 @@ def write_snapshot(
                                                (len(episodes), len(cams), nf, h, w, 3))
             actions = np.lib.format.open_memmap(tmp / "actions.npy", "w+", np.float32, (len(episodes), ns, adim))
             states = np.lib.format.open_memmap(tmp / "states.npy", "w+", np.float32, (len(episodes), nf, sdim))
-            hashes, changed, scenes = [], [], set()
+            hashes, changed, scenes, starts = [], [], set(), collections.Counter()
             for i, ref in enumerate(tqdm(episodes, desc="snapshot", unit="ep", disable=not progress)):
                 try:
                     digest = file_sha256(ref.path)
@@ -197,6 +198,7 @@ def write_snapshot(
                                             f"the first episode's {cams}/{nf}")
                     ep = r.read()
                 scenes.add(ep.metadata.get("mug_slides"))
+                starts[ep.metadata.get("start", "collection (unrecorded)")] += 1
                 frames[i] = ep.stacked_frames()
                 actions[i] = ep.actions
                 states[i] = ep.states
@@ -239,6 +241,8 @@ def write_snapshot(
                 # the simulated scene's variant (docs/scene.md), so an evaluation can plan in the scene its models
                 # were trained on; null for episodes that do not record one (robot data, older collections)
                 "mug_slides": _one_scene(scenes),
+                # episodes a collection with --eval-starts began at a task's evaluation start (docs/scene.md)
+                **({"starts": dict(sorted(starts.items()))} if set(starts) - {"collection (unrecorded)"} else {}),
                 **(extra or {}),
             }
             with open(tmp / "manifest.json", "w") as f:

@@ -66,6 +66,44 @@ def test_resume_refuses_episodes_of_another_scene_variant(tmp_path):
     assert not (tmp_path / episode_name(6)).exists()
 
 
+def test_eval_starts_begin_a_share_of_episodes_at_a_tasks_start(tmp_path):
+    """--eval-starts: an episode drawn for it starts from its task's evaluation chain (the hand at the task's
+    start), one drawn against it is the protocol's episode of that seed, and the share is recorded and kept."""
+    from lorel.data.collect import episode_start
+    from lorel.data.snapshot import Snapshot, snapshot_from_folder
+    from lorel.envs import TASKS
+
+    picks = [episode_start(s, 0.5) for s in range(400)]
+    assert episode_start(3, 0.0) is None and 0.4 < picks.count("collection") / 400 < 0.6
+    assert set(picks) == {"collection", *TASKS}
+    seed_eval = next(s for s, p in enumerate(picks) if p != "collection")
+    seed_coll = picks.index("collection")
+    cfg = CollectConfig(out=str(tmp_path / "eps"), episodes=0, seed=0, workers=1, steps=2, eval_starts=0.5)
+    env = LorelTabletopEnv()
+    try:
+        plain = rollout_random(env, seed_coll, 2)
+        kept = rollout_random(env, seed_coll, 2, 0.5)
+        moved = rollout_random(env, seed_eval, 2, 0.5)
+        task = TASKS[picks[seed_eval]]
+        env.reset(options={"layout": task.start(episode_streams(seed_eval)[0])})
+        start_hand = env.hand
+    finally:
+        env.close()
+    assert np.array_equal(kept.states, plain.states) and np.array_equal(kept.actions, plain.actions)
+    assert "start" not in plain.metadata and kept.metadata["start"] == "collection"
+    assert moved.metadata["start"] == task.name and moved.metadata["eval_starts"] == 0.5
+    assert np.linalg.norm(start_hand - np.asarray(task.hand)) < 0.01
+    out = tmp_path / "eps"
+    collect(CollectConfig(**{**cfg.__dict__, "episodes": 2, "seed": min(seed_eval, seed_coll)}), progress=False)
+    with pytest.raises(CollectError, match="eval_starts"):  # another share does not resume into the folder
+        collect(CollectConfig(**{**cfg.__dict__, "episodes": 2, "seed": min(seed_eval, seed_coll),
+                                 "eval_starts": 0.25}), progress=False)
+    with pytest.raises(CollectError, match="between 0 and 1"):
+        CollectConfig(out=str(out), eval_starts=1.5)
+    snap, _ = snapshot_from_folder(out, tmp_path / "snap")
+    assert sum(Snapshot(snap).manifest["starts"].values()) == 2
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_collect_without_a_renderer_stops_with_one_clear_error(tmp_path, workers):
     env = {**os.environ, "MUJOCO_GL": ""}
