@@ -47,7 +47,7 @@ class CollectConfig:
     eval_starts: float = 0.0
 
     def __post_init__(self):
-        if not 0.0 <= self.eval_starts <= 1.0:
+        if not isinstance(self.eval_starts, (int, float)) or not 0.0 <= self.eval_starts <= 1.0:
             raise CollectError(f"--eval-starts must be a share between 0 and 1, got {self.eval_starts}")
 
 
@@ -86,7 +86,9 @@ def episode_start(seed: int, eval_starts: float) -> str | None:
     """Which start an episode of a collection with ``eval_starts`` > 0 gets: "collection" or an evaluation task's
     name, drawn from the third child of ``SeedSequence(seed)`` (the first two are :func:`episode_streams`'s, so
     an episode that keeps the collection reset is the one the protocol's collection has under its seed)."""
-    if eval_starts <= 0:
+    if not 0.0 <= eval_starts <= 1.0:  # NaN too
+        raise ValueError(f"eval_starts must be a share between 0 and 1, got {eval_starts}")
+    if eval_starts == 0:
         return None
     from ..envs.tasks import TASKS
 
@@ -159,8 +161,11 @@ def existing_label(path: Path, mug_slides: str | None = None, eval_starts: float
             "eval_starts": float(eval_starts) if eval_starts > 0 else None}
     for key, value in want.items():
         if meta.get(key) != value:
-            raise CollectError(f"{path}: collected with {key}={meta.get(key)!r}, this collection uses {value!r}; "
-                               "collect into a new --out folder")
+            def say(v):  # the share as the option reads it: a file without one was collected at 0
+                return f"{v!r}" if key != "eval_starts" else f"{v or 0:g}"
+
+            raise CollectError(f"{path}: collected with {key}={say(meta.get(key))}, this collection uses "
+                               f"{say(value)}; collect into a new --out folder")
     return meta.get("procedural_label")
 
 

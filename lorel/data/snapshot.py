@@ -179,7 +179,7 @@ def write_snapshot(
                                                (len(episodes), len(cams), nf, h, w, 3))
             actions = np.lib.format.open_memmap(tmp / "actions.npy", "w+", np.float32, (len(episodes), ns, adim))
             states = np.lib.format.open_memmap(tmp / "states.npy", "w+", np.float32, (len(episodes), nf, sdim))
-            hashes, changed, scenes, starts = [], [], set(), collections.Counter()
+            hashes, changed, scenes, starts, shares = [], [], set(), collections.Counter(), set()
             for i, ref in enumerate(tqdm(episodes, desc="snapshot", unit="ep", disable=not progress)):
                 try:
                     digest = file_sha256(ref.path)
@@ -199,6 +199,7 @@ def write_snapshot(
                     ep = r.read()
                 scenes.add(ep.metadata.get("mug_slides"))
                 starts[ep.metadata.get("start", "collection (unrecorded)")] += 1
+                shares.add(ep.metadata.get("eval_starts", 0.0))
                 frames[i] = ep.stacked_frames()
                 actions[i] = ep.actions
                 states[i] = ep.states
@@ -242,7 +243,8 @@ def write_snapshot(
                 # were trained on; null for episodes that do not record one (robot data, older collections)
                 "mug_slides": _one_scene(scenes),
                 # episodes a collection with --eval-starts began at a task's evaluation start (docs/scene.md)
-                **({"starts": dict(sorted(starts.items()))} if set(starts) - {"collection (unrecorded)"} else {}),
+                **({"starts": dict(sorted(starts.items())), "eval_starts": sorted(shares)}
+                   if set(starts) - {"collection (unrecorded)"} else {}),
                 **(extra or {}),
             }
             with open(tmp / "manifest.json", "w") as f:

@@ -150,6 +150,12 @@ class LatentRecurrentPredictor(nn.Module):
         if v != self.cfg.views or c != 3 or h != self.cfg.image_size or w != self.cfg.image_size:
             raise ValueError(f"dynamics model expects frames (B, {self.cfg.views}, 3, {self.cfg.image_size}, "
                              f"{self.cfg.image_size}), got {tuple(frame.shape)}")
+        if hand is not None:  # checked before the encoder runs
+            if not self.cfg.hand_walk:
+                raise ValueError("a measured hand is for a hand_walk model; this one has no walk")
+            if hand.dim() != 2 or hand.shape[1] != 3 or hand.shape[0] not in (1, b) or \
+                    not bool(torch.isfinite(hand).all()):
+                raise ValueError(f"the measured hand must be 3 finite numbers (metres) a frame, got {hand.tolist()}")
         x = frame.reshape(b, v * 3, h, w).contiguous(memory_format=torch.channels_last)
         feats = []
         y = x * 2 - 1
@@ -159,12 +165,7 @@ class LatentRecurrentPredictor(nn.Module):
         h0 = torch.tanh(self.enc_fc(y.flatten(1)))
         skips = [proj(feats[2 - i]) for i, proj in enumerate(self.skip)]
         if hand is not None:
-            if not self.cfg.hand_walk:
-                raise ValueError("a measured hand is for a hand_walk model; this one has no walk")
-            if hand.dim() != 2 or hand.shape[1] != 3 or hand.shape[0] not in (1, b) or \
-                    not bool(torch.isfinite(hand).all()):
-                raise ValueError(f"the measured hand must be 3 finite numbers (metres) a frame, got {hand.tolist()}")
-            start = self.to_box(hand).to(h0.device)
+            start = self.to_box(hand).to(h0.device).expand(b, -1)
         else:
             start = torch.sigmoid(self.hand_head(h0).float()) if self.cfg.hand_walk else None
         return Context(x, h0, skips, start)
@@ -276,7 +277,8 @@ class LatentRecurrentPredictor(nn.Module):
         """Predicted frames after the given steps (1-based; default all) from an encoded context, which may have
         batch 1 for every candidate: (B, K, V, 3, H, W)."""
         ctx = ctx.expand(actions.shape[0])
-        return self._decode_steps(decode or self.decode, ctx, self.transition(ctx, actions, z), steps)
+        decode = self.decode if decode is None else decode
+        return self._decode_steps(decode, ctx, self.transition(ctx, actions, z), steps)
 
     @staticmethod
     def _decode_steps(decode, ctx: Context, hs: Tensor, steps) -> Tensor:

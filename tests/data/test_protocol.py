@@ -98,10 +98,17 @@ def test_eval_starts_begin_a_share_of_episodes_at_a_tasks_start(tmp_path):
     with pytest.raises(CollectError, match="eval_starts"):  # another share does not resume into the folder
         collect(CollectConfig(**{**cfg.__dict__, "episodes": 2, "seed": min(seed_eval, seed_coll),
                                  "eval_starts": 0.25}), progress=False)
-    with pytest.raises(CollectError, match="between 0 and 1"):
-        CollectConfig(out=str(out), eval_starts=1.5)
+    with pytest.raises(CollectError, match="eval_starts=0, this collection uses 0.5"):  # nor a protocol folder
+        collect(CollectConfig(out=str(tmp_path / "protocol"), episodes=1, seed=seed_coll, workers=1, steps=2),
+                progress=False)
+        collect(CollectConfig(**{**cfg.__dict__, "out": str(tmp_path / "protocol"), "episodes": 1,
+                                 "seed": seed_coll}), progress=False)
+    for bad in (1.5, float("nan")):
+        with pytest.raises(CollectError, match="between 0 and 1"):
+            CollectConfig(out=str(out), eval_starts=bad)
     snap, _ = snapshot_from_folder(out, tmp_path / "snap")
-    assert sum(Snapshot(snap).manifest["starts"].values()) == 2
+    manifest = Snapshot(snap).manifest
+    assert manifest["starts"] == {"collection": 1, task.name: 1} and manifest["eval_starts"] == [0.5]
 
 
 @pytest.mark.parametrize("workers", [1, 2])

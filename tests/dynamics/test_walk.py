@@ -77,7 +77,7 @@ def test_clipping_forgets_the_start_and_the_cell_reads_the_walk():
         # a measured start replaces the estimate, and rollout from it is the manual path
         measured = torch.tensor([[0.0, 0.45, 0.1]])
         given = m.encode(x, measured)
-        assert torch.allclose(given.hand, m.to_box(measured))
+        assert torch.allclose(given.hand, m.to_box(measured)) and not torch.allclose(given.hand, ctx.hand)
         by_hand = type(ctx)(ctx.frame, ctx.h0, ctx.skips, m.to_box(measured)).expand(4)
         manual = m.decode(by_hand, m.transition(by_hand, acts)[:, -1:])[:, 0]
         assert torch.allclose(m.rollout(given, acts)[:, -1], manual, atol=1e-5)
@@ -188,6 +188,8 @@ def test_the_planner_starts_the_walk_at_the_observed_hand(tiny_walk, tiny_dynami
     assert torch.equal(dyn.bind(Observation(images=img))(acts).frames, guessed)  # no hand given: the estimate
     with pytest.raises(ValueError, match="3 finite numbers"):
         dyn.bind(Observation(images=img, hand=np.array([0.0, np.nan, 0.1])))
+    with pytest.raises(ValueError, match="for a hand_walk model"):  # a model without the walk has no start to take
+        LearnedDynamics(load_dynamics(tiny_dynamics)).model.encode(images_to_tensor(img), torch.zeros(1, 3))
     with pytest.raises(ValueError, match="hand_from must be"):
         CEMConfig(hand_from="mocap").validate()
     # the evaluation's observation carries the simulator's hand
