@@ -31,7 +31,10 @@ first of trials.jsonl's two rewards' command trained again (`lorel reward train 
 which did not repeat that reward (test AUC 0.928 at step 3200 against 0.950 at step 3800), so trials_base_r0.jsonl
 plans with it through base on the same 300 start states (`--methods random lorel pixel --reward R0 --dynamics
 BASE --seeds 1`): LOReL's baseline, and Pixel planned again, which the harness ran anew because a model trained
-today records config fields added since (checkpoint_hash covers config.json).
+today records config fields added since (checkpoint_hash covers config.json). Last, a reward trained by R0's
+command on the es50 snapshot (R_es50; summary_reward_es50_s0.json, metrics_reward_es50_s0.csv) planned through
+each model (`--methods random lorel --reward R_ES50 --dynamics DYN --seeds 1`; trials_r50_es50.jsonl,
+trials_r50_base.jsonl): the same 300 start states, reward data by model data, 2 x 2.
 
 Run from the repository root; it prints compare_eval_starts.txt:
 
@@ -107,6 +110,34 @@ def planning() -> None:
         keys = sorted(set(lx) & set(px))
         if keys:
             print(f"== LOReL - Pixel through {name}, {len(keys)} trials: {diff(lx, px, keys)}")
+    rewards()
+
+
+def rewards() -> None:
+    """The reward trained on es50's episodes too: LOReL with each reward through each model, 2 x 2."""
+    if not (DIR / "trials_r50_es50.jsonl").exists():
+        return
+    lorel = {("R0", "base"): rows(DIR / "trials_base_r0.jsonl", "lorel"),
+             ("R0", "es50"): rows(DIR / "trials_es50.jsonl", "lorel"),
+             ("R_es50", "base"): rows(DIR / "trials_r50_base.jsonl", "lorel"),
+             ("R_es50", "es50"): rows(DIR / "trials_r50_es50.jsonl", "lorel")}
+    keys = sorted(set.intersection(*(set(x) for x in lorel.values())))
+    print()
+    for name in ("R0", "R_es50"):
+        s = json.loads((DIR / f"summary_{'reward_s0' if name == 'R0' else 'reward_es50_s0'}.json").read_text())
+        print(f"== reward {name}: best/ at step {s['best']['step']}, test AUC {s['test']['auc']:.3f} on its own "
+              f"held-out episodes (R_es50's are half evaluation starts)")
+    print(f"== LOReL, {len(keys)} trials of evaluation seed 0, by reward x dynamics model (per task "
+          f"{' / '.join(TASKS)})")
+    rnd = rows(HERE / "trials.jsonl", "random")
+    for (rw, dm), x in sorted(lorel.items()):
+        print(f"   {rw:6s} through {dm}: {pct(x, keys):5.1f} % ({per_task(x, keys)}); - Random {diff(x, rnd, keys)}")
+    for dm in ("base", "es50"):
+        print(f"   R_es50 - R0 through {dm}: {diff(lorel[('R_es50', dm)], lorel[('R0', dm)], keys)}")
+    both, none = lorel[("R_es50", "es50")], lorel[("R0", "base")]
+    print(f"   both changed - neither: {diff(both, none, keys)}")
+    px = rows(DIR / "trials_es50.jsonl", "pixel")
+    print(f"   R_es50 through es50 - Pixel through es50: {diff(both, px, keys)}")
 
 
 if __name__ == "__main__":
