@@ -227,8 +227,8 @@ class RewardFamily:
             return {"tokens": (ids.to(self.device), lengths, torch.from_numpy(rows).to(self.device))}
         if self.cfg.text_cache:
             return {"text_emb": self.text_table[torch.from_numpy(batch.instruction).to(self.device)]}
-        return {"text_emb": self.encoder.encode_uncached([self.data.instructions[i] for i in batch.instruction]
-                                                         ).to(self.device)}
+        return {"text_emb": self.encoder.encode_uncached([self.data.instructions[i] for i in batch.instruction],
+                                                         batched=True).to(self.device)}
 
     def batch_inputs(self, batch: PairBatch, train: bool, generator: torch.Generator | None = None,
                      predicted: str | None = None):

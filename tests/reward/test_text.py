@@ -49,6 +49,25 @@ def test_disk_cache_skips_the_model(text_cache_dir, text_encoder):
     assert fresh.encoded_count == 1
 
 
+def test_a_vector_does_not_depend_on_what_the_cache_held(tmp_path):
+    """A reward's text table is encoded where some strings may be cached already (a warm machine) or none (a
+    fresh one): each string's vector must be the same to the bit either way, or the training does not repeat.
+    In a padded batch a string's low bits differ between padded and unpadded (the batch's longest), so a cache
+    holding the longest strings changed the vectors of the next ones."""
+    texts = ["open drawer", "close the drawer and turn faucet left", "move white mug down and right",
+             "turn faucet right", "push the black mug to the right and open the drawer", "do nothing",
+             "move black mug right", "slide the white cup toward the front and close the drawer"]
+    cold = TextEncoder(cache_dir=tmp_path / "cold").encode(texts)
+    warm = TextEncoder(cache_dir=tmp_path / "warm")
+    warm.encode([texts[-1], texts[4]])  # the two longest strings are cached before the rest
+    assert torch.equal(warm.encode(texts), cold)
+    assert warm.encoded_count == len(texts)
+    alone_reversed = TextEncoder(disk_cache=False).encode_uncached(texts[::-1])
+    assert torch.equal(alone_reversed.flip(0), cold)
+    padded = TextEncoder(disk_cache=False).encode_uncached(texts, batched=True)  # the per-batch path: close
+    assert torch.allclose(padded, cold, atol=1e-5)
+
+
 def test_cache_is_keyed_by_model_and_pooling(text_cache_dir, text_encoder):
     cls = TextEncoder(pooling="cls", cache_dir=text_cache_dir)
     assert cls.key != text_encoder.key
