@@ -51,12 +51,13 @@ def task_lines(x, y, keys, rates=False):
 
 
 def start_bootstrap(xs, ys, keys, reps=10_000, seed=0):
-    """Runs of x and of y over the same start states (lists of rows(), one per dynamics draw, say): the mean
-    x - y in points, with a 95 % percentile bootstrap interval that resamples start states, so the runs of one
-    start move together (pool_runs + diff treats them as independent pairs, a little too narrow)."""
+    """Runs of x and of y over the same start states (lists of rows(), one per dynamics draw, say; the two lists
+    may differ in length): the mean of x's runs minus the mean of y's in points, with a 95 % percentile bootstrap
+    interval that resamples start states, so the runs of one start move together (pool_runs + diff treats them as
+    independent pairs, a little too narrow)."""
     import numpy as np
 
-    d = np.array([np.mean([x[k] - y[k] for x, y in zip(xs, ys)]) for k in keys], float)
+    d = np.array([np.mean([x[k] for x in xs]) - np.mean([y[k] for y in ys]) for k in keys], float)
     idx = np.random.default_rng(seed).integers(0, len(d), (reps, len(d)))
     lo, hi = np.percentile(d[idx].mean(1), [2.5, 97.5])
     return f"{100 * d.mean():+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] (bootstrap over {len(d)} start states)"
