@@ -15,6 +15,9 @@ left: is that one draw, and is the open-drawer loss the dynamics model's or a re
       lorel evaluate --experiment main --methods random pixel --dynamics DYN1 --trials 50 --seeds 2 \\
           --workers 2 --mug-slides unlimited   # then lorel and lorel_ensemble with --reward R_0 R_1
 
+- `lorel reward report --checkpoint R_S --out REPORT --fresh-episodes 600 --fresh-seed 70000` for both rewards at
+  0f4dc6c (eval_starts_6k/report_s*/: report.json, rankings.csv, the open-drawer grid), their ranking across
+  episodes;
 - the ranking diagnostic on 24 evaluation start states a task (the main table's seed-0 starts), 200 random
   candidates each, scored on the true and on the predicted final frames by both rewards of this folder, the
   es50 2,000-episode reward (eval_starts/, R_es50) and the protocol's 2,000-episode one retrained (R0), and by
@@ -185,6 +188,41 @@ def ranking() -> None:
     print()
 
 
+def across_episodes() -> None:
+    """The same two rewards ranked across episodes, as the held-out figures and the rephrasing AUCs measure them."""
+    from lorel.reward.train import roc_auc
+
+    scores = []
+    for s in (0, 1):
+        with open(DIR / f"report_s{s}" / "rankings.csv") as f:
+            scores.append({(r["instruction"], int(r["episode"])): (float(r["score"]), r["task_success"] == "1")
+                           for r in csv.DictReader(f)})
+    fresh = [json.loads((DIR / f"report_s{s}" / "report.json").read_text())["fresh"] for s in (0, 1)]
+    assert scores[0].keys() == scores[1].keys()
+    print("== across episodes (lorel reward report, the two rewards of this folder): AUC of each task's instruction")
+    print("   against the simulator's success on the snapshot's held-out episodes (rankings.csv; paired bootstrap")
+    print(f"   over episodes, 2,000 draws) and on {fresh[0]['episodes']} fresh random episodes (seeds "
+          f"{fresh[0]['seeds'][0]}-{fresh[0]['seeds'][1]}, report.json)")
+    rng = np.random.default_rng(0)
+    for task in TASKS:
+        ins = task.replace("_", " ")
+        eps = sorted(e for i, e in scores[0] if i == ins)
+        y = np.array([scores[0][(ins, e)][1] for e in eps])
+        assert all(scores[1][(ins, e)][1] == y[j] for j, e in enumerate(eps)), "other labels of success"
+        a, b = (np.array([sc[(ins, e)][0] for e in eps]) for sc in scores)
+        boot = []
+        while len(boot) < 2000:
+            i = rng.integers(0, len(eps), len(eps))
+            if 0 < y[i].sum() < len(i):
+                boot.append(roc_auc(a[i], y[i]) - roc_auc(b[i], y[i]))
+        lo, hi = np.percentile(boot, [2.5, 97.5])
+        fr = [fresh[s]["tasks"][ins]["auc"] for s in (0, 1)]
+        print(f"   {task:22s} held-out ({len(eps)} episodes, {y.sum()} successes) seed 0 {roc_auc(a, y):.3f}, seed 1 "
+              f"{roc_auc(b, y):.3f}: {roc_auc(a, y) - roc_auc(b, y):+.3f} [{lo:+.3f}, {hi:+.3f}];  fresh {fr[0]:.3f} "
+              f"against {fr[1]:.3f}")
+    print()
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--from", dest="src", help="reduce this ranking.json to eval_starts_6k/ranking_per_start_MODEL.csv")
@@ -198,3 +236,4 @@ if __name__ == "__main__":
         trainings()
         planning()
         ranking()
+        across_episodes()
