@@ -26,7 +26,8 @@ Two options widen what is ranked:
   tables then come twice: on the true frames and on the predicted ones.
 
 Start states are the evaluation's (lorel.eval.runner.trial_rng, seed 0, trials 0..K-1), so they are the main
-table's seed-0 starts. Writes OUT/ranking.md, OUT/ranking.json and OUT/ranking.png.
+table's seed-0 starts. Writes OUT/ranking.md, OUT/ranking.json (a row a start state: each candidate's success,
+its task progress, the signed distance the task's value moved, and each scorer's scores) and OUT/ranking.png.
 """
 
 from __future__ import annotations
@@ -82,6 +83,7 @@ def _one(job: tuple[str, int, int, int]) -> dict:
     g = torch.Generator().manual_seed(seed * 1_000_003 + start)
     actions = torch.rand(candidates, 20, 5, generator=g) * 2 - 1
     roll = _W["model"].bind(obs, need_frames=True, need_states=True)(actions)
+    progress = [task.progress(q0, s.numpy()) for s in roll.states]  # how far each candidate moved the task's value
     success = np.array([bool(task.success(q0, s.numpy())) for s in roll.states])
     binds = []
     for i, r in enumerate(_W["rewards"]):
@@ -96,7 +98,8 @@ def _one(job: tuple[str, int, int, int]) -> dict:
         with torch.no_grad():
             return [b(rollout).numpy().astype(float).tolist() for b in binds]
 
-    out = {"task": task_name, "start": start, "success": success.tolist(), "scores": scores(roll)}
+    out = {"task": task_name, "start": start, "success": success.tolist(), "progress": progress,
+           "scores": scores(roll)}
     if _W["learned"] is not None:  # the same actions through the learned model: the frames the planner ranks
         k = _W["latent_samples"]  # a stochastic model: each candidate's mean score over k draws of z, as the planner
         extra = {"latent_samples": k} if k > 1 else {}

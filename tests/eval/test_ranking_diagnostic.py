@@ -63,6 +63,7 @@ def test_end_to_end_tables_follow_the_rows(tiny_reward, tmp_path):
     assert sorted((r["task"], r["start"]) for r in rows) == sorted((t, k) for t in TASKS for k in range(2))
     for r in rows:
         assert len(r["success"]) == 5 and len(r["scores"]) == 2 and all(len(s) == 5 for s in r["scores"])
+        assert r["success"] == [p > TASKS[r["task"]].tolerance for p in r["progress"]]  # success is progress's test
         assert r["scores"][0] == pytest.approx(r["scores"][1], abs=1e-6)  # the same checkpoint twice
     for t in TASKS:
         mine = [r for r in rows if r["task"] == t]
