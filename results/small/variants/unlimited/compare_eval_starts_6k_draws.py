@@ -28,7 +28,15 @@ left: is that one draw, and is the open-drawer loss the dynamics model's or a re
           --pixel --dynamics DYN --starts 24 --candidates 200 --workers 1 --mug-slides unlimited --out OUT
       python results/small/variants/unlimited/compare_eval_starts_6k_draws.py --from OUT/ranking.json --model dyn0
 
-  (`--model dyn1` for the same through DYN1), which writes eval_starts_6k/ranking_per_start_MODEL.csv.
+  (`--model dyn1` for the same through DYN1), which writes eval_starts_6k/ranking_per_start_MODEL.csv;
+- the same diagnostic with the two rewards of this folder alone, true frames only, at the commit whose ranking.json
+  holds each candidate's task progress (the signed distance the task's value moved):
+
+      MUJOCO_GL=egl python scripts/ranking_diagnostic.py --checkpoint R_0 --label es6k-s0 \\
+          --checkpoint R_1 --label es6k-s1 --starts 24 --candidates 200 --workers 2 --mug-slides unlimited --out OUT
+      python results/small/variants/unlimited/compare_eval_starts_6k_draws.py --from OUT/ranking.json --model progress
+
+  which writes eval_starts_6k/ranking_progress_per_start.csv.
 
 Run from the repository root without arguments; it prints compare_eval_starts_6k_draws.txt:
 
@@ -45,7 +53,7 @@ import numpy as np
 
 sys.path[:0] = [".", "results/small/variants", "scripts"]
 from pairing import diff, load_elite_csv, pct, per_task, rows, start_bootstrap, t_line, task_lines  # noqa: E402
-from pairing import write_elite_csv  # noqa: E402
+from pairing import write_csv, write_elite_csv  # noqa: E402
 
 from lorel.envs import TASKS  # noqa: E402
 
@@ -55,7 +63,7 @@ METHODS = ("lorel", "lorel_ensemble", "pixel")
 FILES = {"lorel": "trials_lorel", "lorel_ensemble": "trials_ensemble", "pixel": "trials_pixel"}
 REWARDS = ("es6k-s0", "es6k-s1", "es2k-s0", "base2k-s0")
 SCORERS = REWARDS + ("pixel",)
-MODELS = ("dyn0", "dyn1")
+MODELS = ("dyn0", "dyn1", "progress")
 
 
 def trainings() -> None:
@@ -188,6 +196,73 @@ def ranking() -> None:
     print()
 
 
+UNTOUCHED = 0.002  # |progress| below this (m or rad): the candidate left the task's value where it was
+QUANTITIES = ("base", "progress", "wrong", "elite", "elite_progress", "elite_wrong", "elite_untouched", "spearman")
+
+
+def write_progress_csv(ranking_json: Path, path: Path) -> None:
+    """A true-frames ranking.json with each candidate's task progress as one CSV line a start state and scorer: the
+    candidates' base rate and mean progress, and the scorer's elites' success share, mean progress and share that
+    left the value untouched, with the within-start Spearman correlation of score and progress."""
+    from scipy import stats
+
+    import ranking_diagnostic as rd
+
+    res = json.loads(ranking_json.read_text())
+    table = []
+    for r in res["rows"]:
+        y, prog = np.asarray(r["success"], bool), np.asarray(r["progress"], float)
+        for lab, sc in zip(res["labels"], r["scores"]):
+            sc = np.asarray(sc)
+            top = np.argsort(-sc, kind="stable")[:rd.elite_count(len(sc), 0.1)]
+            table.append(dict(task=r["task"], start=r["start"], scorer=lab, base=f"{y.mean():.3f}",
+                              progress=f"{prog.mean():.5f}", elite=f"{y[top].mean():.3f}",
+                              elite_progress=f"{prog[top].mean():.5f}",
+                              elite_untouched=f"{(np.abs(prog[top]) < UNTOUCHED).mean():.3f}",
+                              elite_wrong=f"{(prog[top] <= -UNTOUCHED).mean():.3f}",
+                              wrong=f"{(prog <= -UNTOUCHED).mean():.3f}",
+                              spearman=f"{stats.spearmanr(sc, prog)[0]:.4f}"))
+    write_csv(path, table)
+
+
+def progress() -> None:
+    """What each reward's elites do to the task's value, from each start (true frames)."""
+    with open(DIR / "ranking_progress_per_start.csv") as f:
+        t = list(csv.DictReader(f))
+    v = {(r["scorer"], r["task"], int(r["start"]), k): float(r[k]) for r in t
+         for k in QUANTITIES}
+    starts = sorted({(r["task"], int(r["start"])) for r in t})
+    labs = ("es6k-s0", "es6k-s1")
+    print(f"== what the elites do (true frames; the same 200 candidates a start as above, {len(starts)} starts):")
+    print("   candidates: success share / mean progress (cm or degrees) / share moved the wrong way; per reward, its")
+    print(f"   elites': success share / mean progress / share moved the wrong way (progress <= -{UNTOUCHED}) / share")
+    print("   left untouched; and the within-start Spearman of score and progress")
+    print(f"   {'task':22s} {'candidates':>24s}   " + "   ".join(f"{x:>40s}" for x in labs))
+    for task in TASKS:
+        ks = [k for k in starts if k[0] == task]
+        unit = 180 / np.pi if "faucet" in task else 100
+        m = {q: {lab: np.mean([v[(lab, *k, q)] for k in ks]) for lab in labs} for q in QUANTITIES}
+        cand = (f"{100 * m['base'][labs[0]]:4.1f} / {unit * m['progress'][labs[0]]:+6.2f} / "
+                f"{100 * m['wrong'][labs[0]]:4.1f} %")
+        cells = [f"{100 * m['elite'][x]:4.1f} / {unit * m['elite_progress'][x]:+6.2f} / "
+                 f"{100 * m['elite_wrong'][x]:4.1f} / {100 * m['elite_untouched'][x]:4.1f} % / {m['spearman'][x]:+.2f}"
+                 for x in labs]
+        print(f"   {task:22s} {cand:>24s}   " + "   ".join(f"{c:>40s}" for c in cells))
+    print("   elites moved the wrong way, minus the candidates' share (points; t over each task's starts):")
+    for task in ("close_drawer", "open_drawer", "turn_faucet_left", "turn_faucet_right"):
+        ks = [k for k in starts if k[0] == task]
+        print(f"     {task:20s} " + ";  ".join(
+            f"{x} {t_line([100 * (v[(x, *k, 'elite_wrong')] - v[(x, *k, 'wrong')]) for k in ks])}" for x in labs))
+    od = [k for k in starts if k[0] == "open_drawer"]
+    for q, unit, what in (("elite_progress", 100, "elites' mean opening, cm"),
+                          ("elite_wrong", 100, "elites closing the drawer, points"),
+                          ("elite_untouched", 100, "elites leaving the drawer untouched, points"),
+                          ("spearman", 1, "Spearman of score and opening")):
+        d = [unit * (v[("es6k-s0", *k, q)] - v[("es6k-s1", *k, q)]) for k in od]
+        print(f"   open drawer, seed 0 - seed 1, {what}: {t_line(d)}")
+    print()
+
+
 def across_episodes() -> None:
     """The same two rewards ranked across episodes, as the held-out figures and the rephrasing AUCs measure them."""
     from lorel.reward.train import roc_auc
@@ -231,9 +306,13 @@ if __name__ == "__main__":
     if a.src:
         if not a.model:
             ap.error("--from needs --model")
-        write_elite_csv(Path(a.src), DIR / f"ranking_per_start_{a.model}.csv")
+        if a.model == "progress":
+            write_progress_csv(Path(a.src), DIR / "ranking_progress_per_start.csv")
+        else:
+            write_elite_csv(Path(a.src), DIR / f"ranking_per_start_{a.model}.csv")
     else:
         trainings()
         planning()
         ranking()
+        progress()
         across_episodes()
